@@ -1,0 +1,44 @@
+# make demo : install everything, then run the main job on the synthetic default
+# make test : install everything, then run the tests
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+APT_PKGS := libceres-dev libeigen3-dev
+
+.PHONY: demo test install system bench clean dev
+
+system:
+	@missing=""; for p in $(APT_PKGS); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing system packages:$$missing"; \
+	  $(SUDO) apt-get update && $(SUDO) apt-get install -y --no-install-recommends $$missing; \
+	fi
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+install: system $(BIN)/python
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q ".[test]"
+
+test: install
+	$(BIN)/python -m pytest -q tests
+
+demo: install
+	$(BIN)/python benchmarks/bench_pnp.py
+
+bench: install
+	$(BIN)/python -m pip install -q ".[bench]"
+	$(BIN)/python benchmarks/bench_pnp.py
+
+clean:
+	rm -rf build dist *.egg-info
+
+# Developer build: compile the extension in place (python/mvpvnet/_mvpnp*.so) for PYTHONPATH=python.
+dev: system $(BIN)/python
+	$(BIN)/python -m pip install -q pybind11
+	cmake -S . -B build/dev -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE=$(abspath $(BIN)/python) \
+	  -Dpybind11_DIR=$$($(BIN)/python -m pybind11 --cmakedir) >/dev/null
+	cmake --build build/dev -j2
+	cp build/dev/_mvpnp*.so python/mvpvnet/

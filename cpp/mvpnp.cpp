@@ -1,0 +1,4 @@
+#include "mvpnp.h"
+namespace mvpnp {
+int version() { return 1; }
+}

@@ -1,0 +1,40 @@
+"""mvpvnet: multi-view pixel-wise voting network for 6DoF pose of (transparent) objects.
+
+The solver (``solve_pnp``, ``solve_stereo_pnp``, ``solve_multiview_pnp``, ``solve_stereo_pnp_batch``)
+imports without PyTorch; the networks, voting and ``Predictor`` load on first use.
+"""
+from importlib import import_module as _import_module
+
+__version__ = "0.1.0"
+
+# public name -> module that defines it; loaded lazily so `import mvpvnet` stays light.
+_LAZY = {
+    "PnPResult": "mvpvnet.pnp",
+    "solve_pnp": "mvpvnet.pnp",
+    "solve_stereo_pnp": "mvpvnet.pnp",
+    "solve_multiview_pnp": "mvpvnet.pnp",
+    "solve_stereo_pnp_batch": "mvpvnet.pnp",
+    "stereo_rig": "mvpvnet.pnp",
+    "PVNet": "mvpvnet.nets",
+    "ransac_voting": "mvpvnet.voting",
+    "VotingResult": "mvpvnet.voting",
+    "Predictor": "mvpvnet.predictor",
+    "PosePrediction": "mvpvnet.predictor",
+    "TODDataset": "mvpvnet.data.tod",
+    "StereoSample": "mvpvnet.data.tod",
+}
+
+__all__ = sorted(_LAZY) + ["__version__"]
+
+
+def __getattr__(name):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mvpvnet' has no attribute {name!r}")
+    value = getattr(_import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

@@ -1,0 +1,76 @@
+"""Small, pure numpy geometry shared by every part (float64, metres and pixels).
+
+Conventions (docs/design.md): a pose (R, t) maps model points into a camera, ``x_cam = R @ X + t``.
+A rig view v has intrinsics K_v and extrinsic T_v = camera_v <- reference (4x4); for a rectified
+horizontal stereo rig with baseline b, T_right = [I | (-b, 0, 0)], so u_R = u_L - f*b/Z.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "as_points",
+    "project",
+    "transform",
+    "stereo_right_transform",
+    "kabsch",
+    "pose_to_matrix",
+]
+
+
+def as_points(x, dim: int, name: str) -> np.ndarray:
+    """Return ``x`` as a float64 (N, dim) array, or raise ValueError naming ``name``."""
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != dim:
+        raise ValueError(f"{name}: expected shape (N, {dim}), got {a.shape}")
+    return a
+
+
+def transform(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Apply a pose: (N,3) model points -> (N,3) camera points, ``R @ X + t``."""
+    return np.asarray(points, np.float64) @ np.asarray(R, np.float64).T + np.asarray(t, np.float64).reshape(1, 3)
+
+
+def project(points: np.ndarray, K: np.ndarray, R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
+    """Pinhole projection of (N,3) points (model frame when R, t are given, else camera frame) -> (N,2) px."""
+    X = np.asarray(points, np.float64)
+    if R is not None:
+        X = transform(X, R, np.zeros(3) if t is None else t)
+    uvw = X @ np.asarray(K, np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+def stereo_right_transform(baseline_m: float) -> np.ndarray:
+    """T_right = camera_right <- left for a rectified horizontal rig: [I | (-b, 0, 0)] (4x4)."""
+    T = np.eye(4)
+    T[0, 3] = -float(baseline_m)
+    return T
+
+
+def pose_to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(3,3), (3,) -> 4x4 homogeneous transform."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t).reshape(3)
+    return T
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid (R, t) minimising sum w_i |R src_i + t - dst_i|^2 (Kabsch/Umeyama without scale).
+
+    src, dst: (N,3), N >= 3 non-collinear points for a unique rotation (with fewer the rotation
+    returned is the minimal-norm one and the caller must fix the free axis). Returns R (3,3), t (3,).
+    """
+    src = as_points(src, 3, "src")
+    dst = as_points(dst, 3, "dst")
+    if src.shape != dst.shape:
+        raise ValueError(f"src and dst must match, got {src.shape} and {dst.shape}")
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, np.float64).reshape(-1)
+    w = w / w.sum()
+    mu_s = w @ src
+    mu_d = w @ dst
+    H = (src - mu_s).T @ ((dst - mu_d) * w[:, None])
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, mu_d - R @ mu_s
