@@ -1,0 +1,267 @@
+"""Run configuration: YAML files plus ``key=value`` overrides, checked against one schema.
+
+A configuration is a nested dict whose every leaf is declared in :data:`SCHEMA` with its allowed
+types and default. :func:`load_config` merges, in order, the defaults, the YAML file and the
+command-line overrides (dotted keys, values parsed as YAML scalars: ``train.lr=1e-4``,
+``data.test_texture=all``, ``augment.background_dir=null``). An unknown key anywhere raises
+:class:`ConfigError` naming it and listing the valid keys; a value of the wrong type raises naming the
+key, the expected types and the value.
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import yaml
+
+__all__ = ["ConfigError", "SCHEMA", "default_config", "load_config", "apply_overrides", "validate",
+           "get", "flatten", "dump_config"]
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is wrong; the message names the key."""
+
+
+_NUM = (int, float)
+_NONE = type(None)
+
+# dotted key -> (allowed types, default, help). bool is checked before int (bool is an int subclass).
+SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
+    "name": ((str,), "run", "run name: output goes to <train.out_dir>/<name>/"),
+    "seed": ((int,), 0, "seed of every random generator"),
+    "system": ((str,), "mono", "mono | parallel | stereo: which of the thesis's systems is trained"),
+    # network
+    "model.backbone": ((str,), "resnet18", "resnet18 | resnet34"),
+    "model.num_keypoints": ((int,), 9, "keypoints voted for (8 FPS + centre)"),
+    "model.pretrained": ((str, _NONE), None, "path of a torchvision-layout ResNet state_dict, or null"),
+    # data
+    "data.root": ((str,), "data/demo", "dataset root in the TOD layout"),
+    "data.object": ((str,), "mug_0", "object name (folder under data.root)"),
+    "data.model_path": ((str, _NONE), None, "object .obj path; null = <root>/objects/<object>.obj"),
+    "data.keypoints": ((str,), "fps9", "keypoint set: fps9 (8 FPS + centre)"),
+    "data.test_texture": ((int, str), 0, "held-out texture 0..9, or 'all' for the ten splits in turn"),
+    "data.val_fraction": (_NUM, 0.15, "seeded share of the training samples kept for validation"),
+    "data.image_scale": (_NUM, 1.0, "resize factor applied to every loaded image (1 = as stored)"),
+    "data.max_train_samples": ((int, _NONE), None, "cap on training samples (null = all)"),
+    "data.max_val_samples": ((int, _NONE), None, "cap on validation samples (null = all)"),
+    "data.max_test_samples": ((int, _NONE), None, "cap on test samples in evaluation (null = all)"),
+    "data.num_workers": ((int,), 0, "DataLoader worker processes"),
+    "data.cache": ((bool,), True, "keep decoded samples in memory (small sets only)"),
+    # optimisation
+    "train.epochs": ((int,), 150, "epochs"),
+    "train.max_steps": ((int, _NONE), None, "stop after this many optimiser steps (null = no cap)"),
+    "train.max_minutes": (_NUM + (_NONE,), None, "stop at the end of the epoch past this wall time"),
+    "train.batch_size": ((int,), 8, "samples per optimiser step (per process under DDP)"),
+    "train.optimizer": ((str,), "adam", "adam | adamw | sgd"),
+    "train.lr": (_NUM, 1e-3, "initial learning rate"),
+    "train.weight_decay": (_NUM, 0.0, "weight decay"),
+    "train.lr_milestones": ((list,), [20, 40, 60, 80, 100, 120], "epochs at which the lr is multiplied by lr_gamma"),
+    "train.lr_gamma": (_NUM, 0.5, "lr decay factor at each milestone"),
+    "train.grad_clip": (_NUM + (_NONE,), None, "max gradient norm (null = no clipping)"),
+    "train.precision": ((str,), "auto", "auto (bf16 on capable CPUs, fp16 AMP on CUDA) | fp32 | bf16 | fp16"),
+    "train.device": ((str,), "auto", "auto | cpu | cuda | cuda:N"),
+    "train.val_every": ((int,), 5, "validate every N epochs (and after the last)"),
+    "train.checkpoint_every": ((int,), 1, "write last.pt every N epochs"),
+    "train.log_every": ((int,), 10, "log the loss every N steps"),
+    "train.out_dir": ((str,), "runs", "parent folder of run folders"),
+    "train.tensorboard": ((bool,), True, "write TensorBoard events when the tensorboard package is installed"),
+    "train.threads": ((int, _NONE), None, "torch CPU threads (null = torch's default)"),
+    # augmentation (design.md, thesis §4.3)
+    "augment.enabled": ((bool,), True, "switch every augmentation off at once"),
+    "augment.brightness": (_NUM, 0.25, "colour jitter: brightness factor range 1 +- x"),
+    "augment.contrast": (_NUM, 0.25, "colour jitter: contrast factor range 1 +- x"),
+    "augment.saturation": (_NUM, 0.25, "colour jitter: saturation factor range 1 +- x"),
+    "augment.hue": (_NUM, 0.04, "colour jitter: hue shift range +- x (fraction of the circle)"),
+    "augment.blur_p": (_NUM, 0.3, "probability of a Gaussian blur"),
+    "augment.blur_sigma_px": ((list,), [0.5, 1.5], "blur sigma range in pixels"),
+    "augment.scale_range": ((list,), [0.8, 1.2], "random scale range about the image centre"),
+    "augment.rotation_deg": (_NUM, 30.0, "max rotation about the optical axis (mono/parallel only)"),
+    "augment.background_p": (_NUM, 0.5, "probability of replacing the background"),
+    "augment.background_dir": ((str, _NONE), None, "folder of background images; null = procedural + skimage.data"),
+    # evaluation
+    "eval.priors": ((bool,), True, "single-object priors of thesis §3.4"),
+    "eval.modes": ((list,), [], "systems to evaluate the weights as; [] = the trained system"),
+    "eval.overlays": ((int,), 4, "samples drawn as overlay PNGs"),
+    "eval.diameter": ((str,), "max_distance", "max_distance | bbox_diagonal (ADD(-S) threshold base)"),
+    # synthetic data (demo / benchmark)
+    "synth.objects": ((list,), ["mug_0"], "objects to synthesise"),
+    "synth.textures": ((list,), [0, 1], "textures to synthesise"),
+    "synth.poses": ((int,), 2, "poses per texture"),
+    "synth.frames": ((int,), 40, "frames per pose"),
+    "synth.scale": (_NUM, 0.25, "image scale relative to TOD's 1280x720"),
+}
+
+_SYSTEMS = ("mono", "parallel", "stereo")
+_CHOICES = {
+    "system": _SYSTEMS,
+    "model.backbone": ("resnet18", "resnet34"),
+    "train.optimizer": ("adam", "adamw", "sgd"),
+    "train.precision": ("auto", "fp32", "bf16", "fp16"),
+    "eval.diameter": ("max_distance", "bbox_diagonal"),
+}
+
+
+def _valid_keys_text() -> str:
+    return ", ".join(sorted(SCHEMA))
+
+
+def _nest(flat: Mapping[str, Any]) -> dict:
+    out: dict = {}
+    for key, value in flat.items():
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = copy.deepcopy(value)
+    return out
+
+
+def flatten(cfg: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dict -> {dotted key: leaf value}."""
+    flat: dict[str, Any] = {}
+    for key, value in cfg.items():
+        dotted = f"{prefix}{key}"
+        if isinstance(value, Mapping):
+            flat.update(flatten(value, dotted + "."))
+        else:
+            flat[dotted] = value
+    return flat
+
+
+def default_config() -> dict:
+    """The schema's defaults as a nested dict (a fresh copy)."""
+    return _nest({k: v[1] for k, v in SCHEMA.items()})
+
+
+def _check_value(key: str, value: Any, source: str) -> Any:
+    if key not in SCHEMA:
+        raise ConfigError(f"unknown config key {key!r} ({source}); valid keys: {_valid_keys_text()}")
+    types, _, _ = SCHEMA[key]
+    if isinstance(value, str) and float in types and str not in types:
+        try:  # YAML 1.1 reads "1e-4" as a string
+            value = float(value)
+        except ValueError:
+            pass
+    if isinstance(value, bool) and bool not in types:
+        ok = False
+    elif isinstance(value, int) and not isinstance(value, bool) and float in types:
+        value, ok = float(value), True
+    else:
+        ok = isinstance(value, types)
+    if not ok:
+        names = "/".join("null" if t is _NONE else t.__name__ for t in types)
+        raise ConfigError(f"config key {key!r} ({source}) must be {names}, got {value!r}")
+    if key in _CHOICES and value not in _CHOICES[key]:
+        raise ConfigError(f"config key {key!r} ({source}) must be one of {list(_CHOICES[key])}, got {value!r}")
+    return value
+
+
+def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
+    """Check every leaf of a nested config; returns a nested copy with numbers coerced.
+
+    Also checks cross-field rules (ranges, ``data.test_texture``). Raises ConfigError naming the key.
+    """
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(f"{source}: the top level must be a mapping of keys, got {type(cfg).__name__}")
+    flat = flatten(cfg)
+    for key in list(flat):
+        # a section name given a scalar (e.g. "train: 3") shows up as an unknown leaf
+        flat[key] = _check_value(key, flat[key], source)
+    tt = flat.get("data.test_texture")
+    if isinstance(tt, str) and tt != "all":
+        raise ConfigError(f"config key 'data.test_texture' ({source}) must be 0..9 or 'all', got {tt!r}")
+    if isinstance(tt, int) and not 0 <= tt <= 99:
+        raise ConfigError(f"config key 'data.test_texture' ({source}) must be a texture number, got {tt}")
+    vf = flat.get("data.val_fraction")
+    if vf is not None and not 0.0 <= vf < 1.0:
+        raise ConfigError(f"config key 'data.val_fraction' ({source}) must be in [0, 1), got {vf}")
+    for key in ("augment.scale_range", "augment.blur_sigma_px"):
+        v = flat.get(key)
+        if v is not None and (len(v) != 2 or not all(isinstance(x, _NUM) for x in v) or v[0] > v[1] or v[0] <= 0):
+            raise ConfigError(f"config key {key!r} ({source}) must be [low, high] with 0 < low <= high, got {v!r}")
+    for key in ("augment.blur_p", "augment.background_p"):
+        v = flat.get(key)
+        if v is not None and not 0.0 <= v <= 1.0:
+            raise ConfigError(f"config key {key!r} ({source}) must be a probability in [0, 1], got {v}")
+    for key in ("train.epochs", "train.batch_size", "train.val_every", "train.checkpoint_every", "train.log_every"):
+        v = flat.get(key)
+        if v is not None and v < 1:
+            raise ConfigError(f"config key {key!r} ({source}) must be >= 1, got {v}")
+    modes = flat.get("eval.modes")
+    if modes is not None and any(m not in _SYSTEMS for m in modes):
+        raise ConfigError(f"config key 'eval.modes' ({source}) entries must be among {list(_SYSTEMS)}, got {modes!r}")
+    return _nest(flat)
+
+
+def _merge(base: dict, update: Mapping) -> dict:
+    for key, value in update.items():
+        if isinstance(value, Mapping) and isinstance(base.get(key), dict):
+            _merge(base[key], value)
+        else:
+            base[key] = copy.deepcopy(value)
+    return base
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"train.lr=1e-4"`` -> ("train.lr", 0.0001); the value is parsed as a YAML scalar/list."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like key=value; valid keys: {_valid_keys_text()}")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"override {key!r}: cannot parse value {raw!r}: {exc}") from None
+    if isinstance(value, str) and value.lower() in ("none",):
+        value = None
+    return key, value
+
+
+def apply_overrides(cfg: Mapping[str, Any], overrides: Iterable[str]) -> dict:
+    """Apply ``key=value`` strings to a nested config; returns a validated copy."""
+    out = copy.deepcopy(dict(cfg))
+    for text in overrides:
+        key, value = parse_override(text)
+        value = _check_value(key, value, f"override {text!r}")
+        node = out
+        for p in key.split(".")[:-1]:
+            node = node.setdefault(p, {})
+        node[key.split(".")[-1]] = value
+    return validate(out, "overrides")
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -> dict:
+    """Defaults <- YAML file ``path`` (optional) <- ``overrides``; returns the validated nested dict.
+
+    Raises ConfigError naming the file and key for a bad file, and FileNotFoundError for a missing one.
+    """
+    cfg = default_config()
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"config file not found: {path}")
+        try:
+            loaded = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+        if not isinstance(loaded, Mapping):
+            raise ConfigError(f"{path}: the top level must be a mapping of keys")
+        loaded = validate(loaded, str(path))
+        _merge(cfg, loaded)
+    return apply_overrides(cfg, overrides)
+
+
+def get(cfg: Mapping[str, Any], key: str) -> Any:
+    """Value at a dotted key; raises ConfigError listing valid keys when absent."""
+    node: Any = cfg
+    for p in key.split("."):
+        if not isinstance(node, Mapping) or p not in node:
+            raise ConfigError(f"unknown config key {key!r}; valid keys: {_valid_keys_text()}")
+        node = node[p]
+    return node
+
+
+def dump_config(cfg: Mapping[str, Any]) -> str:
+    """YAML text of a config (sorted keys), as written beside a run."""
+    return yaml.safe_dump(dict(cfg), sort_keys=True)

@@ -1,0 +1,111 @@
+import numpy as np
+import pytest
+
+from mvpvnet.augment import (AugmentParams, Augmenter, BackgroundBank, apply_augmentation, color_jitter,
+                             procedural_background, replace_background, sample_params, similarity_matrix,
+                             warp_views)
+from mvpvnet.config import default_config
+
+
+def _disc_views(points_px, H=96, W=128, r=4):
+    """Views whose mask is a disc at each given point: the disc centroid is an independent witness."""
+    import cv2
+    V = len(points_px)
+    images = np.full((V, H, W, 3), 90, np.uint8)
+    masks = np.zeros((V, H, W), bool)
+    for v, p in enumerate(points_px):
+        m = np.zeros((H, W), np.uint8)
+        cv2.circle(m, (int(p[0]), int(p[1])), r, 1, -1)
+        masks[v] = m > 0
+        images[v][masks[v]] = (255, 0, 0)
+    kp = np.asarray(points_px, float)[:, None, :]
+    return images, masks, kp
+
+
+@pytest.mark.parametrize("scale,angle", [(1.2, 0.0), (0.8, 25.0), (1.0, -30.0)])
+def test_warp_moves_keypoints_with_mask(scale, angle):
+    images, masks, kp = _disc_views([(40, 30)])
+    A = similarity_matrix(scale, angle, (64, 48))
+    out = warp_views(images, masks, kp, A)
+    ys, xs = np.nonzero(out.masks[0])
+    centroid = np.array([xs.mean(), ys.mean()])
+    assert np.linalg.norm(centroid - out.keypoints_px[0, 0]) < 0.75
+    # the red disc in the image follows too
+    red = (out.images[0][..., 0] > 200) & (out.images[0][..., 1] < 60)
+    ys, xs = np.nonzero(red)
+    assert np.linalg.norm(np.array([xs.mean(), ys.mean()]) - out.keypoints_px[0, 0]) < 0.75
+
+
+def test_stereo_pair_stays_rectified():
+    cfg = default_config()["augment"]
+    rng = np.random.default_rng(3)
+    aug = Augmenter(cfg, allow_rotation=False)
+    for _ in range(5):
+        # right keypoint: same row, shifted by a disparity
+        images, masks, kp = _disc_views([(70, 40), (52, 40)])
+        out = aug(images, masks, kp, rng, center_px=(63.5, 47.5), max_background_shift_px=10)
+        assert abs(out.keypoints_px[0, 0, 1] - out.keypoints_px[1, 0, 1]) < 1e-9
+        d0 = 70 - 52
+        d1 = out.keypoints_px[0, 0, 0] - out.keypoints_px[1, 0, 0]
+        s = d1 / d0  # disparity scales like the focal length
+        assert 0.8 - 1e-9 <= s <= 1.2 + 1e-9
+    p = sample_params(rng, cfg, allow_rotation=False, num_backgrounds=3)
+    assert p.angle_deg == 0.0
+
+
+def test_rotation_drawn_within_limit_for_mono():
+    cfg = default_config()["augment"]
+    rng = np.random.default_rng(0)
+    angles = [sample_params(rng, cfg, allow_rotation=True, num_backgrounds=0).angle_deg for _ in range(200)]
+    assert max(abs(a) for a in angles) <= 30.0 and max(abs(a) for a in angles) > 20.0
+    bgs = [sample_params(rng, cfg, allow_rotation=True, num_backgrounds=4).background for _ in range(400)]
+    share = np.mean([b >= 0 for b in bgs])
+    assert 0.4 < share < 0.6
+
+
+def test_background_replacement_keeps_object_pixels():
+    images, masks, kp = _disc_views([(64, 48)])
+    bg = procedural_background(np.random.default_rng(0), 96, 128)
+    out = replace_background(images[0], masks[0], bg)
+    assert np.array_equal(out[masks[0]], images[0][masks[0]])
+    far = np.zeros_like(masks[0]); far[:20, :20] = True
+    assert np.array_equal(out[far], bg[far])
+
+
+def test_color_jitter_identity_and_hue():
+    img = np.random.default_rng(0).integers(0, 256, (8, 8, 3)).astype(np.uint8)
+    assert np.array_equal(color_jitter(img), img)
+    dark = color_jitter(img, brightness=0.5)
+    assert abs(dark.astype(float).mean() - img.astype(float).mean() * 0.5) < 1.0
+
+
+def test_background_bank_folder_and_errors(tmp_path):
+    import cv2
+    with pytest.raises(ValueError, match="background_dir"):
+        BackgroundBank(tmp_path / "nope")
+    with pytest.raises(ValueError, match="no readable images"):
+        BackgroundBank(tmp_path)
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((50, 60, 3), 7, np.uint8))
+    bank = BackgroundBank(tmp_path)
+    assert len(bank) == 1
+    assert bank.get(0, np.random.default_rng(0), 30, 40).shape == (30, 40, 3)
+    default = BackgroundBank(None, procedural_count=5)
+    a = default.get(len(default) - 1, np.random.default_rng(0), 20, 30)
+    b = default.get(len(default) - 1, np.random.default_rng(1), 20, 30)
+    assert np.array_equal(a, b)  # procedural entries are fixed by their index
+
+
+def test_disabled_is_identity():
+    cfg = dict(default_config()["augment"], enabled=False)
+    images, masks, kp = _disc_views([(40, 30)])
+    out = Augmenter(cfg, allow_rotation=True)(images, masks, kp, np.random.default_rng(0))
+    assert np.array_equal(out.images, images) and np.array_equal(out.masks, masks)
+    assert np.allclose(out.keypoints_px, kp)
+
+
+def test_bad_shapes_raise():
+    images, masks, kp = _disc_views([(40, 30)])
+    with pytest.raises(ValueError, match="keypoints_px"):
+        warp_views(images, masks, kp[0], similarity_matrix(1, 0, (0, 0)))
+    with pytest.raises(ValueError, match="masks"):
+        apply_augmentation(images, masks[:, :5], kp, AugmentParams(1, 0, 1, 1, 1, 0, 0, -1, 0))

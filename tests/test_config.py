@@ -1,0 +1,71 @@
+import pytest
+
+from mvpvnet.config import ConfigError, SCHEMA, apply_overrides, default_config, get, load_config, validate
+from pathlib import Path
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_defaults_validate_and_cover_schema():
+    cfg = default_config()
+    assert validate(cfg) == cfg
+    for key, (_, default, _) in SCHEMA.items():
+        assert get(cfg, key) == default
+
+
+def test_override_dotted_keys_and_types():
+    cfg = apply_overrides(default_config(), ["train.lr=1e-4", "data.test_texture=all", "train.epochs=3",
+                                             "augment.background_dir=null", "train.lr_milestones=[1, 2]"])
+    assert cfg["train"]["lr"] == pytest.approx(1e-4)
+    assert cfg["data"]["test_texture"] == "all"
+    assert cfg["train"]["epochs"] == 3
+    assert cfg["augment"]["background_dir"] is None
+    assert cfg["train"]["lr_milestones"] == [1, 2]
+    # an int given for a float key is accepted as float
+    assert isinstance(apply_overrides(cfg, ["train.lr=1"])["train"]["lr"], float)
+
+
+def test_unknown_key_is_named_and_valid_keys_listed():
+    with pytest.raises(ConfigError) as err:
+        apply_overrides(default_config(), ["train.lrate=0.1"])
+    msg = str(err.value)
+    assert "train.lrate" in msg and "train.lr" in msg and "data.object" in msg
+
+
+def test_wrong_type_and_choice_name_the_key():
+    with pytest.raises(ConfigError, match="train.epochs"):
+        apply_overrides(default_config(), ["train.epochs=many"])
+    with pytest.raises(ConfigError, match="system"):
+        apply_overrides(default_config(), ["system=quad"])
+    with pytest.raises(ConfigError, match="data.test_texture"):
+        apply_overrides(default_config(), ["data.test_texture=some"])
+    with pytest.raises(ConfigError, match="augment.scale_range"):
+        apply_overrides(default_config(), ["augment.scale_range=[1.2, 0.8]"])
+    with pytest.raises(ConfigError, match="key=value"):
+        apply_overrides(default_config(), ["train.epochs"])
+
+
+def test_yaml_file_errors_name_file_and_key(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train:\n  epochs: 2\n  bogus: 1\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(bad)
+    assert "train.bogus" in str(err.value) and str(bad) in str(err.value)
+    bad.write_text("train: 3\n")
+    with pytest.raises(ConfigError, match="'train'"):
+        load_config(bad)
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "missing.yaml")
+
+
+@pytest.mark.parametrize("name", ["mono18", "parallel18", "stereo18", "stereo34", "demo"])
+def test_shipped_configs_load(name):
+    cfg = load_config(CONFIGS / f"{name}.yaml", ["data.root=/x"])
+    assert cfg["data"]["root"] == "/x"
+    if name != "demo":
+        assert cfg["train"]["epochs"] == 150 and cfg["train"]["optimizer"] == "adam"
+        assert cfg["augment"]["background_p"] == 0.5 and cfg["eval"]["priors"] is True
+        assert cfg["augment"]["scale_range"] == [0.8, 1.2]
+        # rotation only for the single-view networks (design.md)
+        assert (cfg["augment"]["rotation_deg"] > 0) == (cfg["system"] in ("mono", "parallel"))
+    assert (cfg["model"]["backbone"] == "resnet34") == (name == "stereo34")
