@@ -1,0 +1,55 @@
+"""Network keypoints of an object model (thesis §2.4): farthest point sampling + the centre.
+
+PVNet's choice: 8 keypoints by farthest point sampling (FPS) over the model's vertices and, last,
+the centre of the model's axis-aligned bounding box. All in the model frame, metres, float64.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import as_points
+
+__all__ = ["bbox_center", "farthest_point_sampling", "fps_keypoints"]
+
+
+def bbox_center(vertices: np.ndarray) -> np.ndarray:
+    """Centre of the axis-aligned bounding box of (N,3) vertices -> (3,)."""
+    v = as_points(vertices, 3, "vertices")
+    if len(v) == 0:
+        raise ValueError("vertices: empty")
+    return 0.5 * (v.min(axis=0) + v.max(axis=0))
+
+
+def farthest_point_sampling(vertices: np.ndarray, n: int) -> np.ndarray:
+    """Indices (n,) of n vertices chosen by greedy farthest point sampling.
+
+    Deterministic: the first index is the vertex farthest from the bounding-box centre; each next one
+    maximises the distance to the already chosen set (ties go to the lowest index).
+    vertices: (N,3) with N >= n.
+    """
+    v = as_points(vertices, 3, "vertices")
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"n: must be >= 1, got {n}")
+    if len(v) < n:
+        raise ValueError(f"vertices: need at least n={n} points, got {len(v)}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("vertices: contains NaN or inf")
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = int(np.argmax(np.linalg.norm(v - bbox_center(v), axis=1)))
+    # distance of every vertex to its nearest chosen vertex, updated incrementally
+    nearest = np.linalg.norm(v - v[chosen[0]], axis=1)
+    for i in range(1, n):
+        chosen[i] = int(np.argmax(nearest))
+        nearest = np.minimum(nearest, np.linalg.norm(v - v[chosen[i]], axis=1))
+    return chosen
+
+
+def fps_keypoints(vertices: np.ndarray, n_fps: int = 8) -> np.ndarray:
+    """The network keypoints: n_fps FPS vertices, then the bounding-box centre last.
+
+    vertices: (N,3) model vertices, metres. Returns (n_fps + 1, 3) float64; row n_fps is the centre.
+    """
+    v = as_points(vertices, 3, "vertices")
+    idx = farthest_point_sampling(v, n_fps)
+    return np.concatenate([v[idx], bbox_center(v)[None]], axis=0)
