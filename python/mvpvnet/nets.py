@@ -1,0 +1,254 @@
+"""PVNet networks in plain PyTorch: ResNet18/34 backbones with output stride 8 and the PVNet decoder.
+
+``PVNet(views=1)`` is the mono network (3-channel RGB in, one view out); ``PVNet(views=2)`` the stereo
+network (left and right RGB stacked into 6 channels, segmentation and vector field for both views out).
+The backbone keeps torchvision's ResNet parameter names, so a torchvision ResNet ``state_dict`` saved to
+a file loads with ``pretrained=path``.
+"""
+from __future__ import annotations
+
+import os
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "normalize_rgb",
+    "PVNetOutput",
+    "ResNetBackbone",
+    "PVNet",
+    "count_parameters",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+_BACKBONE_LAYERS = {"resnet18": (2, 2, 2, 2), "resnet34": (3, 4, 6, 3)}
+
+
+def normalize_rgb(images) -> torch.Tensor:
+    """RGB images -> ImageNet-normalised float32 tensor (B, 3, H, W).
+
+    images: numpy array or tensor, (B, H, W, 3) or (H, W, 3) channel-last, or a tensor (B, 3, H, W) /
+    (3, H, W) channel-first. uint8 values are divided by 255; float values must already be in [0, 1].
+    A tensor keeps its device. Channel-last is assumed for numpy input and for tensors whose last dim is 3
+    and second dim is not 3.
+    """
+    if isinstance(images, np.ndarray):
+        if images.ndim not in (3, 4) or images.shape[-1] != 3:
+            raise ValueError(f"images: expected numpy (B, H, W, 3) or (H, W, 3) RGB, got shape {images.shape}")
+        x = torch.from_numpy(np.ascontiguousarray(images))
+        channel_last = True
+    elif isinstance(images, torch.Tensor):
+        x = images
+        if x.ndim not in (3, 4):
+            raise ValueError(f"images: expected 3 or 4 dims, got shape {tuple(x.shape)}")
+        c_first = x.shape[-3] == 3
+        c_last = x.shape[-1] == 3
+        if not (c_first or c_last):
+            raise ValueError(f"images: expected 3 colour channels first or last, got shape {tuple(x.shape)}")
+        channel_last = c_last and not c_first
+    else:
+        raise ValueError(f"images: expected a numpy array or torch tensor, got {type(images).__name__}")
+    if x.ndim == 3:
+        x = x.unsqueeze(0)
+    if channel_last:
+        x = x.permute(0, 3, 1, 2)
+    if x.dtype == torch.uint8:
+        x = x.float() / 255.0
+    elif x.is_floating_point():
+        x = x.float()
+    else:
+        raise ValueError(f"images: expected uint8 or float values, got {x.dtype}")
+    mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+    return ((x - mean) / std).contiguous()
+
+
+class PVNetOutput(NamedTuple):
+    """Raw network outputs (no decoding).
+
+    seg: (B, V, 2, H, W) background/object logits.
+    vector_field: (B, V, K, 2, H, W) per-pixel (dx, dy) towards each keypoint, px directions (x right,
+        y down), trained to unit length; not normalised here.
+    """
+
+    seg: torch.Tensor
+    vector_field: torch.Tensor
+
+
+class _BasicBlock(nn.Module):
+    expansion = 1
+
+    def __init__(self, inplanes: int, planes: int, stride: int = 1, dilation: int = 1, downsample=None):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, padding=dilation, dilation=dilation, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, padding=dilation, dilation=dilation, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.downsample = downsample
+
+    def forward(self, x):
+        identity = x if self.downsample is None else self.downsample(x)
+        out = self.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return self.relu(out + identity)
+
+
+class ResNetBackbone(nn.Module):
+    """ResNet18/34 with output stride 8: layer3 and layer4 keep stride 1 and dilate by 2 and 4.
+
+    Parameter names match torchvision's ``resnet18`` / ``resnet34`` (without ``fc``). ``forward``
+    returns the features at 1/2 (after conv1, 64 ch), 1/4 (layer1, 64 ch), 1/8 (layer2, 128 ch) and the
+    final layer4 output (512 ch, still 1/8).
+    """
+
+    def __init__(self, layers: Sequence[int], in_channels: int = 3):
+        super().__init__()
+        self.inplanes = 64
+        self.dilation = 1
+        self.conv1 = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.relu = nn.ReLU(inplace=True)
+        self.maxpool = nn.MaxPool2d(3, 2, 1)
+        self.layer1 = self._make_layer(64, layers[0])
+        self.layer2 = self._make_layer(128, layers[1], stride=2)
+        self.layer3 = self._make_layer(256, layers[2], stride=2, dilate=True)
+        self.layer4 = self._make_layer(512, layers[3], stride=2, dilate=True)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    def _make_layer(self, planes: int, blocks: int, stride: int = 1, dilate: bool = False) -> nn.Sequential:
+        # torchvision's replace_stride_with_dilation: the first block keeps the previous dilation.
+        previous_dilation = self.dilation
+        if dilate:
+            self.dilation *= stride
+            stride = 1
+        downsample = None
+        if stride != 1 or self.inplanes != planes:
+            downsample = nn.Sequential(
+                nn.Conv2d(self.inplanes, planes, 1, stride, bias=False), nn.BatchNorm2d(planes)
+            )
+        mods = [_BasicBlock(self.inplanes, planes, stride, previous_dilation, downsample)]
+        self.inplanes = planes
+        mods += [_BasicBlock(planes, planes, dilation=self.dilation) for _ in range(1, blocks)]
+        return nn.Sequential(*mods)
+
+    def forward(self, x):
+        x2s = self.relu(self.bn1(self.conv1(x)))
+        x4s = self.layer1(self.maxpool(x2s))
+        x8s = self.layer2(x4s)
+        x32 = self.layer4(self.layer3(x8s))
+        return x2s, x4s, x8s, x32
+
+
+def _conv_bn_lrelu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, 1, k // 2, bias=False), nn.BatchNorm2d(cout), nn.LeakyReLU(0.1, inplace=True)
+    )
+
+
+class PVNet(nn.Module):
+    """PVNet with a ResNet18/34 backbone (output stride 8) for ``views`` stacked RGB images.
+
+    Args:
+        num_keypoints: K, keypoints per view (8 FPS + centre = 9 by default).
+        backbone: "resnet18" or "resnet34".
+        views: 1 (mono, 3-channel input) or 2 (stereo: left channels 0-2, right 3-5).
+        pretrained: path of a torchvision-layout ResNet ``state_dict`` (``torch.save(resnet.state_dict())``)
+            or None to train from scratch. For views=2 the 3-channel conv1 kernel is repeated per view and
+            divided by the number of views, so a stacked pair of identical images sees the same response.
+
+    ``forward(x)``: x float32 (B, 3*views, H, W) ImageNet-normalised RGB, any H, W (padded to a multiple of
+    8 and cropped back). Returns ``PVNetOutput(seg (B,V,2,H,W), vector_field (B,V,K,2,H,W))``.
+    """
+
+    def __init__(self, num_keypoints: int = 9, backbone: str = "resnet18", views: int = 1, pretrained=None):
+        super().__init__()
+        if not isinstance(num_keypoints, int) or num_keypoints < 1:
+            raise ValueError(f"num_keypoints: expected a positive int, got {num_keypoints!r}")
+        if backbone not in _BACKBONE_LAYERS:
+            raise ValueError(f"backbone: expected one of {sorted(_BACKBONE_LAYERS)}, got {backbone!r}")
+        if views not in (1, 2):
+            raise ValueError(f"views: expected 1 or 2, got {views!r}")
+        self.num_keypoints = num_keypoints
+        self.views = views
+        self.backbone_name = backbone
+        cin = 3 * views
+        self.backbone = ResNetBackbone(_BACKBONE_LAYERS[backbone], in_channels=cin)
+        self.head8s = nn.Sequential(nn.Conv2d(512, 256, 3, 1, 1, bias=False), nn.BatchNorm2d(256), nn.ReLU(True))
+        self.conv8s = _conv_bn_lrelu(256 + 128, 128)
+        self.conv4s = _conv_bn_lrelu(128 + 64, 64)
+        self.conv2s = _conv_bn_lrelu(64 + 64, 32)
+        self.convraw = nn.Sequential(
+            _conv_bn_lrelu(32 + cin, 32), nn.Conv2d(32, views * (2 + 2 * num_keypoints), 1, 1)
+        )
+        if pretrained is not None:
+            self.load_backbone(pretrained)
+
+    @property
+    def config(self) -> dict:
+        """Keyword arguments that rebuild this network (without weights): ``PVNet(**net.config)``."""
+        return {"num_keypoints": self.num_keypoints, "backbone": self.backbone_name, "views": self.views}
+
+    def load_backbone(self, path) -> None:
+        """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored)."""
+        if not isinstance(path, (str, os.PathLike)) or not os.path.isfile(path):
+            raise ValueError(f"pretrained: no such file {path!r}")
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+            state = state["state_dict"]
+        if not isinstance(state, dict):
+            raise ValueError(f"pretrained: {path} does not hold a state_dict")
+        state = {k[len("module."):] if k.startswith("module.") else k: v for k, v in state.items()}
+        state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+        own = self.backbone.state_dict()
+        missing = sorted(set(own) - set(state))
+        unexpected = sorted(set(state) - set(own))
+        if missing or unexpected:
+            raise ValueError(
+                f"pretrained: {path} is not a torchvision {self.backbone_name} state_dict "
+                f"(missing {missing[:4]}, unexpected {unexpected[:4]})"
+            )
+        w = state["conv1.weight"]
+        if w.shape[1] == 3 and self.views > 1:
+            state["conv1.weight"] = w.repeat(1, self.views, 1, 1) / self.views
+        for k, v in state.items():
+            if v.shape != own[k].shape:
+                raise ValueError(f"pretrained: {path}: {k} has shape {tuple(v.shape)}, expected {tuple(own[k].shape)}")
+        self.backbone.load_state_dict(state)
+
+    def forward(self, x: torch.Tensor) -> PVNetOutput:
+        if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3 * self.views:
+            shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+            raise ValueError(f"x: expected (B, {3 * self.views}, H, W) tensor, got {shape}")
+        B, _, H, W = x.shape
+        ph, pw = (-H) % 8, (-W) % 8
+        xp = F.pad(x, (0, pw, 0, ph)) if (ph or pw) else x
+        x2s, x4s, x8s, x32 = self.backbone(xp)
+        fm = self.conv8s(torch.cat([self.head8s(x32), x8s], 1))
+        fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
+        fm = self.conv4s(torch.cat([fm, x4s], 1))
+        fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
+        fm = self.conv2s(torch.cat([fm, x2s], 1))
+        fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
+        out = self.convraw(torch.cat([fm, xp], 1))[:, :, :H, :W]
+        V, K = self.views, self.num_keypoints
+        seg = out[:, : 2 * V].reshape(B, V, 2, H, W)
+        vector_field = out[:, 2 * V :].reshape(B, V, K, 2, H, W)
+        return PVNetOutput(seg, vector_field)
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters (elements) of ``module``."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
