@@ -219,8 +219,9 @@ def pose_from_keypoints(model_keypoints: np.ndarray, cam_keypoints: np.ndarray) 
 # ------------------------------------------------------------------------------------------ masks
 def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, shape: tuple[int, int],
                  extrinsic: np.ndarray | None = None) -> np.ndarray:
-    """Silhouette (H,W) bool of a vertex-only model: splat the projected vertices, then close holes
-    with a disc about twice the typical spacing of the projected points (thesis §4.1).
+    """Silhouette (H,W) bool of a vertex-only model: mark the pixels of the projected vertices, then
+    close the gaps (morphological closing, thesis §4.1) with a disc whose radius is the model's vertex
+    spacing at the object's median depth.
 
     vertices (N,3) model frame; (R, t) model -> reference camera; extrinsic: 4x4 camera <- reference
     (e.g. :func:`stereo_right_transform`), identity if None; shape = (H, W).
@@ -236,14 +237,16 @@ def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     if len(cam) == 0:
         return mask
     uv = project(cam, K)
-    px = np.unique(np.floor(uv).astype(np.int64), axis=0)
-    if len(px) > 1:
+    px = np.unique(np.rint(uv).astype(np.int64), axis=0)  # integer coordinates are pixel centres
+    # closing radius: the model's vertex spacing (median nearest-neighbour distance) seen at the
+    # object's median depth; gaps between projected vertices are no wider than that
+    spacing = 1.0
+    if len(V) > 1:
         from scipy.spatial import cKDTree
 
-        d, _ = cKDTree(px).query(px, k=2)
-        spacing = float(np.median(d[:, 1]))
-    else:
-        spacing = 1.0
+        d, _ = cKDTree(V).query(V, k=2)
+        K_ = np.asarray(K, np.float64)
+        spacing = float(np.median(d[:, 1])) * 0.5 * (K_[0, 0] + K_[1, 1]) / float(np.median(cam[:, 2]))
     r = int(np.ceil(min(max(spacing, 1.0), 64.0)))
     pad = 2 * r + 1
     canvas = np.zeros((H + 2 * pad, W + 2 * pad), np.uint8)
