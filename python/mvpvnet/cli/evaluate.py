@@ -1,0 +1,64 @@
+"""``mvpvnet-eval``: every metric of thesis §4.2 for a trained checkpoint, per held-out texture and averaged.
+
+    mvpvnet-eval --checkpoint runs/parallel18/best.pt --data /data/tod
+    mvpvnet-eval --checkpoint runs/mono18/best.pt --mode mono --mode parallel --textures 3 4
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mvpvnet-eval", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="checkpoint written by mvpvnet-train (best.pt / last.pt)")
+    p.add_argument("--data", help="dataset root (default: the one the checkpoint was trained on)")
+    p.add_argument("--object", help="object name (default: the checkpoint's)")
+    p.add_argument("--model-path", help="object .obj (default: <data>/objects/<object>.obj)")
+    p.add_argument("--mode", action="append", choices=["mono", "parallel", "stereo"],
+                   help="system(s) to evaluate the weights as (repeatable; default: all the network supports)")
+    p.add_argument("--textures", nargs="+", default=None,
+                   help="textures to test on, or 'all' (default: the checkpoint's held-out texture)")
+    p.add_argument("--out", help="output folder (default: <checkpoint dir>/eval)")
+    p.add_argument("--max-samples", type=int, default=None, help="at most this many frames per texture")
+    p.add_argument("--overlays", type=int, default=4, help="frames drawn as overlay PNGs")
+    p.add_argument("--no-priors", action="store_true", help="switch off the single-object priors (§3.4)")
+    p.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda when available)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from ..evaluate import evaluate_checkpoint
+    textures = args.textures
+    if textures is not None:
+        if textures == ["all"]:
+            from ..evaluate import load_checkpoint
+            from ..data.tod import TODDataset
+            ck = load_checkpoint(args.checkpoint)
+            root = args.data or ck.get("config", {}).get("data", {}).get("root")
+            obj = args.object or ck.get("object_name")
+            textures = TODDataset(root, obj, model_path=args.model_path).textures
+        else:
+            try:
+                textures = [int(t) for t in textures]
+            except ValueError:
+                print(f"mvpvnet-eval: --textures must be integers or 'all', got {args.textures}", file=sys.stderr)
+                return 2
+    try:
+        rep = evaluate_checkpoint(args.checkpoint, args.data, object_name=args.object, textures=textures,
+                                  modes=args.mode, out_dir=args.out, priors=not args.no_priors,
+                                  max_samples=args.max_samples, overlays=args.overlays, device=args.device,
+                                  model_path=args.model_path)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"mvpvnet-eval: {exc}", file=sys.stderr)
+        return 2
+    print(rep.files["summary_md"].read_text())
+    print(f"outputs in {rep.out_dir}: summary.json, summary.csv, summary.md, per_sample.csv, poses_bop.csv, "
+          f"accuracy_curve.png, overlays/ ({len(rep.files.get('overlays', []))} PNGs)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
