@@ -1,0 +1,144 @@
+"""Single-object priors of thesis §3.4: every image shows exactly one object.
+
+``enforce_detection`` turns a completely empty segmentation into a small detection; ``unimodal_mask``
+silences the part of a mask that votes for a second, noisy object centre. Each is a separate step the
+caller may skip (``Predictor(priors=...)``).
+"""
+from __future__ import annotations
+
+import torch
+
+from . import voting as _voting
+
+__all__ = ["enforce_detection", "unimodal_mask"]
+
+
+def enforce_detection(seg_logits: torch.Tensor, min_pixels: int, step: float = 0.01) -> torch.Tensor:
+    """Object mask from 2-class logits, forcing a detection where the mask would be empty.
+
+    seg_logits: (B, 2, H, W) background/object logits. The mask is object probability p > 0.5. Where an
+    image's mask is completely empty, every pixel's p is raised by ``step`` repeatedly until at least
+    ``min_pixels`` pixels pass (done in closed form: the smallest number of steps that lifts the
+    ``min_pixels``-th most likely pixel over 0.5). Non-empty masks are returned unchanged, however small.
+    Returns (B, H, W) bool.
+    """
+    if not isinstance(seg_logits, torch.Tensor) or seg_logits.ndim != 4 or seg_logits.shape[1] != 2:
+        raise ValueError(
+            f"seg_logits: expected a (B, 2, H, W) tensor, got {getattr(seg_logits, 'shape', type(seg_logits).__name__)}"
+        )
+    if int(min_pixels) < 1:
+        raise ValueError(f"min_pixels: expected >= 1, got {min_pixels}")
+    if not float(step) > 0:
+        raise ValueError(f"step: expected > 0, got {step}")
+    B, _, H, W = seg_logits.shape
+    logits = seg_logits.detach().float()
+    prob = torch.sigmoid(logits[:, 1] - logits[:, 0]).reshape(B, H * W)  # = softmax(...)[:, 1]
+    mask = prob > 0.5
+    empty = ~mask.any(dim=1)
+    if bool(empty.any()):
+        n = min(int(min_pixels), H * W)
+        q = torch.topk(prob, n, dim=1).values[:, -1:]  # (B,1) the n-th largest probability
+        steps = torch.floor((0.5 - q) / float(step)) + 1
+        lifted = prob + steps * float(step) > 0.5
+        # rounding can leave the n-th pixel exactly at the threshold: one more step then
+        short = lifted.sum(1, keepdim=True) < n
+        lifted = torch.where(short, prob + (steps + 1) * float(step) > 0.5, lifted)
+        mask = torch.where(empty[:, None], lifted, mask)
+    return mask.reshape(B, H, W)
+
+
+def unimodal_mask(
+    mask: torch.Tensor,
+    vector_field: torch.Tensor,
+    bin_px: float = 15,
+    ratio: float = 0.01,
+    *,
+    centre_index: int = -1,
+    n_hypotheses: int = 512,
+    inlier_cos: float = 0.99,
+    top_cos: float = 0.95,
+    max_pixels: int = 1024,
+    seed: int | None = None,
+) -> torch.Tensor:
+    """Silence the mask pixels that belong to a second, noisy object centre (thesis §3.4).
+
+    mask: (B, H, W) bool; vector_field: (B, K, 2, H, W); ``centre_index`` picks the object-centre keypoint
+    (the last one by the K = 8 FPS + centre convention). Per image:
+
+    1. ``n_hypotheses`` RANSAC hypotheses for the centre, each with its Eq. 2.2 support (inliers at
+       ``inlier_cos``);
+    2. a histogram of ``bin_px`` x ``bin_px`` px bins (the image and one image size around it); a bin's
+       votes are the best support among its hypotheses;
+    3. the top bin, and the second: the best bin outside the 3x3 bins around the top one (one centre
+       straddling a bin border is not two centres);
+    4. a noisy centre is declared when the pixels supporting the second bin's best hypothesis but not
+       the top one (within the looser ``top_cos``) outnumber ``ratio`` x the top's support. Counting only
+       these pixels keeps scattered intersections of a single noisy field from passing the small 1 %
+       ratio; the pixels of a second blob, pointing elsewhere, all count;
+    5. then the pixels closer to the noisy centre than to the top hypothesis are removed.
+
+    Returns the (B, H, W) bool mask (unchanged where no noisy centre was found).
+    """
+    if not isinstance(mask, torch.Tensor) or mask.ndim != 3:
+        raise ValueError(f"mask: expected a (B, H, W) bool tensor, got {getattr(mask, 'shape', type(mask).__name__)}")
+    if not isinstance(vector_field, torch.Tensor) or vector_field.ndim != 5 or vector_field.shape[2] != 2:
+        raise ValueError(
+            f"vector_field: expected a (B, K, 2, H, W) tensor, got {getattr(vector_field, 'shape', type(vector_field).__name__)}"
+        )
+    B, H, W = mask.shape
+    if vector_field.shape[0] != B or vector_field.shape[3:] != (H, W):
+        raise ValueError(f"vector_field: shape {tuple(vector_field.shape)} does not match mask {tuple(mask.shape)}")
+    K = vector_field.shape[1]
+    if not -K <= int(centre_index) < K:
+        raise ValueError(f"centre_index: {centre_index} out of range for K={K}")
+    if not float(bin_px) > 0:
+        raise ValueError(f"bin_px: expected > 0, got {bin_px}")
+    if not 0 <= float(ratio) < 1:
+        raise ValueError(f"ratio: expected in [0, 1), got {ratio}")
+    if int(n_hypotheses) < 1:
+        raise ValueError(f"n_hypotheses: expected >= 1, got {n_hypotheses}")
+    if not 0 < float(top_cos) <= float(inlier_cos) < 1:
+        raise ValueError(f"top_cos, inlier_cos: expected 0 < top_cos <= inlier_cos < 1, got {top_cos}, {inlier_cos}")
+    dev = vector_field.device
+    mask = mask.to(device=dev, dtype=torch.bool)
+    gen = _voting._generator(dev, seed)
+    cf = vector_field[:, int(centre_index)][:, None]  # (B,1,2,H,W)
+    with torch.no_grad():
+        px = _voting._gather_pixels(mask, cf, int(max_pixels), gen)
+        h, ok = _voting._draw_hypotheses(px, int(n_hypotheses), gen)  # centred px
+        w = _voting._count(px, h, ok, float(inlier_cos) ** 2, 128)[:, 0].float()  # (B,N)
+        h = h[:, 0]
+        hi = h + px.centre[:, None]  # image px
+        bin_px = float(bin_px)
+        nbx, nby = int(-(-3 * W // bin_px)), int(-(-3 * H // bin_px))
+        bx = torch.floor((hi[..., 0] + W) / bin_px).long()
+        by = torch.floor((hi[..., 1] + H) / bin_px).long()
+        inside = ok[:, 0] & (bx >= 0) & (bx < nbx) & (by >= 0) & (by < nby)
+        w = torch.where(inside, w, torch.zeros_like(w))
+        flat = by.clamp(0, nby - 1) * nbx + bx.clamp(0, nbx - 1)
+        votes = torch.zeros(B, nby * nbx, device=dev).scatter_reduce_(1, flat, w, "amax")
+        top_v, top = votes.max(dim=1)
+        tx, ty = top % nbx, top // nbx
+        gx = torch.arange(nbx, device=dev)[None, None, :]
+        gy = torch.arange(nby, device=dev)[None, :, None]
+        near_top = ((gx - tx[:, None, None]).abs() <= 1) & ((gy - ty[:, None, None]).abs() <= 1)
+        second_v, second = votes.masked_fill(near_top.reshape(B, -1), -1.0).max(dim=1)
+
+        def best_in(b_idx):  # (B,2) centred px of the best-supported hypothesis in bin b_idx
+            i = torch.where(flat == b_idx[:, None], w, torch.full_like(w, -1.0)).argmax(1)
+            return torch.gather(h, 1, i[:, None, None].expand(B, 1, 2))[:, 0]
+
+        c_top, c_noisy = best_in(top), best_in(second)
+        in_top = _voting._inliers(px, c_top[:, None, None], float(top_cos) ** 2)[:, 0, 0]  # (B,P)
+        in_noisy = _voting._inliers(px, c_noisy[:, None, None], float(inlier_cos) ** 2)[:, 0, 0]
+        exclusive = (in_noisy * (1 - in_top)).sum(-1)
+        top_support = _voting._inliers(px, c_top[:, None, None], float(inlier_cos) ** 2)[:, 0, 0].sum(-1)
+        noisy = (top_v > 0) & (second_v > 0) & (exclusive > float(ratio) * top_support)
+
+        c_top, c_noisy = c_top + px.centre, c_noisy + px.centre
+        vv, uu = torch.meshgrid(torch.arange(H, device=dev), torch.arange(W, device=dev), indexing="ij")
+        uv = torch.stack([uu, vv], -1).float()[None]  # (1,H,W,2)
+        d_top = ((uv - c_top[:, None, None]) ** 2).sum(-1)
+        d_noisy = ((uv - c_noisy[:, None, None]) ** 2).sum(-1)
+        silence = noisy[:, None, None] & (d_noisy < d_top)
+    return mask & ~silence
