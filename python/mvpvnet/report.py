@@ -161,9 +161,13 @@ def _jsonable(x):
     return x
 
 
-def write_report(out_dir, results, title: str = "mvpvnet results on TOD") -> ReportPaths:
+def write_report(out_dir, results, title: str = "mvpvnet results on TOD",
+                 diameter_convention: str = "largest distance between two model vertices") -> ReportPaths:
     """Write ``report.md``, ``results.csv`` (one row per object, model, texture), ``summary.csv`` and
-    ``report.json`` into ``out_dir`` (created). Returns their paths."""
+    ``report.json`` into ``out_dir`` (created). Returns their paths.
+
+    diameter_convention: how the ADD(-S) threshold's diameter was measured, printed in the report.
+    """
     res = collect_results(results)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -173,7 +177,8 @@ def write_report(out_dir, results, title: str = "mvpvnet results on TOD") -> Rep
     order = sorted(tables, key=lambda k: (k[1], OBJECTS.index(k[0]) if k[0] in OBJECTS else len(OBJECTS), k[0]))
 
     md = [f"# {title}", "", "All metrics are shares in [0, 1] except MAE (metres); see mvpvnet.metrics for "
-          "the point set behind each number.", ""]
+          f"the point set behind each number. ADD(-S) threshold: 10% of the diameter ({diameter_convention}).",
+          ""]
     for obj, model in order:
         md.append(object_table(obj, model, tables[(obj, model)]))
     md += ["## Summary", "", summary_table(res)]
@@ -198,6 +203,7 @@ def write_report(out_dir, results, title: str = "mvpvnet results on TOD") -> Rep
 
     doc = {
         "title": title,
+        "diameter_convention": diameter_convention,
         "units": {"shares": "[0, 1]", "mae_m": "m", "summary": "AUC and <2cm in percent, MAE in mm"},
         "results": [{"object": o, "model": m, "texture": t, **{k: _jsonable(v) for k, v in s.to_dict().items()}}
                     for (o, m, t), s in sorted(res.items())],
