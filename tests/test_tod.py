@@ -446,3 +446,84 @@ def test_thesis_table_4_1():
     for m, (train, test) in THESIS_TABLE_4_1.items():
         assert test == m and train == tuple(t for t in range(10) if t != m)
     assert sorted(THESIS_TABLE_4_1) == list(range(10))
+
+
+# A label as the real dataset writes it (values of keypose/data/bottle_0/texture_5_pose_0/000001_L.pbtxt,
+# kp_target and the first of its proj_targets), with the real camera.
+REAL_LABEL = """kp_target {
+  transform {
+%s  }
+  camera {
+    fx: 675.61713
+    fy: 675.61713
+    cx: 632.1181
+    cy: 338.28537
+    baseline: 0.120007
+    resx: 1280.0
+    resy: 720.0
+  }
+  keypoints {
+    u: 417.01191
+    v: 412.04999
+    x: 0.32579056
+    y: 0.57229166
+    z: 0.75923024
+    visible: 1.0
+  }
+  keypoints {
+    u: 417.13662
+    v: 479.85671
+    x: 0.32588799
+    y: 0.66646765
+    z: 0.78489091
+    visible: 1.0
+  }
+}
+proj_targets {
+  camera {
+    fx: 675.61713
+    fy: 675.61713
+    cx: 632.1181
+    cy: 338.28537
+    baseline: 0.120007
+    resx: 1280.0
+    resy: 720.0
+  }
+  keypoints {
+    u: 377.10256
+    v: 426.49125
+    x: 0.29461138
+    y: 0.59234896
+    z: 0.74395548
+    visible: 1.0
+  }
+}
+""" % "".join(f"    element: {x}\n" for x in (-0.75454066, -0.65109288, 0.082136776, 0.35567248, -0.24608562,
+                                              0.16468977, -0.95515399, 0.1592131, 0.60836688, -0.7409152,
+                                              -0.28448972, 0.99051199, 0.0, 0.0, 0.0, 1.0))
+
+
+def test_label_in_the_real_format(tmp_path):
+    """bottle_0's keypoints (0,0,0.048), (0,0,-0.040) fitted to a real label: mm residuals (label noise)."""
+    (tmp_path / "objects").mkdir()
+    verts = np.random.default_rng(0).normal(size=(200, 3)) * 0.02
+    write_obj(tmp_path / "objects" / "bottle_0.obj", verts, np.array([[0, 0, 0.048], [0, 0, -0.040]]))
+    folder = tmp_path / "bottle_0" / "texture_5_pose_0"
+    folder.mkdir(parents=True)
+    (folder / "data_params.pbtxt").write_text("resx: 1280\nresy: 720\nnum_kp: 2\ncamera {\n  fx: 675.61713\n"
+                                              "  fy: 675.61713\n  cx: 632.1181\n  cy: 338.28537\n"
+                                              "  baseline: 0.120007\n  resx: 1280.0\n  resy: 720.0\n}\n")
+    (folder / "000001_L.pbtxt").write_text(REAL_LABEL)
+    img = np.zeros((720, 1280, 3), np.uint8)
+    cv2.imwrite(str(folder / "000001_L.png"), img)
+    cv2.imwrite(str(folder / "000001_R.png"), img)
+    ds = TODDataset(tmp_path, "bottle_0")
+    s = ds[0]
+    cam = s.labelled_keypoints_cam
+    np.testing.assert_allclose(cam[0], [(417.01191 - 632.1181) * 0.75923024 / 675.61713,
+                                        (412.04999 - 338.28537) * 0.75923024 / 675.61713, 0.75923024], rtol=1e-6)
+    fitted = transform(ds.model.keypoints, s.R, s.t)
+    assert np.linalg.norm(fitted - cam, axis=1).max() < 0.003
+    assert np.abs(project(fitted, s.K) - project(cam, s.K)).max() < 3.0
+    assert s.baseline == pytest.approx(0.120007) and s.K[0, 2] == pytest.approx(632.1181)
+    assert s.mask_left.shape == (720, 1280) and s.mask_left.any()  # projected: no mask file shipped here
