@@ -11,6 +11,9 @@ Which point set gives which number (see :func:`evaluate_pose`):
   under 2 cm and AUC, so numbers sit beside the KeyPose paper's.
 - ``model_points`` (the model's vertices): the standard (LINEMOD-style) ADD(-S) accuracy.
 
+5 cm 5° compares full rotations, so for the symmetric objects the canonical spin about the axis
+(see mvpvnet.data.tod) counts, as in the thesis.
+
 A sample is a failed detection when its pose is missing or its MAE exceeds 1 m (thesis §4.4): it is
 excluded from every average of :func:`summarize` and counted in ``Summary.n_failed``.
 """

@@ -286,7 +286,7 @@ def _read_mask(path: Path, shape) -> np.ndarray:
         raise SampleError(path, "unreadable mask")
     if m.shape != tuple(shape):
         raise SampleError(path, f"mask is {m.shape[1]}x{m.shape[0]}, image is {shape[1]}x{shape[0]}")
-    return m > 127
+    return m > (127 if m.max() > 1 else 0)  # 0/255 as shipped; 0/1 from other writers
 
 
 def read_depth_exr(path) -> np.ndarray:
