@@ -1,0 +1,13 @@
+"""Synthetic stereo data of glass objects in the TOD layout (``mvpvnet-synth``).
+
+``generate(out, objects, textures, poses, frames, scale=0.25, seed=0, ...)`` writes the dataset;
+``make_object(name)`` gives the procedural glass model of a TOD object; ``render_stereo_frame``
+renders one frame in memory.
+"""
+from .generate import TOD_CAMERA, GenerateReport, StereoFrame, frame_files, generate, render_stereo_frame, rig_camera
+from .objects import KEYPOINTS_M, OBJECT_NAMES, REAL_DIAMETER_M, SYMMETRIC, SynthObject, make_object, surface_points
+from .scenes import TEXTURE_NAMES
+
+__all__ = ["generate", "GenerateReport", "render_stereo_frame", "StereoFrame", "frame_files", "rig_camera",
+           "TOD_CAMERA", "make_object", "SynthObject", "surface_points", "OBJECT_NAMES", "KEYPOINTS_M",
+           "REAL_DIAMETER_M", "SYMMETRIC", "TEXTURE_NAMES"]

@@ -1,0 +1,220 @@
+"""Write a synthetic stereo dataset of glass objects in exactly the TOD layout (docs/tod-format.md).
+
+    OUT/<object>/texture_<T>_pose_<P>/NNNNNN_{L,R}.png, NNNNNN_{L,R}.pbtxt, NNNNNN_mask.png,
+        NNNNNN_mask_R.png, data_params.pbtxt [, NNNNNN_Dt.exr, NNNNNN_Do.exr]
+    OUT/objects/<object>.obj
+
+Labels: ``transform`` = camera <- world (world = table frame, z up), right = left shifted by -b along
+x; keypoints u, v (px), x = u/resx, y = v/resy, z (camera depth, m), visible (1 inside the image).
+The object's pose (R, t) (model -> left camera) equals Kabsch of the model keypoints onto the
+labelled camera-frame keypoints.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ...geometry import stereo_right_transform, transform
+from ..tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params, format_key_targets
+from .io import atomic_write_bytes, encode_exr_depth, encode_png
+from .objects import OBJECT_NAMES, make_object, tod_obj_text
+from .render import GlassScene, add_sensor_noise, render_view
+from .scenes import camera_for_frame, rng_for, sequence_params
+
+__all__ = ["TOD_CAMERA", "rig_camera", "StereoFrame", "render_stereo_frame", "frame_files", "generate",
+           "GenerateReport"]
+
+# TOD's rectified rig at full resolution (1280 x 720)
+TOD_CAMERA = Camera(fx=675.617, fy=675.617, cx=632.118, cy=338.285, baseline=0.120, resx=1280.0, resy=720.0)
+
+
+def rig_camera(scale: float = 0.25) -> Camera:
+    """TOD's camera with intrinsics and image size scaled by ``scale`` (0.25 -> 320 x 180)."""
+    s = float(scale)
+    if not (0 < s <= 4):
+        raise ValueError(f"scale: expected 0 < scale <= 4, got {scale}")
+    c = TOD_CAMERA
+    return Camera(c.fx * s, c.fy * s, c.cx * s, c.cy * s, c.baseline, float(round(c.resx * s)),
+                  float(round(c.resy * s)))
+
+
+@dataclass(frozen=True)
+class StereoFrame:
+    """One rendered stereo frame.
+
+    left, right: (H, W, 3) uint8 RGB. mask_left, mask_right: (H, W) bool.
+    targets: (left Target, right Target) as written. R, t: pose model -> left camera (x = R X + t).
+    depth_opaque_m / depth_transparent_m: left-view depth maps (H, W) float32.
+    """
+    left: np.ndarray
+    right: np.ndarray
+    mask_left: np.ndarray
+    mask_right: np.ndarray
+    targets: tuple
+    R: np.ndarray
+    t: np.ndarray
+    depth_opaque_m: np.ndarray
+    depth_transparent_m: np.ndarray
+
+
+@lru_cache(maxsize=4)
+def _scene(obj_name: str, texture: int, pose: int, seed: int):
+    obj = make_object(obj_name)
+    seq = sequence_params(obj, texture, pose, seed)
+    return obj, seq, GlassScene(obj.mesh, seq, texture, seed)
+
+
+def _target(obj, cam: Camera, T_cam_world: np.ndarray, T_world_model: np.ndarray) -> Target:
+    T_cm = T_cam_world @ T_world_model
+    X = transform(obj.keypoints_m, T_cm[:3, :3], T_cm[:3, 3])
+    kps = []
+    for x, y, z in X:
+        u, v = cam.fx * x / z + cam.cx, cam.fy * y / z + cam.cy
+        inside = z > 0 and 0 <= u <= cam.resx - 1 and 0 <= v <= cam.resy - 1
+        kps.append(KeyPoint(u, v, u / cam.resx, v / cam.resy, z, 1.0 if inside else 0.0))
+    return Target(T_cam_world, cam, kps)
+
+
+def render_stereo_frame(obj_name: str, texture: int, pose: int, frame: int, scale: float = 0.25, seed: int = 0,
+                        antialias: int = 2) -> StereoFrame:
+    """Render frame ``frame`` of sequence (object, texture, pose) (deterministic for the arguments)."""
+    if obj_name not in OBJECT_NAMES:
+        raise ValueError(f"obj_name: unknown object {obj_name!r}; expected one of {', '.join(OBJECT_NAMES)}")
+    if not 0 <= int(texture) <= 9:
+        raise ValueError(f"texture: expected 0..9, got {texture}")
+    if int(pose) < 0 or int(frame) < 0:
+        raise ValueError(f"pose and frame must be >= 0, got {pose}, {frame}")
+    cam = rig_camera(scale)
+    obj, seq, scene = _scene(obj_name, int(texture), int(pose), int(seed))
+    rng = rng_for(seed, "frame", obj_name, texture, pose, frame)
+    T_left = camera_for_frame(seq, obj, int(frame), cam.baseline, rng)
+    T_right = stereo_right_transform(cam.baseline) @ T_left
+    W, H = int(cam.resx), int(cam.resy)
+    views = [render_view(scene, cam.K, T, W, H, antialias) for T in (T_left, T_right)]
+    gain = float(rng.uniform(0.85, 1.15))
+    sigma = float(rng.uniform(0.006, 0.016))
+    imgs = [add_sensor_noise(v.image, rng, gain, sigma) for v in views]
+    T_cm = T_left @ seq.world_from_model
+    targets = (_target(obj, cam, T_left, seq.world_from_model), _target(obj, cam, T_right, seq.world_from_model))
+    return StereoFrame(imgs[0], imgs[1], views[0].mask, views[1].mask, targets, T_cm[:3, :3].copy(),
+                       T_cm[:3, 3].copy(), views[0].depth_opaque_m, views[0].depth_transparent_m)
+
+
+def frame_files(seq_dir, frame: int, depth: bool = False) -> dict:
+    """Paths of one frame's files, by role."""
+    d = Path(seq_dir)
+    s = f"{int(frame):06d}"
+    files = {"L": d / f"{s}_L.png", "R": d / f"{s}_R.png", "L_pbtxt": d / f"{s}_L.pbtxt",
+             "R_pbtxt": d / f"{s}_R.pbtxt", "mask": d / f"{s}_mask.png", "mask_R": d / f"{s}_mask_R.png"}
+    if depth:
+        files["Dt"] = d / f"{s}_Dt.exr"
+        files["Do"] = d / f"{s}_Do.exr"
+    return files
+
+
+def _write_frame(job) -> bool:
+    """Render and write one frame unless all its files exist. Returns True when it wrote."""
+    out, obj_name, texture, pose, frame, scale, seed, depth, antialias = job
+    seq_dir = Path(out) / obj_name / f"texture_{texture}_pose_{pose}"
+    files = frame_files(seq_dir, frame, depth)
+    if all(p.exists() for p in files.values()):
+        return False
+    f = render_stereo_frame(obj_name, texture, pose, frame, scale, seed, antialias)
+    blobs = {"L": encode_png(f.left), "R": encode_png(f.right),
+             "L_pbtxt": format_key_targets(f.targets[0]).encode(), "R_pbtxt": format_key_targets(f.targets[1]).encode(),
+             "mask": encode_png(f.mask_left.astype(np.uint8) * 255),
+             "mask_R": encode_png(f.mask_right.astype(np.uint8) * 255)}
+    if depth:
+        blobs["Dt"] = encode_exr_depth(f.depth_transparent_m)
+        blobs["Do"] = encode_exr_depth(f.depth_opaque_m)
+    for role, data in blobs.items():
+        atomic_write_bytes(files[role], data)
+    return True
+
+
+@dataclass(frozen=True)
+class GenerateReport:
+    written: int  # frames rendered and written
+    skipped: int  # frames whose files already existed
+    seconds: float
+
+    @property
+    def frames_per_s(self) -> float:
+        return self.written / self.seconds if self.seconds > 0 else float("nan")
+
+
+def generate(out, objects=("mug_0",), textures=tuple(range(10)), poses=4, frames=80, scale: float = 0.25,
+             seed: int = 0, depth: bool = False, antialias: int = 2, progress: bool = True,
+             workers: int = 1) -> GenerateReport:
+    """Write a synthetic TOD-layout dataset under ``out`` (see the module docstring); resumable.
+
+    objects: TOD object names. textures: texture ids 0..9. poses: number of pose sequences per
+    texture (ids 0..poses-1) or an explicit list of ids. frames: frames per sequence. scale: image
+    scale of TOD's 1280 x 720 rig. antialias: n x n samples per pixel on the object (1 = off).
+    workers: processes rendering frames in parallel (the output does not depend on it).
+    Frames whose files all exist are skipped; every file is written atomically.
+    """
+    objects = [objects] if isinstance(objects, str) else list(objects)
+    for name in objects:
+        if name not in OBJECT_NAMES:
+            raise ValueError(f"objects: unknown object {name!r}; expected some of {', '.join(OBJECT_NAMES)}")
+    textures = [int(t) for t in ([textures] if isinstance(textures, int) else textures)]
+    for t in textures:
+        if not 0 <= t <= 9:
+            raise ValueError(f"textures: expected ids in 0..9, got {t}")
+    pose_ids = list(range(int(poses))) if isinstance(poses, (int, np.integer)) else [int(p) for p in poses]
+    if any(p < 0 for p in pose_ids):
+        raise ValueError(f"poses: expected ids >= 0, got {pose_ids}")
+    if int(frames) < 0:
+        raise ValueError(f"frames: expected >= 0, got {frames}")
+    if int(antialias) < 1:
+        raise ValueError(f"antialias: expected >= 1, got {antialias}")
+    if int(workers) < 1:
+        raise ValueError(f"workers: expected >= 1, got {workers}")
+    cam = rig_camera(scale)
+    out = Path(out)
+    (out / "objects").mkdir(parents=True, exist_ok=True)
+    jobs = []
+    for name in objects:
+        obj_path = out / "objects" / f"{name}.obj"
+        if not obj_path.exists():
+            atomic_write_bytes(obj_path, tod_obj_text(make_object(name), seed=0).encode())
+        n_kp = len(make_object(name).keypoints_m)
+        for t in textures:
+            for p in pose_ids:
+                seq_dir = out / name / f"texture_{t}_pose_{p}"
+                seq_dir.mkdir(parents=True, exist_ok=True)
+                dp = seq_dir / "data_params.pbtxt"
+                if not dp.exists():
+                    atomic_write_bytes(dp, format_data_params(
+                        DataParams(int(cam.resx), int(cam.resy), n_kp, cam)).encode())
+                jobs += [(os.fspath(out), name, t, p, f, float(scale), int(seed), bool(depth), int(antialias))
+                         for f in range(int(frames))]
+    start = time.perf_counter()
+    written = skipped = 0
+    bar = tqdm(total=len(jobs), desc="mvpvnet-synth", unit="frame", disable=not progress)
+    if int(workers) == 1:
+        results = map(_write_frame, jobs)
+        pool = None
+    else:
+        import multiprocessing as mp
+
+        pool = mp.get_context("spawn").Pool(int(workers))
+        results = pool.imap(_write_frame, jobs, chunksize=max(1, min(8, len(jobs) // (4 * int(workers)) or 1)))
+    try:
+        for wrote in results:
+            written += bool(wrote)
+            skipped += not wrote
+            bar.update(1)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+            pool.join()
+    return GenerateReport(written, skipped, time.perf_counter() - start)

@@ -1,0 +1,366 @@
+"""Ray tracer for one glass object on a textured table (vectorised numpy over embree first-hit queries).
+
+Per camera ray: the table plane z = 0 (mip-mapped texture, point light, soft shadow of the glass) or
+the environment; rays that meet the object refract through every glass/air boundary (Snell's law,
+exact Fresnel split, total internal reflection), pick up a Fresnel-weighted reflection of the
+environment and a specular highlight at the outer surface, and lose light by Beer-Lambert
+absorption inside the glass (the tint). Strong internal reflections spawn their own rays.
+Shells of one object may overlap (mug handle in the wall): a nesting counter makes only the
+boundary of their union refract.
+
+Units: metres, pixels; colours linear RGB in about [0, 1] (the environment's windows are brighter).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import trimesh
+
+from .scenes import TEXTURE_TILE_M, SequenceParams, texture_pyramid
+
+__all__ = ["GlassScene", "ViewRender", "render_view", "add_sensor_noise", "has_embree"]
+
+_EPS_M = 2e-5  # ray origin offset past a surface
+
+
+def has_embree() -> bool:
+    try:
+        import embreex  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _Intersector:
+    """First hit of rays against a triangle mesh: embree (embreex) when present, else trimesh's numpy tracer."""
+
+    def __init__(self, mesh: trimesh.Trimesh, use_embree: bool | None = None):
+        self.mesh = mesh
+        self.embree = has_embree() if use_embree is None else use_embree
+        if self.embree:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+
+            self._scene = rtcore_scene.EmbreeScene()
+            TriangleMesh(self._scene, np.ascontiguousarray(mesh.triangles, np.float32))
+        else:
+            from trimesh.ray.ray_triangle import RayMeshIntersector
+
+            self._tracer = RayMeshIntersector(mesh)
+
+    def first_hit(self, origins: np.ndarray, dirs: np.ndarray):
+        """(N,3), (N,3) unit -> tri (N,) int (-1 = miss), t (N,) m, barycentric (N,2) of vertices 1 and 2."""
+        n = len(origins)
+        if n == 0:
+            return np.zeros(0, int), np.zeros(0), np.zeros((0, 2))
+        if self.embree:
+            r = self._scene.run(np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(dirs, np.float32),
+                                output=1)
+            tri = r["primID"].astype(np.int64)
+            tri[r["geomID"] < 0] = -1
+            return tri, r["tfar"].astype(np.float64), np.stack([r["u"], r["v"]], 1).astype(np.float64)
+        tri = np.full(n, -1, np.int64)
+        t = np.full(n, np.inf)
+        bary = np.zeros((n, 2))
+        idx_tri, idx_ray, loc = self._tracer.intersects_id(origins, dirs, multiple_hits=False, return_locations=True)
+        if len(idx_ray):
+            tri[idx_ray] = idx_tri
+            t[idx_ray] = np.einsum("ij,ij->i", loc - origins[idx_ray], dirs[idx_ray])
+            b = trimesh.triangles.points_to_barycentric(self.mesh.triangles[idx_tri], loc)
+            bary[idx_ray] = b[:, 1:]
+        return tri, t, bary
+
+
+class GlassScene:
+    """One static scene: the glass object placed in the world, the table texture, light and environment."""
+
+    def __init__(self, mesh_model: trimesh.Trimesh, seq: SequenceParams, texture_id: int, texture_seed: int = 0,
+                 max_bounces: int = 8, use_embree: bool | None = None):
+        self.mesh = mesh_model.copy()
+        self.mesh.apply_transform(seq.world_from_model)
+        self.seq = seq
+        self.hit = _Intersector(self.mesh, use_embree)
+        self.face_normals = np.asarray(self.mesh.face_normals, np.float64)
+        self.vertex_normals = np.asarray(self.mesh.vertex_normals, np.float64)
+        self.faces = np.asarray(self.mesh.faces)
+        self.tex = texture_pyramid(int(texture_id), int(texture_seed))
+        self.env = seq.environment
+        self.max_bounces = int(max_bounces)
+        self.sphere_c = self.mesh.bounding_sphere.primitive.center
+        self.sphere_r = float(self.mesh.bounding_sphere.primitive.radius)
+
+    # --------------------------------------------------------------- background
+
+    def _sample(self, img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap: bool) -> np.ndarray:
+        """Bilinear lookup of img at float pixel coordinates (N,) -> (N, C)."""
+        n = len(x)
+        cols = 1024
+        rows = max(1, -(-n // cols))
+        mx = np.zeros(rows * cols, np.float32)
+        my = np.zeros(rows * cols, np.float32)
+        mx[:n], my[:n] = x, y
+        border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
+        out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
+        return out.reshape(rows * cols, -1)[:n].astype(np.float64)
+
+    def environment(self, d: np.ndarray) -> np.ndarray:
+        h, w = self.env.shape[:2]
+        el = np.arcsin(np.clip(d[:, 2], -1, 1))
+        az = np.arctan2(d[:, 1], d[:, 0])
+        x = (az / (2 * np.pi) + 0.5) * w - 0.5
+        y = (0.5 - el / np.pi) * h - 0.5
+        return self._sample(self.env, x % w, y, wrap=True)
+
+    def _texture(self, p: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
+        """Trilinear (mip) texture lookup at table points p (N,3) for pixel footprints (N,) m."""
+        base = self.tex[0].shape[0]
+        texel = TEXTURE_TILE_M / base
+        lod = np.clip(np.log2(np.maximum(footprint_m / texel, 1e-6)), 0, len(self.tex) - 1.001)
+        lo = np.floor(lod).astype(int)
+        frac = lod - lo
+        out = np.zeros((len(p), 3))
+        for level in np.unique(lo):
+            sel = lo == level
+            acc = 0
+            for lv, wgt in ((level, 1 - frac[sel]), (level + 1, frac[sel])):
+                img = self.tex[lv]
+                s = img.shape[0] / TEXTURE_TILE_M
+                # image rows run along -y so that the texture reads unmirrored from above
+                acc = acc + wgt[:, None] * self._sample(img, (p[sel, 0] * s - 0.5) % img.shape[0],
+                                                        (-p[sel, 1] * s - 0.5) % img.shape[0], wrap=True)
+            out[sel] = acc
+        return out
+
+    def _shadow(self, p: np.ndarray) -> np.ndarray:
+        """Light reaching table points p (N,3) past the glass: 1, or about 0.6 in the object's shadow."""
+        light = self.seq.lighting.position_w
+        L = light - p
+        dist = np.linalg.norm(L, axis=1)
+        L = L / dist[:, None]
+        oc = self.sphere_c - p
+        tc = np.einsum("ij,ij->i", oc, L)
+        near = (tc > 0) & (np.einsum("ij,ij->i", oc, oc) - tc ** 2 < self.sphere_r ** 2)
+        out = np.ones(len(p))
+        if near.any():
+            idx = np.nonzero(near)[0]
+            tri, t, _ = self.hit.first_hit(p[idx] + _EPS_M * L[idx], L[idx])
+            blocked = (tri >= 0) & (t < dist[idx])
+            out[idx[blocked]] = 0.6
+        return out
+
+    def background(self, o: np.ndarray, d: np.ndarray, path_m: np.ndarray, pixel_rad: float,
+                   shadows: bool = True) -> np.ndarray:
+        """Colour (N,3) of rays that leave the glass (or never met it): table or environment.
+
+        path_m: distance already travelled from the camera (for the texture footprint).
+        """
+        col = np.zeros((len(o), 3))
+        down = d[:, 2] < -1e-6
+        if (~down).any():
+            col[~down] = self.environment(d[~down])
+        if down.any():
+            od, dd = o[down], d[down]
+            t = -od[:, 2] / dd[:, 2]
+            p = od + t[:, None] * dd
+            foot = (path_m[down] + t) * pixel_rad / np.sqrt(np.abs(dd[:, 2]))
+            albedo = self._texture(p, foot)
+            lt = self.seq.lighting
+            L = lt.position_w - p
+            r2 = np.einsum("ij,ij->i", L, L)
+            diffuse = lt.intensity * np.maximum(L[:, 2], 0) / np.sqrt(r2) / r2
+            if shadows:
+                diffuse = diffuse * self._shadow(p)
+            shade = lt.ambient + diffuse[:, None] * lt.color[None]
+            col[down] = albedo * shade
+        return col
+
+    # --------------------------------------------------------------- glass
+
+    def _normals(self, tri: np.ndarray, bary: np.ndarray):
+        vn = self.vertex_normals[self.faces[tri]]  # (N,3,3)
+        w = np.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], 1)
+        ns = np.einsum("nk,nkj->nj", w, vn)
+        ns /= np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
+        return self.face_normals[tri], ns
+
+    def trace(self, o: np.ndarray, d: np.ndarray, pixel_rad: float):
+        """Trace camera rays (N,3) origins, (N,3) unit directions.
+
+        Returns colour (N,3), first object hit distance (N,) (inf where the ray misses the object).
+        """
+        n = len(o)
+        colour = np.zeros((n, 3))
+        first_t = np.full(n, np.inf)
+        seq, lt = self.seq, self.seq.lighting
+        # ray state: owner pixel, origin, direction, throughput, glass nesting count, path length
+        own = np.arange(n)
+        o, d = o.copy(), d.copy()
+        w = np.ones((n, 3))
+        count = np.zeros(n, np.int64)
+        path = np.zeros(n)
+        for bounce in range(self.max_bounces):
+            if len(own) == 0:
+                break
+            tri, t, bary = self.hit.first_hit(o, d)
+            miss = tri < 0
+            if miss.any():
+                c = self.background(o[miss], d[miss], path[miss], pixel_rad)
+                np.add.at(colour, own[miss], w[miss] * c)
+            keep = ~miss
+            own, o, d, w, count, path, tri, t, bary = (a[keep] for a in (own, o, d, w, count, path, tri, t, bary))
+            if len(own) == 0:
+                break
+            if bounce == 0:
+                first_t[own] = t
+            p = o + t[:, None] * d
+            in_glass = count > 0
+            w[in_glass] *= np.exp(-seq.absorption_per_m[None] * t[in_glass, None])
+            path = path + t
+            ng, ns = self._normals(tri, bary)
+            entering = np.einsum("ij,ij->i", d, ng) < 0
+            new_count = count + np.where(entering, 1, -1)
+            boundary = (entering & (count == 0)) | (~entering & (count == 1))
+            # orient the shading normal against the ray; fall back to the face normal if it disagrees
+            n_face = np.where(entering[:, None], ng, -ng)
+            n_s = np.where(entering[:, None], ns, -ns)
+            bad = np.einsum("ij,ij->i", n_s, d) >= 0
+            n_s[bad] = n_face[bad]
+            cosi = -np.einsum("ij,ij->i", n_s, d)
+            eta = np.where(entering, 1.0 / seq.ior, seq.ior)
+            k = 1 - eta ** 2 * (1 - cosi ** 2)
+            tir = k < 0
+            cost = np.sqrt(np.maximum(k, 0))
+            n1, n2 = np.where(entering, 1.0, seq.ior), np.where(entering, seq.ior, 1.0)
+            rs = (n1 * cosi - n2 * cost) / (n1 * cosi + n2 * cost)
+            rp = (n1 * cost - n2 * cosi) / (n1 * cost + n2 * cosi)
+            F = np.where(tir, 1.0, 0.5 * (rs ** 2 + rp ** 2))
+            refl = d + 2 * cosi[:, None] * n_s
+            refr = eta[:, None] * d + (eta * cosi - cost)[:, None] * n_s
+            refr /= np.maximum(np.linalg.norm(refr, axis=1, keepdims=True), 1e-12)
+            # outer surface: environment reflection + highlight, then go in
+            outer = boundary & entering
+            if outer.any():
+                refl_col = self.background(p[outer], refl[outer], path[outer], pixel_rad, shadows=False)
+                L = lt.position_w - p[outer]
+                L /= np.linalg.norm(L, axis=1, keepdims=True)
+                h = L - d[outer]
+                h /= np.linalg.norm(h, axis=1, keepdims=True)
+                spec = 2.5 * np.maximum(np.einsum("ij,ij->i", h, n_s[outer]), 0) ** 400
+                np.add.at(colour, own[outer], w[outer] * (F[outer, None] * refl_col
+                                                           + spec[:, None] * lt.color[None]))
+            # inner surface: strong internal reflections get their own ray
+            inner = boundary & ~entering & ~tir & (F > 0.25)
+            spawn = (own[inner], p[inner] + _EPS_M * refl[inner], refl[inner], w[inner] * F[inner, None],
+                     count[inner], path[inner])
+            new_d = np.where(boundary[:, None], np.where(tir[:, None], refl, refr), d)
+            w = np.where((boundary & ~tir)[:, None], w * (1 - F)[:, None], w)
+            count = np.where(boundary & tir, count, new_count)
+            d = new_d
+            o = p + _EPS_M * d
+            if len(spawn[0]):
+                own, o, d, w, count, path = (np.concatenate([a, b]) for a, b in
+                                             zip((own, o, d, w, count, path), spawn))
+        if len(own):  # bounce budget spent: let the rays leave as they point
+            c = self.background(o, d, path, pixel_rad, shadows=False)
+            np.add.at(colour, own, w * c)
+        return colour, first_t
+
+
+@dataclass(frozen=True)
+class ViewRender:
+    """One rendered view.
+
+    image: (H, W, 3) float32 linear RGB (no noise). mask: (H, W) bool, pixel centre ray meets the object.
+    depth_opaque_m / depth_transparent_m: (H, W) float32 camera Z of the first surface with the object
+    opaque / of the table seen through the object (0 where the ray meets neither).
+    """
+    image: np.ndarray
+    mask: np.ndarray
+    depth_opaque_m: np.ndarray
+    depth_transparent_m: np.ndarray
+
+
+def _pixel_rays(K, T_cam_world, u, v):
+    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    dc = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
+    dirs_cam = dc / np.linalg.norm(dc, axis=1, keepdims=True)
+    dw = dirs_cam @ R  # R^T d
+    origin = -R.T @ t
+    return np.broadcast_to(origin, dw.shape).copy(), dw, dirs_cam[:, 2]
+
+
+def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int,
+                antialias: int = 2) -> ViewRender:
+    """Render one pinhole view (pixel centres at integer u, v) of ``scene``.
+
+    K: 3x3 intrinsics (px). T_cam_world: 4x4 camera <- world. antialias: n x n samples per pixel
+    near the object (1 = none); the mask is always the centre sample's.
+    """
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"K: expected 3x3, got {K.shape}")
+    if int(antialias) < 1:
+        raise ValueError(f"antialias: expected >= 1, got {antialias}")
+    W, H = int(width), int(height)
+    pixel_rad = 1.0 / K[0, 0]
+    vv, uu = np.mgrid[0:H, 0:W]
+    u, v = uu.reshape(-1).astype(np.float64), vv.reshape(-1).astype(np.float64)
+    o, d, dz = _pixel_rays(K, T_cam_world, u, v)
+    # the object's image rectangle (bounding box corners projected, 2 px margin)
+    corners = trimesh.bounds.corners(scene.mesh.bounds)
+    Xc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    if (Xc[:, 2] <= 1e-3).any():
+        box = (0, 0, W - 1, H - 1)
+    else:
+        uvp = Xc[:, :2] / Xc[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+        box = (max(int(np.floor(uvp[:, 0].min())) - 2, 0), max(int(np.floor(uvp[:, 1].min())) - 2, 0),
+               min(int(np.ceil(uvp[:, 0].max())) + 2, W - 1), min(int(np.ceil(uvp[:, 1].max())) + 2, H - 1))
+    in_box = (u >= box[0]) & (u <= box[2]) & (v >= box[1]) & (v <= box[3])
+    image = np.zeros((H * W, 3))
+    mask = np.zeros(H * W, bool)
+    depth_o = np.zeros(H * W)
+    out = ~in_box
+    image[out] = scene.background(o[out], d[out], np.zeros(out.sum()), pixel_rad)
+    # table depth along every primary ray (what a depth sensor sees through glass)
+    t_tab = np.where(d[:, 2] < -1e-6, -o[:, 2] / np.minimum(d[:, 2], -1e-6), 0.0)
+    depth_t = t_tab * dz
+    idx = np.nonzero(in_box)[0]
+    if len(idx):
+        col, t_first = scene.trace(o[idx], d[idx], pixel_rad)
+        hit = np.isfinite(t_first)
+        mask[idx] = hit
+        image[idx] = col
+        depth_o[idx] = np.where(hit, t_first * dz[idx], depth_t[idx])
+        n_aa = int(antialias)
+        if n_aa > 1:
+            # supersample pixels whose 3x3 neighbourhood touches the object
+            m2 = mask.reshape(H, W).astype(np.uint8)
+            near = cv2.dilate(m2, np.ones((3, 3), np.uint8)).reshape(-1).astype(bool)
+            sel = np.nonzero(near)[0]
+            offs = (np.arange(n_aa) + 0.5) / n_aa - 0.5
+            acc = np.zeros((len(sel), 3))
+            for dv in offs:
+                for du in offs:
+                    oo, ddd, _ = _pixel_rays(K, T_cam_world, u[sel] + du, v[sel] + dv)
+                    c, _ = scene.trace(oo, ddd, pixel_rad)
+                    acc += c
+            image[sel] = acc / n_aa ** 2
+    depth_o[~in_box] = depth_t[~in_box]
+    return ViewRender(image.reshape(H, W, 3).astype(np.float32), mask.reshape(H, W),
+                      depth_o.reshape(H, W).astype(np.float32), depth_t.reshape(H, W).astype(np.float32))
+
+
+def add_sensor_noise(image: np.ndarray, rng: np.random.Generator, gain: float = 1.0, sigma: float = 0.01,
+                     blur_px: float = 0.4) -> np.ndarray:
+    """Linear RGB (H,W,3) -> uint8 sRGB-ish image: exposure gain, slight optical blur, shot + read noise."""
+    img = np.asarray(image, np.float32) * float(gain)
+    if blur_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_px)
+    img = np.clip(img, 0, None)
+    # filmic-ish tone curve keeps bright reflections from clipping hard
+    img = img / (1 + 0.25 * img) * 1.25
+    img = np.clip(img, 0, 1) ** (1 / 1.6)
+    noise = rng.normal(0.0, 1.0, img.shape).astype(np.float32) * (sigma * (0.5 + np.sqrt(img)))
+    return np.clip(np.round((img + noise) * 255.0), 0, 255).astype(np.uint8)
