@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+import torch
+
+from mvpvnet.nets import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput, count_parameters, normalize_rgb
+
+# torchvision resnet18 parameter names of one block and the stem (the layout a user's file has)
+_TV_KEYS = [
+    "conv1.weight", "bn1.weight", "bn1.bias", "bn1.running_mean", "bn1.running_var",
+    "layer1.0.conv1.weight", "layer1.0.bn2.running_var", "layer2.0.downsample.0.weight",
+    "layer2.0.downsample.1.weight", "layer3.1.conv2.weight", "layer4.0.downsample.1.running_mean",
+]
+
+
+@pytest.mark.parametrize("views,backbone", [(1, "resnet18"), (2, "resnet18"), (2, "resnet34")])
+def test_output_shapes_any_size(views, backbone):
+    net = PVNet(num_keypoints=4, backbone=backbone, views=views).eval()
+    x = torch.randn(2, 3 * views, 37, 51)  # not a multiple of 8
+    with torch.no_grad():
+        out = net(x)
+    assert isinstance(out, PVNetOutput)
+    assert out.seg.shape == (2, views, 2, 37, 51)
+    assert out.vector_field.shape == (2, views, 4, 2, 37, 51)
+    assert bool(torch.isfinite(out.vector_field).all())
+
+
+def test_output_stride_8_with_dilation():
+    net = PVNet(views=1).eval()
+    with torch.no_grad():
+        x2s, x4s, x8s, x32 = net.backbone(torch.randn(1, 3, 64, 96))
+    assert x2s.shape[-2:] == (32, 48) and x4s.shape[-2:] == (16, 24)
+    assert x8s.shape[-2:] == (8, 12) and x32.shape == (1, 512, 8, 12)
+    assert net.backbone.layer3[0].conv1.dilation == (1, 1) and net.backbone.layer3[1].conv1.dilation == (2, 2)
+    assert net.backbone.layer4[0].conv1.dilation == (2, 2) and net.backbone.layer4[1].conv1.dilation == (4, 4)
+
+
+def test_parameter_counts_and_config():
+    r18, r34 = PVNet(backbone="resnet18"), PVNet(backbone="resnet34", views=2)
+    # backbone without fc: torchvision resnet18 11,689,512 - fc 513,000; resnet34 21,797,672 - 513,000
+    assert count_parameters(r18.backbone) == 11_689_512 - 513_000
+    assert count_parameters(r34.backbone) == 21_797_672 - 513_000 + 64 * 3 * 49  # 6-channel conv1
+    again = PVNet(**r34.config)
+    assert again.config == {"num_keypoints": 9, "backbone": "resnet34", "views": 2}
+    assert count_parameters(again) == count_parameters(r34)
+
+
+def test_views_are_separate_outputs_of_the_stacked_net():
+    torch.manual_seed(0)
+    net = PVNet(num_keypoints=3, views=2).eval()
+    x = torch.randn(1, 6, 32, 40)
+    with torch.no_grad():
+        out = net(x)
+        raw = net.convraw[1].weight.shape[0]
+    assert raw == 2 * (2 + 2 * 3)
+    assert not torch.allclose(out.seg[:, 0], out.seg[:, 1])
+
+
+def test_loads_torchvision_layout_state_dict(tmp_path):
+    torch.manual_seed(0)
+    src = PVNet(views=1)
+    state = {k: v.clone() for k, v in src.backbone.state_dict().items()}
+    for k in _TV_KEYS:
+        assert k in state
+    state["fc.weight"], state["fc.bias"] = torch.randn(1000, 512), torch.randn(1000)
+    path = tmp_path / "resnet18.pth"
+    torch.save(state, path)
+    mono = PVNet(views=1, pretrained=str(path))
+    assert torch.equal(mono.backbone.layer3[1].conv2.weight, state["layer3.1.conv2.weight"])
+    stereo = PVNet(views=2, pretrained=path)
+    w = state["conv1.weight"]
+    assert torch.allclose(stereo.backbone.conv1.weight, torch.cat([w, w], 1) / 2)
+    # same image in both views -> same stem response as the mono net
+    img = torch.randn(1, 3, 16, 16)
+    with torch.no_grad():
+        assert torch.allclose(stereo.backbone.conv1(torch.cat([img, img], 1)), mono.backbone.conv1(img), atol=1e-5)
+    with pytest.raises(ValueError, match="resnet34"):
+        PVNet(backbone="resnet34", pretrained=path)
+    with pytest.raises(ValueError, match="pretrained"):
+        PVNet(pretrained=tmp_path / "missing.pth")
+
+
+def test_normalize_rgb_layouts():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (2, 5, 7, 3), dtype=np.uint8)
+    a = normalize_rgb(img)
+    b = normalize_rgb(torch.from_numpy(img).permute(0, 3, 1, 2))
+    c = normalize_rgb(img[0])
+    assert a.shape == (2, 3, 5, 7) and a.dtype == torch.float32
+    assert torch.allclose(a, b) and torch.allclose(a[:1], c)
+    expected = (img[1, 2, 3, 1] / 255.0 - IMAGENET_MEAN[1]) / IMAGENET_STD[1]
+    assert a[1, 1, 2, 3].item() == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(ValueError, match="images"):
+        normalize_rgb(img[..., :2])
+
+
+def test_bad_arguments_and_input_shapes():
+    with pytest.raises(ValueError, match="views"):
+        PVNet(views=3)
+    with pytest.raises(ValueError, match="backbone"):
+        PVNet(backbone="resnet50")
+    with pytest.raises(ValueError, match="num_keypoints"):
+        PVNet(num_keypoints=0)
+    net = PVNet(views=2)
+    with pytest.raises(ValueError, match="x"):
+        net(torch.zeros(1, 3, 16, 16))
+    with pytest.raises(ValueError, match="x"):
+        net(torch.zeros(6, 16, 16))
