@@ -8,9 +8,12 @@ joint stereo PnP; ``stereo``: a two-view network + the joint PnP) over the test 
 - ``summary.json``: per system, per texture and averaged :class:`mvpvnet.metrics.Summary` numbers,
   failed-detection counts, timings;
 - ``per_sample.csv``: one row per (system, frame) with every per-sample error;
-- ``poses_bop.csv``: estimated poses in the BOP challenge CSV layout;
-- ``summary.md`` / ``summary.csv``: the thesis-layout tables (a row per texture T0..T9 + average) and
-  the AUC / <2 cm / MAE summary beside the published rows (via :mod:`mvpvnet.report` when present);
+- ``bop/<system>_tod-test.csv`` (system = mono | parallel | stereo): estimated poses in the BOP challenge CSV layout (obj_id: 1-based
+  index in the thesis's object order; scene_id = 100 * texture + pose; im_id = frame);
+- ``summary.md``: the thesis-layout tables (a row per texture T0..T9 + average) and the AUC / <2 cm /
+  MAE summary beside the published rows, as printed on the console;
+- ``report.md``, ``results.csv``, ``summary.csv``, ``report.json``: the same through
+  :func:`mvpvnet.report.write_report` (the layout shared with the benchmark);
 - ``overlays/*.png``: left | right with 3D boxes (ground truth green, Mono blue, multi-view magenta),
   keypoint crosses and the predicted mask in yellow; ``accuracy_curve.png``: ADD(-S) accuracy vs
   threshold for each system.
@@ -67,6 +70,7 @@ class EvaluationReport:
     out_dir: Path | None
     files: dict = field(default_factory=dict)
     checkpoint: str = ""
+    summary_objects: dict = field(default_factory=dict)  # (object, system label, texture) -> Summary
 
 
 def systems_for(views: int) -> tuple[str, ...]:
@@ -303,6 +307,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
         overlay_idx = overlay_idx[:max(overlays, len(textures))]
     from .metrics import summarize
     summaries: dict = {}
+    summary_objs: dict = {}
     samples: dict = {}
     skipped = 0
     for mode in modes:
@@ -312,11 +317,12 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
             res = evaluate_indices(net, ck, dataset, per_tex_idx[t], mode=mode, priors=priors, device=device,
                                    progress=progress, keep_predictions=overlay_idx,
                                    desc=f"{SYSTEM_LABELS[mode]} T{t}")
-            summaries[mode][t] = _summary_dict(summarize(res.records))
+            summary_objs[(object_name, SYSTEM_LABELS[mode], t)] = summarize(res.records)
+            summaries[mode][t] = _summary_dict(summary_objs[(object_name, SYSTEM_LABELS[mode], t)])
             samples[mode] += res.samples
             skipped += res.skipped
         summaries[mode]["average"] = _average_summaries({t: summaries[mode][t] for t in textures})
-    report = EvaluationReport(summaries, samples, None, checkpoint=str(checkpoint))
+    report = EvaluationReport(summaries, samples, None, checkpoint=str(checkpoint), summary_objects=summary_objs)
     if out_dir is None:
         out_dir = Path(checkpoint).resolve().parent / "eval"
     write_outputs(report, Path(out_dir), dataset=dataset, ck=ck, object_name=object_name,
@@ -326,7 +332,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
 
 def write_outputs(report: EvaluationReport, out_dir: Path, *, dataset, ck: dict, object_name: str,
                   overlay_indices: Sequence[int], skipped: int = 0) -> None:
-    """Write summary.json, per_sample.csv, poses_bop.csv, tables, overlays and the accuracy curve."""
+    """Write summary.json, per_sample.csv, bop/*.csv, tables, overlays and the accuracy curve."""
     from . import viz
     out_dir.mkdir(parents=True, exist_ok=True)
     report.out_dir = out_dir
@@ -360,30 +366,17 @@ def write_outputs(report: EvaluationReport, out_dir: Path, *, dataset, ck: dict,
                                                 r.model_add_s_m, lab, r.mask_iou_left, r.mask_iou_right, s.time_ms))])
     files["per_sample_csv"] = out_dir / "per_sample.csv"
     # BOP CSV
-    files["bop_csv"] = out_dir / "poses_bop.csv"
-    _write_bop(report, files["bop_csv"], object_name)
+    files["bop_csv"] = _write_bop(report, out_dir / "bop", object_name)
     # tables
     md = format_summary_table(report.summaries, object_name)
     published = _published_rows(object_name, report)
     (out_dir / "summary.md").write_text(md + "\n" + published)
     files["summary_md"] = out_dir / "summary.md"
-    with open(out_dir / "summary.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["system", "texture", *_METRIC_COLUMNS, "n", "n_failed"])
-        for m, per in report.summaries.items():
-            for tex, s in per.items():
-                w.writerow([m, tex, *(_fmt(s.get(c)) for c in _METRIC_COLUMNS), s.get("n"), s.get("n_failed")])
-    files["summary_csv"] = out_dir / "summary.csv"
-    try:
-        from .report import write_report
-    except ImportError:
-        write_report = None
-    if write_report is not None:
-        try:
-            written = write_report(out_dir / "report", _report_results(report, object_name))
-            files["report"] = written if written is not None else out_dir / "report"
-        except (TypeError, ValueError, KeyError) as exc:  # report layout mismatch must not lose the run
-            (out_dir / "report_error.txt").write_text(f"mvpvnet.report.write_report failed: {exc!r}\n")
+    # thesis-layout tables beside the published rows: report.md, results.csv, summary.csv, report.json
+    from .report import write_report
+    rp = write_report(out_dir, report.summary_objects, title=f"mvpvnet evaluation of {report.checkpoint}")
+    files.update(report_md=rp.markdown, results_csv=rp.results_csv, summary_csv=rp.summary_csv,
+                 report_json=rp.json)
     # pictures
     ov_dir = out_dir / "overlays"
     files["overlays"] = viz.write_overlays(ov_dir, dataset, report.samples, overlay_indices, ck)
@@ -403,49 +396,33 @@ def _fmt(x):
     return x
 
 
-def _write_bop(report: EvaluationReport, path: Path, object_name: str) -> None:
-    rows = []
+def bop_object_id(object_name: str) -> int:
+    """BOP obj_id of a TOD object: its 1-based position in the thesis's object order (ball_0 = 1)."""
+    from .published import OBJECTS
+    return OBJECTS.index(object_name) + 1 if object_name in OBJECTS else 0
+
+
+def _write_bop(report: EvaluationReport, out_dir: Path, object_name: str) -> list[Path]:
+    """One BOP results CSV per system, ``bop/<system>_tod-test.csv``; scene_id = 100 * texture + pose."""
+    from .io.bop import BOPResult, write_bop_results
+    paths = []
     for m, ss in report.samples.items():
-        for s in ss:
-            if s.R is None:
-                continue
-            rows.append((m, s))
-    try:
-        from .io import bop as bop_io
-    except ImportError:
-        bop_io = None
-    writer = getattr(bop_io, "write_bop_csv", None) if bop_io is not None else None
-    if writer is not None:
-        try:
-            writer(path, [dict(scene_id=s.texture * 100 + s.pose, im_id=s.frame, obj_id=object_name, score=1.0,
-                               R=s.R, t=s.t, time=s.time_ms / 1e3, method=SYSTEM_LABELS[m]) for m, s in rows])
-            return
-        except (TypeError, KeyError, ValueError):
-            pass
-    # BOP: scene_id,im_id,obj_id,score,R (9, row-major),t (3, mm),time (s)
-    with open(path, "w", newline="") as f:
-        f.write("method,scene_id,im_id,obj_id,score,R,t,time\n")
-        for m, s in rows:
-            R = " ".join(f"{v:.8f}" for v in s.R.reshape(-1))
-            t = " ".join(f"{v * 1000:.4f}" for v in s.t.reshape(-1))
-            f.write(f"{SYSTEM_LABELS[m]},{s.texture * 100 + s.pose},{s.frame},{object_name},1.0,{R},{t},{s.time_ms / 1e3:.4f}\n")
-
-
-def _report_results(report: EvaluationReport, object_name: str) -> dict:
-    return {"object": object_name, "systems": {SYSTEM_LABELS.get(m, m): per for m, per in report.summaries.items()}}
+        rows = [BOPResult(s.texture * 100 + s.pose, s.frame, bop_object_id(object_name), 1.0, s.R, s.t,
+                          s.time_ms / 1e3) for s in ss if s.R is not None]
+        out_dir.mkdir(parents=True, exist_ok=True)
+        paths.append(write_bop_results(out_dir / f"{m}_tod-test.csv", rows))
+    return paths
 
 
 def _published_rows(object_name: str, report: EvaluationReport) -> str:
     """Summary (AUC, <2 cm in %, MAE in mm) beside the thesis's published rows for this object."""
-    try:
-        from .report import published_summary
-        pub = published_summary(object_name)
-    except (ImportError, AttributeError, KeyError, ValueError, TypeError):
-        pub = {}
     lines = [f"Summary for {object_name} (AUC and <2cm in %, MAE in mm; thesis Tables 4.53-4.54 layout)", "",
              "| meth. | AUC | <2cm | MAE |", "|---|---|---|---|"]
-    for method, row in (pub or {}).items():
-        lines.append(f"| {method} (published) | {_pct(row.get('auc'))} | {_pct(row.get('lt_2cm'))} | {_mm(row.get('mae_m'))} |")
+    from .published import METHODS, published_value
+    for method in METHODS:
+        vals = [published_value(method, k, object_name) for k in ("AUC", "<2cm", "MAE")]
+        if any(v is not None for v in vals):
+            lines.append(f"| {method} (published) | " + " | ".join("-" if v is None else f"{v:g}" for v in vals) + " |")
     for m, per in report.summaries.items():
         a = per["average"]
         lines.append(f"| {SYSTEM_LABELS.get(m, m)} (this run) | {_pct(a.get('auc'))} | {_pct(a.get('lt_2cm'))} | {_mm(a.get('mae_m'))} |")

@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         print(f"mvpvnet-eval: {exc}", file=sys.stderr)
         return 2
     print(rep.files["summary_md"].read_text())
-    print(f"outputs in {rep.out_dir}: summary.json, summary.csv, summary.md, per_sample.csv, poses_bop.csv, "
+    print(f"outputs in {rep.out_dir}: summary.json, summary.md, report.md, summary.csv, per_sample.csv, bop/, "
           f"accuracy_curve.png, overlays/ ({len(rep.files.get('overlays', []))} PNGs)")
     return 0
 

@@ -1,0 +1,47 @@
+# make demo: a few minutes on a laptop-class CPU. Synthesises (once, cached under data/demo) a small
+# stereo set of one object over three procedural textures at 1/4 of TOD's resolution (320x180),
+# trains the MONO network on textures 0-1 and evaluates it on the held-out texture 2 twice: as
+# Mono-18 (left view + PnP) and as Parallel-18 (the same weights on each view + the stereo PnP).
+name: demo
+system: mono
+seed: 0
+model:
+  backbone: resnet18
+  num_keypoints: 9
+data:
+  root: data/demo
+  object: mug_0
+  test_texture: 2
+  val_fraction: 0.15
+  max_val_samples: 8
+  max_test_samples: 40
+  cache: true
+train:
+  epochs: 24
+  max_minutes: 10.0
+  batch_size: 8
+  optimizer: adam
+  lr: 1.0e-3
+  lr_milestones: [16, 21]
+  lr_gamma: 0.3
+  val_every: 100
+  checkpoint_every: 4
+  log_every: 5
+  precision: auto
+  out_dir: runs
+augment:
+  enabled: true
+  scale_range: [0.8, 1.2]
+  rotation_deg: 15.0
+  blur_p: 0.2
+  background_p: 0.5
+eval:
+  priors: true
+  modes: [mono, parallel]
+  overlays: 4
+synth:
+  objects: [mug_0]
+  textures: [0, 1, 2]
+  poses: 2
+  frames: 30
+  scale: 0.25

@@ -1,0 +1,103 @@
+"""The ``make demo`` job: the thesis's central claim on a CPU in minutes.
+
+``python -m mvpvnet.demo [key=value ...]`` (overrides of ``configs/demo.yaml``, e.g. ``train.epochs=4``):
+
+1. synthesises (and caches) a small TOD-layout stereo set with :func:`mvpvnet.data.synth.generate`;
+2. trains the monocular PVNet on the training textures (leave-one-texture-out);
+3. evaluates the same weights on the held-out texture as Mono-18 and as Parallel-18 (each view alone
+   through the network, then the joint stereo PnP);
+4. prints the summary table and where the pictures are.
+
+Fusing the views helps because mono depth comes from apparent size -- a keypoint error of δ px over a
+keypoint spread of s px moves the depth by about Z·δ/s -- while stereo depth comes from disparity
+f·b/Z, and the rig's baseline (0.12 m) is wider than the keypoint spread of the object (~0.05 m RMS),
+and a bias shared by both views (e.g. keypoints pulled towards the object centre) cancels in the
+disparity but not in the apparent size.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import load_config
+
+__all__ = ["DemoResult", "run_demo", "main", "DEFAULT_CONFIG"]
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo.yaml"
+
+
+@dataclass
+class DemoResult:
+    table: str
+    mae_mono_m: float
+    mae_parallel_m: float
+    eval_dir: Path
+    seconds: dict
+
+
+def _demo_config_path() -> Path | None:
+    if DEFAULT_CONFIG.is_file():
+        return DEFAULT_CONFIG
+    cwd = Path.cwd() / "configs" / "demo.yaml"
+    return cwd if cwd.is_file() else None
+
+
+def synthesize(cfg: dict) -> Path:
+    """Generate the configured synthetic set under ``data.root`` (a no-op when it is already complete)."""
+    from .data.synth import generate
+    s = cfg["synth"]
+    root = Path(cfg["data"]["root"])
+    generate(root, objects=list(s["objects"]), textures=[int(t) for t in s["textures"]], poses=int(s["poses"]),
+             frames=int(s["frames"]), scale=float(s["scale"]), seed=int(cfg["seed"]))
+    return root
+
+
+def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
+    """Synthesise, train the mono net, evaluate it as Mono-18 and Parallel-18; returns the numbers."""
+    from .evaluate import evaluate_checkpoint
+    from .train import train
+    times = {}
+    t0 = time.time()
+    synthesize(cfg)
+    times["synthesis_s"] = time.time() - t0
+    cfg = dict(cfg, system="mono")
+    t0 = time.time()
+    result = train(cfg, resume=False)[0]
+    times["training_s"] = time.time() - t0
+    t0 = time.time()
+    eval_dir = Path(result.run_dir) / "eval"
+    rep = evaluate_checkpoint(result.best_checkpoint, cfg["data"]["root"], object_name=cfg["data"]["object"],
+                              textures=[result.test_texture], modes=["mono", "parallel"], out_dir=eval_dir,
+                              priors=cfg["eval"]["priors"], max_samples=cfg["data"]["max_test_samples"],
+                              overlays=cfg["eval"]["overlays"], progress=progress)
+    times["evaluation_s"] = time.time() - t0
+    table = rep.files["summary_md"].read_text()
+    return DemoResult(table, rep.summaries["mono"]["average"]["mae_m"], rep.summaries["parallel"]["average"]["mae_m"],
+                      rep.out_dir, times)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    cfg = load_config(_demo_config_path(), argv)
+    start = time.time()
+    res = run_demo(cfg)
+    print()
+    print(res.table)
+    ratio = res.mae_mono_m / res.mae_parallel_m if res.mae_parallel_m else float("nan")
+    print(f"MAE Mono-18 {1000 * res.mae_mono_m:.1f} mm -> Parallel-18 {1000 * res.mae_parallel_m:.1f} mm "
+          f"({ratio:.1f}x lower with both views)")
+    print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, blue Mono, magenta Parallel; mask yellow) "
+          f"and {res.eval_dir / 'accuracy_curve.png'}")
+    print(f"numbers: {res.eval_dir / 'summary.json'}, {res.eval_dir / 'per_sample.csv'}")
+    print("time: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in res.seconds.items()) +
+          f", total {time.time() - start:.0f} s")
+    return 0 if res.mae_parallel_m < res.mae_mono_m else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

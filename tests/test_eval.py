@@ -1,0 +1,127 @@
+"""Evaluation: every output file and metric from a real (2-step) checkpoint; exact numbers with an oracle."""
+import csv
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+import mvpvnet.evaluate as E
+from mvpvnet.config import load_config
+from mvpvnet.train import train
+from mvpvnet.viz import accuracy_curve, box_corners
+
+DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+METRICS = ("p2d", "add_s", "lt_2cm", "cm5_deg5", "mae_m", "auc", "mask_ap70_left", "mask_ap70_right", "n",
+           "n_failed", "model_add_s", "kp_mae_m", "kp_lt_2cm", "kp_auc")
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    from mvpvnet.data.synth import generate
+    root = tmp_path_factory.mktemp("synth_eval")
+    generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=4, scale=0.1, seed=0)
+    out = tmp_path_factory.mktemp("runs")
+    cfg = load_config(DEMO, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
+                             "train.max_steps=2", "data.val_fraction=0", "train.threads=1", "name=e"])
+    return root, train(cfg)[0]
+
+
+def test_evaluation_writes_every_file_and_metric(trained, tmp_path):
+    root, res = trained
+    out = tmp_path / "eval"
+    rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=out, overlays=2, progress=False)
+    for name in ("summary.json", "per_sample.csv", "summary.md", "report.md", "results.csv",
+                 "summary.csv", "report.json", "accuracy_curve.png"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert len(list((out / "overlays").glob("*.png"))) == 2
+    from mvpvnet.io.bop import read_bop_results
+    for system in ("mono", "parallel"):
+        bop = read_bop_results(out / "bop" / f"{system}_tod-test.csv")
+        assert all(r.obj_id == 7 for r in bop)  # mug_0 in the thesis's object order
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["systems"]) == {"mono", "parallel"}
+    for system, per in summary["systems"].items():
+        assert set(per) == {"T1", "average"}
+        for key in METRICS:
+            assert key in per["T1"], (system, key)
+        assert per["T1"]["n"] == 4
+    rows = list(csv.DictReader(open(out / "per_sample.csv")))
+    assert len(rows) == 8
+    for system in ("mono", "parallel"):
+        failed = sum(int(r["failed"]) for r in rows if r["system"] == system)
+        assert failed == summary["systems"][system]["T1"]["n_failed"]
+        assert rep.summaries[system]["average"]["n"] == 4
+    md = (out / "summary.md").read_text()
+    assert "Pr-18 (published)" in md and "| T1" in md and "Average" in md
+
+
+class _Oracle:
+    """Predictor stand-in that returns the ground truth of the frame it is shown (found by its pixels)."""
+
+    def __init__(self, dataset, views, scale_shift_m=0.0):
+        self.truth = {}
+        for i in range(len(dataset)):
+            s = dataset[i]
+            self.truth[s.left.tobytes()] = s
+        self.views = views
+        self.shift = scale_shift_m
+
+    def predict(self, left, right=None):
+        s = self.truth[left.tobytes()]
+        masks = np.stack([s.mask_left, s.mask_right][: self.views])
+        kp = np.stack([s.keypoints_left, s.keypoints_right][: self.views])
+        t = s.t + np.array([0.0, 0.0, self.shift])
+        return SimpleNamespace(R=s.R, t=t, valid=True, keypoints_px=kp, masks=masks)
+
+
+def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
+    root, res = trained
+    from mvpvnet.data.tod import TODDataset
+    ds = TODDataset(root, "mug_0")
+    monkeypatch.setattr(E, "_make_predictor",
+                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2))
+    rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "o", overlays=0, progress=False,
+                                dataset=ds)
+    for system in ("mono", "parallel"):
+        a = rep.summaries[system]["average"]
+        assert a["add_s"] == 1.0 and a["lt_2cm"] == 1.0 and a["p2d"] == 1.0 and a["cm5_deg5"] == 1.0
+        assert a["mae_m"] == pytest.approx(0.0, abs=1e-9) and a["auc"] == pytest.approx(1.0)
+        assert a["mask_ap70_left"] == 1.0 and a["n_failed"] == 0
+    assert rep.summaries["parallel"]["average"]["mask_ap70_right"] == 1.0
+    # a pose 2 m too far is a failed detection (MAE > 1 m): counted, excluded
+    monkeypatch.setattr(E, "_make_predictor",
+                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
+    rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "f", overlays=0, progress=False,
+                                dataset=ds, modes=["mono"])
+    assert rep.summaries["mono"]["average"]["n_failed"] == 4
+    # 3 cm too far: MAE is exactly 0.03 m for every frame
+    monkeypatch.setattr(E, "_make_predictor",
+                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 1, 0.03))
+    rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "g", overlays=0, progress=False,
+                                dataset=ds, modes=["mono"])
+    a = rep.summaries["mono"]["average"]
+    assert a["mae_m"] == pytest.approx(0.03, abs=1e-9) and a["lt_2cm"] == 0.0
+    assert a["auc"] == pytest.approx(1.0 - 0.03 / 0.10, abs=1e-9)
+
+
+def test_mode_checks_and_missing_checkpoint(trained, tmp_path):
+    root, res = trained
+    with pytest.raises(ValueError, match="stereo"):
+        E.evaluate_checkpoint(res.best_checkpoint, root, modes=["stereo"], out_dir=tmp_path, progress=False)
+    with pytest.raises(FileNotFoundError):
+        E.load_checkpoint(tmp_path / "none.pt")
+    torch.save({"model_state": {}}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="model_config"):
+        E.load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_accuracy_curve_and_box_corners():
+    th, acc = accuracy_curve([0.01, 0.02, 0.05, 0.2], max_threshold_m=0.1, steps=11)
+    assert th[1] == pytest.approx(0.01) and acc[0] == 0.0 and acc[2] == 0.25  # errors < 0.02: only 0.01
+    assert acc[-1] == 0.75
+    c = box_corners(np.array([[0, 0, 0], [1, 2, 3], [0.5, 0.5, 0.5]]))
+    assert c.shape == (8, 3) and np.allclose(c.min(0), 0) and np.allclose(c.max(0), [1, 2, 3])
+    assert len({tuple(x) for x in c}) == 8
