@@ -221,7 +221,7 @@ def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
                  extrinsic: np.ndarray | None = None) -> np.ndarray:
     """Silhouette (H,W) bool of a vertex-only model: mark the pixels of the projected vertices, then
     close the gaps (morphological closing, thesis §4.1) with a disc whose radius is the model's vertex
-    spacing at the object's median depth.
+    spacing (90th percentile nearest-neighbour distance) at the object's median depth.
 
     vertices (N,3) model frame; (R, t) model -> reference camera; extrinsic: 4x4 camera <- reference
     (e.g. :func:`stereo_right_transform`), identity if None; shape = (H, W).
@@ -238,7 +238,8 @@ def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
         return mask
     uv = project(cam, K)
     px = np.unique(np.rint(uv).astype(np.int64), axis=0)  # integer coordinates are pixel centres
-    # closing radius: the model's vertex spacing (median nearest-neighbour distance) seen at the
+    # closing radius: the model's vertex spacing (90th percentile of nearest-neighbour distances, so
+    # randomly sampled models close too) seen at the
     # object's median depth; gaps between projected vertices are no wider than that
     spacing = 1.0
     if len(V) > 1:
@@ -246,7 +247,7 @@ def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
 
         d, _ = cKDTree(V).query(V, k=2)
         K_ = np.asarray(K, np.float64)
-        spacing = float(np.median(d[:, 1])) * 0.5 * (K_[0, 0] + K_[1, 1]) / float(np.median(cam[:, 2]))
+        spacing = float(np.percentile(d[:, 1], 90)) * 0.5 * (K_[0, 0] + K_[1, 1]) / float(np.median(cam[:, 2]))
     r = int(np.ceil(min(max(spacing, 1.0), 64.0)))
     pad = 2 * r + 1
     canvas = np.zeros((H + 2 * pad, W + 2 * pad), np.uint8)
