@@ -239,8 +239,7 @@ def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     uv = project(cam, K)
     px = np.unique(np.rint(uv).astype(np.int64), axis=0)  # integer coordinates are pixel centres
     # closing radius: the model's vertex spacing (90th percentile of nearest-neighbour distances, so
-    # randomly sampled models close too) seen at the
-    # object's median depth; gaps between projected vertices are no wider than that
+    # randomly sampled models close too) seen at the object's median depth
     spacing = 1.0
     if len(V) > 1:
         from scipy.spatial import cKDTree
