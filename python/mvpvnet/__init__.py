@@ -22,6 +22,13 @@ _LAZY = {
     "PosePrediction": "mvpvnet.predictor",
     "TODDataset": "mvpvnet.data.tod",
     "StereoSample": "mvpvnet.data.tod",
+    "SampleError": "mvpvnet.data.tod",
+    "iter_valid": "mvpvnet.data.tod",
+    "leave_one_texture_out": "mvpvnet.data.tod",
+    "read_tod_model": "mvpvnet.data.tod",
+    "evaluate_pose": "mvpvnet.metrics",
+    "summarize": "mvpvnet.metrics",
+    "write_report": "mvpvnet.report",
 }
 
 __all__ = sorted(_LAZY) + ["__version__"]
