@@ -1,0 +1,325 @@
+"""End-to-end pose prediction: PVNet -> single-object priors -> RANSAC voting -> multi-view PnP.
+
+Systems (docs/design.md): ``mode="mono"`` runs a views=1 net on the left image and solves PnP on one
+view; ``"parallel"`` runs the same views=1 net on left and right (one batched forward); ``"stereo"``
+runs a views=2 net on the stacked pair. Both stereo modes then solve the covariance-weighted
+two-view PnP with lowest-variance initialisation and view rejection.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from .geometry import stereo_right_transform
+from .nets import PVNet, normalize_rgb
+from .priors import enforce_detection, unimodal_mask
+from .voting import ransac_voting
+
+__all__ = ["PosePrediction", "Predictor", "MODES", "PRIORS"]
+
+MODES = ("mono", "parallel", "stereo")
+PRIORS = ("detection", "unimodal")
+
+
+@dataclass
+class PosePrediction:
+    """Pose of the object in one image (pair).
+
+    R: (3, 3), t: (3,) m, the object in the left camera (``x = R X + t``); NaN when ``valid`` is False.
+    valid: a pose was solved (False: no usable view or a degenerate solve; never an identity pose).
+    keypoints_px: (V, K, 2) voted keypoints per view (V = 1 for mono, 2 otherwise), px.
+    keypoint_cov_px2: (V, K, 2, 2) their covariances (Eq. 2.4 plus ``cov_floor_px2``), px^2.
+    keypoint_valid: (V, K) bool, keypoints voting could place.
+    masks: (V, H, W) bool object masks after the priors.
+    view_scores: (V,) sum of the traces of each view's 4 lowest-variance keypoints (inf with < 4).
+    views_used: (V,) bool, views the solver kept.
+    pnp: the solver's ``PnPResult`` (None when it did not run).
+    timings_ms: "network", "voting", "priors", "pnp", "total" (batch stages shared evenly by its images).
+    error: why ``valid`` is False, else None.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    valid: bool
+    keypoints_px: np.ndarray
+    keypoint_cov_px2: np.ndarray
+    keypoint_valid: np.ndarray
+    masks: np.ndarray
+    view_scores: np.ndarray
+    views_used: np.ndarray
+    pnp: Any = None
+    timings_ms: dict = field(default_factory=dict)
+    error: str | None = None
+
+
+def _view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(V,) sum of the 4 smallest covariance traces among valid keypoints; inf with fewer than 4."""
+    tr = np.where(valid, np.trace(cov, axis1=-2, axis2=-1), np.inf)
+    tr = np.sort(tr, axis=-1)[..., :4]
+    return np.where(np.isfinite(tr).all(-1), tr.sum(-1), np.inf)
+
+
+class Predictor:
+    """Pose from RGB (pairs) with a trained PVNet (see module docstring).
+
+    Args:
+        net: ``PVNet``; views=1 for "mono"/"parallel", views=2 for "stereo".
+        keypoints_3d: (K, 3) model keypoints, m, in the net's keypoint order.
+        K: (3, 3) intrinsics of the images given to ``predict`` (shared by both rectified views), or a
+            sequence of one (3, 3) per view.
+        baseline: stereo baseline, m (> 0; ignored in "mono", may be None there).
+        mode: "mono", "parallel" or "stereo".
+        priors: True (both single-object priors), False (none), or a collection of names from
+            ``PRIORS`` ("detection", "unimodal").
+        device: where the network and voting run (default: the net's device).
+        voting_kwargs: extra keyword arguments of ``ransac_voting`` (``seed`` defaults to 0, so
+            predictions are reproducible).
+        pnp_kwargs: extra keyword arguments of ``mvpvnet.pnp.solve_multiview_pnp`` (defaults:
+            weighting="mahalanobis", init="lowest_variance", reject_ratio=3.0).
+        min_mask_pixels: N_min of the detection prior (the smallest training mask).
+        detection_step: probability step of the detection prior.
+        unimodal_kwargs: extra keyword arguments of ``unimodal_mask`` (bin_px, ratio, ...).
+        cov_floor_px2: added to each covariance's diagonal: ideal votes give singular covariances that
+            the whitened PnP cannot invert.
+        autocast_dtype: e.g. ``torch.bfloat16`` to run the network under autocast (None: float32).
+    """
+
+    def __init__(
+        self,
+        net: PVNet,
+        keypoints_3d,
+        K,
+        baseline,
+        mode: str = "mono",
+        priors=True,
+        device=None,
+        voting_kwargs: dict | None = None,
+        pnp_kwargs: dict | None = None,
+        min_mask_pixels: int = 50,
+        detection_step: float = 0.01,
+        unimodal_kwargs: dict | None = None,
+        cov_floor_px2: float = 0.25,
+        autocast_dtype: torch.dtype | None = None,
+    ):
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        if not isinstance(net, torch.nn.Module) or not hasattr(net, "views") or not hasattr(net, "num_keypoints"):
+            raise ValueError(f"net: expected a PVNet, got {type(net).__name__}")
+        need_views = 2 if mode == "stereo" else 1
+        if net.views != need_views:
+            raise ValueError(f"net: mode {mode!r} needs a views={need_views} PVNet, got views={net.views}")
+        kp3 = np.asarray(keypoints_3d, np.float64)
+        if kp3.ndim != 2 or kp3.shape[1] != 3 or not np.all(np.isfinite(kp3)):
+            raise ValueError(f"keypoints_3d: expected finite (K, 3), got shape {kp3.shape}")
+        if kp3.shape[0] != net.num_keypoints:
+            raise ValueError(f"keypoints_3d: {kp3.shape[0]} keypoints but the net predicts {net.num_keypoints}")
+        if kp3.shape[0] < 4:
+            raise ValueError(f"keypoints_3d: PnP needs >= 4 keypoints, got {kp3.shape[0]}")
+        self.views = 1 if mode == "mono" else 2
+        Ks = np.asarray(K, np.float64)
+        if Ks.shape == (3, 3):
+            Ks = np.stack([Ks] * self.views)
+        if Ks.shape != (self.views, 3, 3) or not np.all(np.isfinite(Ks)):
+            raise ValueError(f"K: expected (3, 3) or ({self.views}, 3, 3) finite intrinsics, got shape {np.shape(K)}")
+        if self.views == 2:
+            if baseline is None or not float(baseline) > 0:
+                raise ValueError(f"baseline: mode {mode!r} needs a positive baseline (m), got {baseline!r}")
+            self.T_cam_ref = [np.eye(4), stereo_right_transform(float(baseline))]
+        else:
+            self.T_cam_ref = [np.eye(4)]
+        if priors is True:
+            self.priors = frozenset(PRIORS)
+        elif priors is False or priors is None:
+            self.priors = frozenset()
+        else:
+            names = frozenset(priors)
+            if not names <= set(PRIORS):
+                raise ValueError(f"priors: expected True, False or names from {PRIORS}, got {sorted(names)}")
+            self.priors = names
+        if int(min_mask_pixels) < 1:
+            raise ValueError(f"min_mask_pixels: expected >= 1, got {min_mask_pixels}")
+        if not float(cov_floor_px2) > 0:
+            raise ValueError(f"cov_floor_px2: expected > 0, got {cov_floor_px2}")
+        self.device = torch.device(device) if device is not None else next(net.parameters()).device
+        self.net = net.to(self.device).eval()
+        self.mode = mode
+        self.keypoints_3d = kp3
+        self.K = Ks
+        self.baseline = None if baseline is None else float(baseline)
+        self.voting_kwargs = {"seed": 0, **(voting_kwargs or {})}
+        self.pnp_kwargs = {"weighting": "mahalanobis", "init": "lowest_variance", "reject_ratio": 3.0, **(pnp_kwargs or {})}
+        self.min_mask_pixels = int(min_mask_pixels)
+        self.detection_step = float(detection_step)
+        self.unimodal_kwargs = {"seed": 0, **(unimodal_kwargs or {})}
+        self.cov_floor_px2 = float(cov_floor_px2)
+        self.autocast_dtype = autocast_dtype
+
+    @classmethod
+    def from_checkpoint(cls, path, keypoints_3d=None, K=None, baseline=None, mode: str | None = None,
+                        map_location="cpu", **kwargs) -> "Predictor":
+        """Build from a checkpoint dict with ``model_config`` and ``model_state`` (and optionally
+        ``keypoints_3d``, ``K``, ``baseline``, ``min_mask_pixels``); arguments given here win.
+
+        ``mode`` defaults to "stereo" for a views=2 net and "mono" otherwise. The file is unpickled
+        (it holds numpy arrays): load only checkpoints you trust.
+        """
+        try:
+            ck = torch.load(path, map_location=map_location, weights_only=False)
+        except FileNotFoundError as e:
+            raise ValueError(f"path: no such checkpoint {path!r}") from e
+        if not isinstance(ck, dict) or "model_config" not in ck or "model_state" not in ck:
+            raise ValueError(f"path: {path} is not a checkpoint with 'model_config' and 'model_state'")
+        net = PVNet(**ck["model_config"])
+        net.load_state_dict(ck["model_state"])
+        keypoints_3d = ck.get("keypoints_3d") if keypoints_3d is None else keypoints_3d
+        K = ck.get("K") if K is None else K
+        baseline = ck.get("baseline") if baseline is None else baseline
+        for name, value in (("keypoints_3d", keypoints_3d), ("K", K)):
+            if value is None:
+                raise ValueError(f"{name}: not in checkpoint {path}; pass it to from_checkpoint")
+        if mode is None:
+            mode = "stereo" if net.views == 2 else "mono"
+        if "min_mask_pixels" not in kwargs and ck.get("min_mask_pixels"):
+            kwargs["min_mask_pixels"] = int(ck["min_mask_pixels"])
+        return cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
+
+    # -- input handling -------------------------------------------------------------------------
+    @staticmethod
+    def _as_batch(images, name):
+        """-> (normalised (B,3,H,W) tensor, batched?)."""
+        if isinstance(images, np.ndarray):
+            if images.ndim not in (3, 4) or images.shape[-1] != 3:
+                raise ValueError(f"{name}: expected numpy (H, W, 3) or (B, H, W, 3) RGB, got shape {images.shape}")
+            if images.dtype != np.uint8:
+                raise ValueError(f"{name}: expected uint8 numpy RGB, got {images.dtype}")
+            batched = images.ndim == 4
+        elif isinstance(images, torch.Tensor):
+            if images.ndim not in (3, 4):
+                raise ValueError(f"{name}: expected (3, H, W) or (B, 3, H, W) tensor, got shape {tuple(images.shape)}")
+            batched = images.ndim == 4
+        else:
+            raise ValueError(f"{name}: expected a numpy array or torch tensor, got {type(images).__name__}")
+        try:
+            x = normalize_rgb(images)
+        except ValueError as e:
+            raise ValueError(f"{name}: {e}") from e
+        return x, batched
+
+    def _sync(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
+    # -- prediction -----------------------------------------------------------------------------
+    def predict(self, left, right=None):
+        """Predict the pose from ``left`` (and ``right`` for "parallel" / "stereo").
+
+        Images: numpy uint8 RGB (H, W, 3) or (B, H, W, 3), or tensors (3, H, W) / (B, 3, H, W) (uint8,
+        or float in [0, 1]), on any device. Returns a ``PosePrediction``, or a list of them for a batch.
+        """
+        t_start = time.perf_counter()
+        x_left, batched = self._as_batch(left, "left")
+        if self.mode == "mono":
+            if right is not None:
+                raise ValueError("right: mode 'mono' uses the left image only; pass right=None")
+            x = x_left
+        else:
+            if right is None:
+                raise ValueError(f"right: mode {self.mode!r} needs the right image")
+            x_right, batched_r = self._as_batch(right, "right")
+            if x_right.shape != x_left.shape or batched_r != batched:
+                raise ValueError(f"right: shape {tuple(x_right.shape)} does not match left {tuple(x_left.shape)}")
+        B, _, H, W = x_left.shape
+        V = self.views
+
+        with torch.inference_mode():
+            self._sync()
+            t0 = time.perf_counter()
+            x_left = x_left.to(self.device)
+            if self.mode == "parallel":
+                x = torch.cat([x_left, x_right.to(self.device)], 0)
+            elif self.mode == "stereo":
+                x = torch.cat([x_left, x_right.to(self.device)], 1)
+            else:
+                x = x_left
+            if self.autocast_dtype is not None:
+                with torch.autocast(self.device.type, dtype=self.autocast_dtype):
+                    out = self.net(x)
+            else:
+                out = self.net(x)
+            seg, vf = out.seg.float(), out.vector_field.float()
+            if self.mode == "parallel":  # (2B,1,...) -> (B,2,...)
+                seg = torch.stack([seg[:B, 0], seg[B:, 0]], 1)
+                vf = torch.stack([vf[:B, 0], vf[B:, 0]], 1)
+            seg = seg.reshape(B * V, 2, H, W)
+            vf = vf.reshape(B * V, -1, 2, H, W)
+            self._sync()
+            t1 = time.perf_counter()
+
+            if "detection" in self.priors:
+                mask = enforce_detection(seg, self.min_mask_pixels, self.detection_step)
+            else:
+                mask = seg[:, 1] > seg[:, 0]
+            if "unimodal" in self.priors:
+                mask = unimodal_mask(mask, vf, **self.unimodal_kwargs)
+            self._sync()
+            t2 = time.perf_counter()
+
+            vote = ransac_voting(mask, vf, **self.voting_kwargs)
+            self._sync()
+            t3 = time.perf_counter()
+
+        Kp = vf.shape[1]
+        means = vote.mean.cpu().double().numpy().reshape(B, V, Kp, 2)
+        covs = vote.cov.cpu().double().numpy().reshape(B, V, Kp, 2, 2) + self.cov_floor_px2 * np.eye(2)
+        kvalid = vote.valid.cpu().numpy().reshape(B, V, Kp)
+        masks = mask.cpu().numpy().reshape(B, V, H, W)
+        shared = {"network": (t1 - t0) * 1e3 / B, "priors": (t2 - t1) * 1e3 / B, "voting": (t3 - t2) * 1e3 / B}
+        prep_ms = (t0 - t_start) * 1e3 / B
+        results = []
+        for b in range(B):
+            tp = time.perf_counter()
+            pred = self._solve(means[b], covs[b], kvalid[b], masks[b])
+            pnp_ms = (time.perf_counter() - tp) * 1e3
+            pred.timings_ms = dict(shared, pnp=pnp_ms)
+            pred.timings_ms["total"] = prep_ms + sum(shared.values()) + pnp_ms
+            results.append(pred)
+        return results if batched else results[0]
+
+    def _solve(self, mean, cov, kvalid, masks) -> PosePrediction:
+        from .pnp import solve_multiview_pnp  # the compiled solver loads on first use
+
+        V = self.views
+        scores = _view_scores(cov, kvalid)
+        usable = [v for v in range(V) if kvalid[v].sum() >= 4]
+        nan_R, nan_t = np.full((3, 3), np.nan), np.full(3, np.nan)
+        common = dict(keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks, view_scores=scores)
+        if not usable:
+            return PosePrediction(nan_R, nan_t, False, views_used=np.zeros(V, bool), pnp=None,
+                                  error="no view with 4 or more voted keypoints", **common)
+        try:
+            res = solve_multiview_pnp(
+                self.keypoints_3d,
+                [mean[v] for v in usable],
+                [self.K[v] for v in usable],
+                [self.T_cam_ref[v] for v in usable],
+                [cov[v] for v in usable],
+                valid=[kvalid[v] for v in usable],
+                **self.pnp_kwargs,
+            )
+        except ValueError as e:  # degenerate keypoints; the solver validates before Ceres runs
+            return PosePrediction(nan_R, nan_t, False, views_used=np.zeros(V, bool), pnp=None,
+                                  error=f"PnP: {e}", **common)
+        used = np.zeros(V, bool)
+        used[usable] = np.asarray(res.views_used, bool)
+        R, t = np.asarray(res.R, np.float64), np.asarray(res.t, np.float64).reshape(3)
+        ok = bool(np.all(np.isfinite(R)) and np.all(np.isfinite(t)))
+        return PosePrediction(R if ok else nan_R, t if ok else nan_t, ok, views_used=used, pnp=res,
+                              error=None if ok else "PnP returned a non-finite pose", **common)
+
+    def __repr__(self) -> str:
+        return (f"Predictor(mode={self.mode!r}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "
+                f"priors={sorted(self.priors)}, device={str(self.device)!r})")
