@@ -75,7 +75,8 @@ def _target(obj, cam: Camera, T_cam_world: np.ndarray, T_world_model: np.ndarray
     X = transform(obj.keypoints_m, T_cm[:3, :3], T_cm[:3, 3])
     kps = []
     for x, y, z in X:
-        u, v = cam.fx * x / z + cam.cx, cam.fy * y / z + cam.cy
+        # x = u / resx exactly for the stored float32 values
+        u, v = float(np.float32(cam.fx * x / z + cam.cx)), float(np.float32(cam.fy * y / z + cam.cy))
         inside = z > 0 and 0 <= u <= cam.resx - 1 and 0 <= v <= cam.resy - 1
         kps.append(KeyPoint(u, v, u / cam.resx, v / cam.resy, z, 1.0 if inside else 0.0))
     return Target(T_cam_world, cam, kps)

@@ -330,9 +330,9 @@ def _build_tree():
     for p in kp[2:]:
         w = np.exp(-0.5 * ((z - p[2]) / 0.004) ** 2)
         if p[1] < 0:
-            y_lo = np.minimum(y_lo, y_lo + w * (p[1] - 0.002 - y_lo))
+            y_lo = np.minimum(y_lo, y_lo + w * (p[1] - 0.005 - y_lo))
         else:
-            y_hi = np.maximum(y_hi, y_hi + w * (p[1] + 0.002 - y_hi))
+            y_hi = np.maximum(y_hi, y_hi + w * (p[1] + 0.005 - y_hi))
     zs = np.linspace(_TREE_Z[0] + 0.002, _TREE_Z[1] - 0.001, 40)
     th = np.linspace(0, 2 * np.pi, 40, endpoint=False)
     rings = []
@@ -341,7 +341,9 @@ def _build_tree():
         cx, ax = (np.interp(zz, z, x_lo) + np.interp(zz, z, x_hi)) / 2, (np.interp(zz, z, x_hi) - np.interp(zz, z, x_lo)) / 2
         taper = np.sqrt(np.clip((zz - _TREE_Z[0]) / 0.006, 0.05, 1.0) * np.clip((_TREE_Z[1] - zz) / 0.004, 0.05, 1.0))
         ax, ay = max(ax, 0.002) * taper, max(ay, 0.002) * taper
-        rings.append(np.stack([cx + ax * np.cos(th), cy + ay * np.sin(th), np.full_like(th, zz)], 1))
+        c, s_ = np.cos(th), np.sin(th)
+        sq = (np.abs(c) ** 2.5 + np.abs(s_) ** 2.5) ** (-1 / 2.5)  # a little boxy, like the real outline
+        rings.append(np.stack([cx + ax * c * sq, cy + ay * s_ * sq, np.full_like(th, zz)], 1))
     bottom = np.array([kp[0, 0], kp[0, 1], _TREE_Z[0]])
     top = np.array([rings[-1][:, 0].mean(), rings[-1][:, 1].mean(), _TREE_Z[1]])
     return (_loft(rings, bottom, top),)

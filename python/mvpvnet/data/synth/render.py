@@ -20,7 +20,8 @@ import trimesh
 
 from .scenes import TEXTURE_TILE_M, SequenceParams, texture_pyramid
 
-__all__ = ["GlassScene", "ViewRender", "render_view", "add_sensor_noise", "has_embree"]
+__all__ = ["GlassScene", "ViewRender", "render_view", "add_sensor_noise", "has_embree", "refract",
+           "fresnel_dielectric"]
 
 _EPS_M = 2e-5  # ray origin offset past a surface
 
@@ -31,6 +32,38 @@ def has_embree() -> bool:
     except ImportError:
         return False
     return True
+
+
+def fresnel_dielectric(cos_i: np.ndarray, n1, n2) -> np.ndarray:
+    """Unpolarised Fresnel reflectance (N,) for incidence cosines cos_i (N,) from index n1 into n2 (1 at TIR)."""
+    cos_i = np.clip(np.asarray(cos_i, np.float64), 0.0, 1.0)
+    eta = np.asarray(n1, np.float64) / np.asarray(n2, np.float64)
+    k = 1 - eta ** 2 * (1 - cos_i ** 2)
+    cos_t = np.sqrt(np.maximum(k, 0))
+    rs = (n1 * cos_i - n2 * cos_t) / (n1 * cos_i + n2 * cos_t)
+    rp = (n1 * cos_t - n2 * cos_i) / (n1 * cos_t + n2 * cos_i)
+    return np.where(k < 0, 1.0, 0.5 * (rs ** 2 + rp ** 2))
+
+
+def refract(d: np.ndarray, n: np.ndarray, n1, n2):
+    """Reflection and refraction of unit rays d (N,3) at unit normals n (N,3) facing the ray (n . d < 0).
+
+    n1, n2: refractive indices (scalars or (N,)) before and after the surface. Returns reflected (N,3),
+    refracted (N,3) unit directions (Snell's law; the reflected one where totally reflected),
+    Fresnel reflectance (N,) and the total-internal-reflection flags (N,).
+    """
+    d, n = np.asarray(d, np.float64), np.asarray(n, np.float64)
+    n1 = np.broadcast_to(np.asarray(n1, np.float64), d.shape[:1])
+    n2 = np.broadcast_to(np.asarray(n2, np.float64), d.shape[:1])
+    cos_i = np.clip(-np.einsum("ij,ij->i", n, d), 0.0, 1.0)
+    eta = n1 / n2
+    k = 1 - eta ** 2 * (1 - cos_i ** 2)
+    tir = k < 0
+    refl = d + 2 * cos_i[:, None] * n
+    refr = eta[:, None] * d + (eta * cos_i - np.sqrt(np.maximum(k, 0)))[:, None] * n
+    refr /= np.maximum(np.linalg.norm(refr, axis=1, keepdims=True), 1e-12)
+    refr = np.where(tir[:, None], refl, refr)
+    return refl, refr, fresnel_dielectric(cos_i, n1, n2), tir
 
 
 class _Intersector:
@@ -85,7 +118,14 @@ class GlassScene:
         self.face_normals = np.asarray(self.mesh.face_normals, np.float64)
         self.vertex_normals = np.asarray(self.mesh.vertex_normals, np.float64)
         self.faces = np.asarray(self.mesh.faces)
-        self.tex = texture_pyramid(int(texture_id), int(texture_seed))
+        tex = texture_pyramid(int(texture_id), int(texture_seed))
+        # all mip levels side by side, each with a one-pixel wrapped border, for two remaps per lookup
+        padded = [cv2.copyMakeBorder(t, 1, 1, 1, 1, cv2.BORDER_WRAP) for t in tex]
+        self.tex_sizes = np.array([t.shape[0] for t in tex])
+        self.tex_offsets = np.concatenate([[0], np.cumsum([q.shape[1] for q in padded])[:-1]])
+        self.tex_atlas = np.zeros((padded[0].shape[0], sum(q.shape[1] for q in padded), 3), np.float32)
+        for q, off in zip(padded, self.tex_offsets):
+            self.tex_atlas[:q.shape[0], off:off + q.shape[1]] = q
         self.env = seq.environment
         self.max_bounces = int(max_bounces)
         self.sphere_c = self.mesh.bounding_sphere.primitive.center
@@ -115,22 +155,18 @@ class GlassScene:
 
     def _texture(self, p: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
         """Trilinear (mip) texture lookup at table points p (N,3) for pixel footprints (N,) m."""
-        base = self.tex[0].shape[0]
-        texel = TEXTURE_TILE_M / base
-        lod = np.clip(np.log2(np.maximum(footprint_m / texel, 1e-6)), 0, len(self.tex) - 1.001)
-        lo = np.floor(lod).astype(int)
-        frac = lod - lo
-        out = np.zeros((len(p), 3))
-        for level in np.unique(lo):
-            sel = lo == level
-            acc = 0
-            for lv, wgt in ((level, 1 - frac[sel]), (level + 1, frac[sel])):
-                img = self.tex[lv]
-                s = img.shape[0] / TEXTURE_TILE_M
-                # image rows run along -y so that the texture reads unmirrored from above
-                acc = acc + wgt[:, None] * self._sample(img, (p[sel, 0] * s - 0.5) % img.shape[0],
-                                                        (-p[sel, 1] * s - 0.5) % img.shape[0], wrap=True)
-            out[sel] = acc
+        texel = TEXTURE_TILE_M / self.tex_sizes[0]
+        lod = np.clip(np.log2(np.maximum(footprint_m / texel, 1e-6)), 0, len(self.tex_sizes) - 1.001)
+        lo = np.floor(lod).astype(np.int64)
+        frac = (lod - lo)[:, None]
+        u, v = p[:, 0] / TEXTURE_TILE_M, -p[:, 1] / TEXTURE_TILE_M  # rows along -y: reads unmirrored
+        u, v = u - np.floor(u), v - np.floor(v)
+        out = 0.0
+        for lv, wgt in ((lo, 1 - frac), (lo + 1, frac)):
+            size = self.tex_sizes[lv]
+            x = self.tex_offsets[lv] + 1 + (u * size - 0.5) % size
+            y = 1 + (v * size - 0.5) % size
+            out = out + wgt * self._sample(self.tex_atlas, x, y, wrap=False)
         return out
 
     def _shadow(self, p: np.ndarray) -> np.ndarray:
@@ -227,18 +263,8 @@ class GlassScene:
             n_s = np.where(entering[:, None], ns, -ns)
             bad = np.einsum("ij,ij->i", n_s, d) >= 0
             n_s[bad] = n_face[bad]
-            cosi = -np.einsum("ij,ij->i", n_s, d)
-            eta = np.where(entering, 1.0 / seq.ior, seq.ior)
-            k = 1 - eta ** 2 * (1 - cosi ** 2)
-            tir = k < 0
-            cost = np.sqrt(np.maximum(k, 0))
             n1, n2 = np.where(entering, 1.0, seq.ior), np.where(entering, seq.ior, 1.0)
-            rs = (n1 * cosi - n2 * cost) / (n1 * cosi + n2 * cost)
-            rp = (n1 * cost - n2 * cosi) / (n1 * cost + n2 * cosi)
-            F = np.where(tir, 1.0, 0.5 * (rs ** 2 + rp ** 2))
-            refl = d + 2 * cosi[:, None] * n_s
-            refr = eta[:, None] * d + (eta * cosi - cost)[:, None] * n_s
-            refr /= np.maximum(np.linalg.norm(refr, axis=1, keepdims=True), 1e-12)
+            refl, refr, F, tir = refract(d, n_s, n1, n2)
             # outer surface: environment reflection + highlight, then go in
             outer = boundary & entering
             if outer.any():
@@ -327,26 +353,29 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
     t_tab = np.where(d[:, 2] < -1e-6, -o[:, 2] / np.minimum(d[:, 2], -1e-6), 0.0)
     depth_t = t_tab * dz
     idx = np.nonzero(in_box)[0]
+    n_aa = int(antialias)
     if len(idx):
-        col, t_first = scene.trace(o[idx], d[idx], pixel_rad)
-        hit = np.isfinite(t_first)
+        tri, t_first, _ = scene.hit.first_hit(o[idx], d[idx])
+        hit = tri >= 0
         mask[idx] = hit
-        image[idx] = col
         depth_o[idx] = np.where(hit, t_first * dz[idx], depth_t[idx])
-        n_aa = int(antialias)
-        if n_aa > 1:
-            # supersample pixels whose 3x3 neighbourhood touches the object
+        if n_aa == 1:
+            sel = idx
+            col, _ = scene.trace(o[sel], d[sel], pixel_rad)
+            image[sel] = col
+        else:
+            # supersample pixels whose 3x3 neighbourhood touches the object, all samples in one batch
             m2 = mask.reshape(H, W).astype(np.uint8)
             near = cv2.dilate(m2, np.ones((3, 3), np.uint8)).reshape(-1).astype(bool)
             sel = np.nonzero(near)[0]
+            rest = idx[~near[idx]]
+            image[rest] = scene.background(o[rest], d[rest], np.zeros(len(rest)), pixel_rad)
             offs = (np.arange(n_aa) + 0.5) / n_aa - 0.5
-            acc = np.zeros((len(sel), 3))
-            for dv in offs:
-                for du in offs:
-                    oo, ddd, _ = _pixel_rays(K, T_cam_world, u[sel] + du, v[sel] + dv)
-                    c, _ = scene.trace(oo, ddd, pixel_rad)
-                    acc += c
-            image[sel] = acc / n_aa ** 2
+            du, dv = (a.reshape(-1) for a in np.meshgrid(offs, offs))
+            oo, ddd, _ = _pixel_rays(K, T_cam_world, (u[sel][None] + du[:, None]).reshape(-1),
+                                     (v[sel][None] + dv[:, None]).reshape(-1))
+            col, _ = scene.trace(oo, ddd, pixel_rad)
+            image[sel] = col.reshape(n_aa * n_aa, len(sel), 3).mean(0)
     depth_o[~in_box] = depth_t[~in_box]
     return ViewRender(image.reshape(H, W, 3).astype(np.float32), mask.reshape(H, W),
                       depth_o.reshape(H, W).astype(np.float32), depth_t.reshape(H, W).astype(np.float32))

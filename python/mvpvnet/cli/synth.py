@@ -1,0 +1,52 @@
+"""``mvpvnet-synth``: write a synthetic TOD-layout stereo dataset of glass objects."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..data.synth import OBJECT_NAMES, TEXTURE_NAMES, generate
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mvpvnet-synth",
+        description="Render a synthetic stereo dataset of transparent (glass) TOD objects in the TOD layout: "
+                    "OUT/<object>/texture_<T>_pose_<P>/NNNNNN_{L,R}.png|pbtxt, masks, data_params.pbtxt, "
+                    "and OUT/objects/<object>.obj. Re-running skips finished frames.")
+    p.add_argument("out", help="output folder")
+    p.add_argument("--objects", nargs="+", default=["mug_0"], choices=OBJECT_NAMES, metavar="NAME",
+                   help=f"TOD objects ({', '.join(OBJECT_NAMES)}); default mug_0")
+    p.add_argument("--textures", nargs="+", type=int, default=list(range(10)), choices=range(10), metavar="T",
+                   help="table textures 0..9 (" + ", ".join(f"{i} {n}" for i, n in enumerate(TEXTURE_NAMES))
+                        + "); default all")
+    p.add_argument("--poses", type=int, default=4, help="pose sequences per texture (default 4)")
+    p.add_argument("--frames", type=int, default=80, help="frames per sequence (default 80)")
+    p.add_argument("--scale", type=float, default=0.25,
+                   help="image scale of TOD's 1280x720 rig (default 0.25 -> 320x180)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--depth", action="store_true", help="also write NNNNNN_Dt.exr / NNNNNN_Do.exr depth")
+    p.add_argument("--antialias", type=int, default=2, help="n x n samples per object pixel (1 = off; default 2)")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.poses < 0 or args.frames < 0:
+        print("mvpvnet-synth: --poses and --frames must be >= 0", file=sys.stderr)
+        return 2
+    try:
+        report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
+                          seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
+                          workers=args.workers)
+    except ValueError as exc:
+        print(f"mvpvnet-synth: {exc}", file=sys.stderr)
+        return 2
+    print(f"mvpvnet-synth: wrote {report.written} frames, skipped {report.skipped} existing, "
+          f"{report.seconds:.1f} s ({report.frames_per_s:.1f} stereo frames/s) -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
