@@ -1,5 +1,107 @@
-// Multi-view PnP on Ceres (placeholder header; the solver is built here).
+// Multi-view PnP on Ceres (thesis Eqs. 3.1 / 3.2, docs/design.md "Multi-view PnP").
+//
+// One implementation for 1, 2 or N calibrated views. Unknowns: the object pose (R, t) in the
+// reference frame, x_ref = R X + t. View v sees x_v = R_v x_ref + t_v (T_v = camera_v <- reference)
+// and projects it with its intrinsics K_v. Every input is validated before Ceres sees it, so bad
+// input throws InputError (message starts with the argument's name) and never aborts the process.
 #pragma once
+
+#include <Eigen/Core>
+
+#include <cstdint>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
 namespace mvpnp {
+
+// Bad input. what() starts with the name of the offending argument (e.g. "left_cov: ...").
+class InputError : public std::invalid_argument {
+ public:
+  using std::invalid_argument::invalid_argument;
+};
+
+enum class Weighting : int {
+  kNone = 0,         // Eq. 3.1: plain pixel residuals
+  kMahalanobis = 1,  // Eq. 3.2: residual whitened by L^T, L L^T = Sigma^-1 (default)
+  kInverseCov = 2,   // residual multiplied by Sigma^-1 (squares the weights; ablation only)
+};
+
+enum class Init : int {
+  kAuto = 0,            // lowest_variance with covariances, else epnp
+  kLowestVariance = 1,  // EPnP on the 4 lowest-variance keypoints of the best view
+  kTriangulate = 2,     // rectified stereo: disparity -> 3D, then Kabsch
+  kEpnp = 3,            // EPnP on all valid keypoints of the best view
+  kGiven = 4,           // the caller's pose
+};
+
+enum class Loss : int { kNone = 0, kHuber = 1, kCauchy = 2 };
+
+// How argument names are spelled in error messages.
+enum class Naming : int {
+  kMono = 0,    // points, cov, valid, K, initial_pose
+  kStereo = 1,  // left_points / right_points, left_cov, ..., baseline
+  kMulti = 2,   // points[v], cov[v], valid[v], K[v], T_cam_ref[v]
+};
+
+// One view. Pointers are row-major float64 (valid: one byte per keypoint, nonzero = usable) and
+// must stay alive during the call. cov / valid may be null (no covariances / all valid).
+struct ViewData {
+  const double* points = nullptr;     // (n, 2) px
+  const double* cov = nullptr;        // (n, 2, 2) px^2, or null
+  const std::uint8_t* valid = nullptr;  // (n,), or null
+  const double* K = nullptr;          // (3, 3)
+  const double* T_cam_ref = nullptr;  // (4, 4)
+};
+
+struct Options {
+  Weighting weighting = Weighting::kMahalanobis;
+  Init init = Init::kAuto;
+  double reject_ratio = 3.0;   // worst view score > ratio * best -> worst view dropped; inf = never
+  Loss loss = Loss::kNone;
+  double loss_scale = 2.0;     // robust loss scale, in units of the (weighted) residual
+  int max_iterations = 50;
+  bool has_initial_pose = false;
+  Eigen::Matrix3d initial_R = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d initial_t = Eigen::Vector3d::Zero();
+  Naming naming = Naming::kMulti;
+};
+
+struct Result {
+  Eigen::Matrix3d R = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d t = Eigen::Vector3d::Zero();
+  double cost = 0.0;                 // Ceres final cost: 0.5 * sum_i rho(|r_i|^2), r weighted
+  std::vector<double> rms_px;        // (V,) plain pixel RMS over each view's valid keypoints
+  int iterations = 0;                // Ceres successful + unsuccessful steps
+  bool converged = false;            // Ceres CONVERGENCE and every used point in front of its camera
+  std::vector<std::uint8_t> views_used;  // (V,) 1 where the view entered the solve
+  std::string init;                  // which initialisation ran
+};
+
+// Solves the N-view problem. object_points: (n, 3) m. Throws InputError on bad input.
+Result Solve(const double* object_points, int n, const std::vector<ViewData>& views,
+             const Options& options);
+
+// Classic EPnP (Lepetit et al. 2009) on one view. points (n, 2) px, K (3, 3), n >= 4.
+// Returns false when the configuration is degenerate; otherwise (R, t) maps model -> camera.
+bool Epnp(const double* object_points, const double* points, int n, const Eigen::Matrix3d& K,
+          Eigen::Matrix3d* R, Eigen::Vector3d* t);
+
+// Classic PnP on exactly 4 points: P3P (Grunert) on each triple, disambiguated by the reprojection
+// error on all 4. points (4, 2) px. Returns false when no pose is found.
+bool P3P4(const double* object_points, const double* points, const Eigen::Matrix3d& K, Eigen::Matrix3d* R,
+          Eigen::Vector3d* t);
+
+// B independent problems on n_threads threads (<= 0: all cores). problems[b] is (object_points, views);
+// a problem whose input is bad gets its message in errors[b] and is otherwise left default.
+struct BatchProblem {
+  const double* object_points = nullptr;
+  std::vector<ViewData> views;
+  const double* initial_pose = nullptr;  // (4, 4) row-major, or null: options' pose (if any) is used
+};
+void SolveBatch(const std::vector<BatchProblem>& problems, int n, const Options& options,
+                int n_threads, std::vector<Result>* results, std::vector<std::string>* errors);
+
 int version();
-}
+
+}  // namespace mvpnp

@@ -1,0 +1,406 @@
+"""Multi-view PnP: the object pose from 2D keypoints seen by 1, 2 or N calibrated cameras.
+
+Thin Python face of the C++/Ceres solver ``mvpvnet._mvpnp`` (thesis Eqs. 3.1 / 3.2; the corrected
+equations are in docs/design.md, "Multi-view PnP"). There is one implementation for every number of
+views; ``solve_pnp`` (one view, PVNet's uncertainty PnP) and ``solve_stereo_pnp`` (rectified stereo)
+are views of it.
+
+Conventions: metres and pixels, float64. A pose (R, t) maps model points into the reference camera,
+``x_ref = R @ X + t``; view v has intrinsics K_v and extrinsic T_v = camera_v <- reference, so
+view v sees ``R_v (R X + t) + t_v``. For a rectified stereo rig the reference is the left camera and
+T_right = [I | (-baseline, 0, 0)].
+
+Residual of keypoint i in view v: ``r = pi(K_v x_v) - x_vi`` (px). Weightings:
+
+- ``"mahalanobis"`` (default, Eq. 3.2 as meant): ``L^T r`` with ``L L^T = Sigma^-1``, so the squared
+  norm is ``r^T Sigma^-1 r``;
+- ``"none"`` (Eq. 3.1): plain pixel residuals;
+- ``"inverse_cov"``: ``Sigma^-1 r`` (squares the weights; the variant of some public code, for ablation).
+
+Without covariances every weighting is ``"none"``. The reported ``cost`` is Ceres' final cost,
+``0.5 * sum rho(|weighted r|^2)`` over the views used (rho = identity without a robust loss).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+from . import _mvpnp
+from .geometry import stereo_right_transform
+
+__all__ = [
+    "PnPResult",
+    "PnPBatchResult",
+    "solve_pnp",
+    "solve_stereo_pnp",
+    "solve_multiview_pnp",
+    "solve_stereo_pnp_batch",
+    "stereo_rig",
+    "epnp",
+    "p3p4",
+    "WEIGHTINGS",
+    "INITS",
+    "LOSSES",
+]
+
+WEIGHTINGS = ("mahalanobis", "none", "inverse_cov")
+INITS = ("lowest_variance", "triangulate", "epnp", "given")
+LOSSES = ("none", "huber", "cauchy")
+
+_WEIGHTING_CODE = {"none": 0, "mahalanobis": 1, "inverse_cov": 2}
+_INIT_CODE = {None: 0, "lowest_variance": 1, "triangulate": 2, "epnp": 3, "given": 4}
+_LOSS_CODE = {"none": 0, "huber": 1, "cauchy": 2}
+_NAMING_MONO, _NAMING_STEREO, _NAMING_MULTI = 0, 1, 2
+_EYE4 = np.eye(4)
+_EYE4.setflags(write=False)
+
+DEFAULT_LOSS_SCALE_PX = 2.0
+DEFAULT_MAX_ITERATIONS = 50
+
+
+class PnPResult(NamedTuple):
+    """Result of one solve.
+
+    R: (3, 3) rotation and t: (3,) translation (m) of the object in the reference camera
+    (``x_ref = R @ X + t``). cost: Ceres' final cost ``0.5 * sum rho(|weighted residual|^2)``
+    (weighted as chosen; views rejected or unused contribute nothing). rms_px: (V,) plain pixel RMS
+    reprojection error of each view over its valid keypoints, rejected views included (NaN for a
+    view without valid keypoints). iterations: Ceres steps taken. converged: Ceres reported
+    convergence and every used keypoint lies in front of its camera. views_used: (V,) bool, False
+    for a view rejected by the variance test or without valid keypoints. init: the initialisation
+    that ran ("lowest_variance", "triangulate", "epnp" or "given"; "epnp" also when the 4-point
+    lowest-variance set was degenerate).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cost: float
+    rms_px: np.ndarray
+    iterations: int
+    converged: bool
+    views_used: np.ndarray
+    init: str
+
+
+class PnPBatchResult(NamedTuple):
+    """Stacked results of B stereo problems (see PnPResult for the meaning of each field).
+
+    R (B, 3, 3), t (B, 3), cost (B,), rms_px (B, 2), iterations (B,), converged (B,) bool,
+    views_used (B, 2) bool, error (B,) str: empty where the problem was solved, else the message a
+    single solve would have raised (the row's numbers are then NaN / False / 0). One bad problem
+    never stops the batch.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cost: np.ndarray
+    rms_px: np.ndarray
+    iterations: np.ndarray
+    converged: np.ndarray
+    views_used: np.ndarray
+    error: np.ndarray
+
+
+def _codes(weighting, init, loss, initial_pose):
+    w = _WEIGHTING_CODE.get(weighting) if isinstance(weighting, str) else None
+    if w is None:
+        raise ValueError(f"weighting: expected one of {WEIGHTINGS}, got {weighting!r}")
+    if init is not None and not isinstance(init, str):
+        raise ValueError(f"init: expected None or one of {INITS}, got {init!r}")
+    i = _INIT_CODE.get(init)
+    if i is None:
+        raise ValueError(f"init: expected None or one of {INITS}, got {init!r}")
+    if initial_pose is not None and init not in (None, "given"):
+        raise ValueError(f"initial_pose: only used with init='given' or init=None, not init={init!r}")
+    lo = _LOSS_CODE.get(loss) if isinstance(loss, str) else None
+    if lo is None:
+        raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
+    return w, i, lo
+
+
+def _number(x, name: str, kind=float):
+    try:
+        if kind is int:
+            if isinstance(x, bool) or int(x) != x:
+                raise TypeError
+            return int(x)
+        return float(x)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{name}: expected a {kind.__name__}, got {x!r}") from None
+
+
+def _pose_matrix(initial_pose):
+    """None, a (R, t) pair or a 4x4 matrix -> None or (4, 4) float64."""
+    if initial_pose is None:
+        return None
+    if isinstance(initial_pose, (tuple, list)) and len(initial_pose) == 2:
+        R = np.asarray(initial_pose[0], np.float64)
+        t = np.asarray(initial_pose[1], np.float64).reshape(-1)
+        if R.shape != (3, 3) or t.shape != (3,):
+            raise ValueError(f"initial_pose: expected (R (3,3), t (3,)), got shapes {R.shape} and {t.shape}")
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = t
+        return T
+    try:
+        T = np.asarray(initial_pose, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError("initial_pose: expected (R, t) or a (4, 4) matrix") from None
+    if T.shape != (4, 4):
+        raise ValueError(f"initial_pose: expected (R, t) or a (4, 4) matrix, got shape {T.shape}")
+    return T
+
+
+def stereo_rig(baseline: float) -> list[np.ndarray]:
+    """T_cam_ref of a rectified horizontal stereo rig: [I, [I | (-baseline, 0, 0)]], two (4, 4).
+
+    baseline: m, > 0. The left camera is the reference.
+    """
+    b = _number(baseline, "baseline")
+    if not (math.isfinite(b) and b > 0.0):
+        raise ValueError(f"baseline: must be finite and > 0 m, got {baseline!r}")
+    return [np.eye(4), stereo_right_transform(b)]
+
+
+def solve_multiview_pnp(
+    object_points,
+    points: Sequence,
+    K,
+    T_cam_ref: Sequence,
+    cov: Sequence | None = None,
+    *,
+    valid: Sequence | None = None,
+    weighting: str = "mahalanobis",
+    init: str | None = None,
+    reject_ratio: float = 3.0,
+    loss: str = "none",
+    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    initial_pose=None,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+) -> PnPResult:
+    """Joint PnP over V calibrated views (thesis Eq. 3.2 generalised to N cameras).
+
+    Args:
+        object_points: (N, 3) model keypoints, m (N >= 4).
+        points: list of V arrays (N, 2), the keypoints detected in each view, px.
+        K: (3, 3) intrinsics shared by all views, or a list of V (3, 3).
+        T_cam_ref: list of V (4, 4) extrinsics, camera_v <- reference (use I for the reference).
+        cov: None, or a list of V arrays (N, 2, 2) of keypoint covariances, px^2 (symmetric,
+            positive definite where valid).
+        valid: None (all usable) or a list of V (N,) bool (entries may be None); False marks a
+            keypoint unusable in that view, its point / covariance may then hold anything, even NaN.
+        weighting: "mahalanobis" (default), "none" or "inverse_cov" (see the module docstring).
+        init: None picks "given" when initial_pose is set, else "lowest_variance" with covariances,
+            else "epnp". "lowest_variance": EPnP on the 4 lowest-variance keypoints of the best
+            view (lowest score = sum of those 4 traces); "epnp": EPnP on all valid keypoints of the
+            best view (the view with the most keypoints without covariances); "triangulate": two
+            rectified views, disparity -> depth, then Kabsch; "given": initial_pose.
+        reject_ratio: with covariances, the worst view is dropped when its score exceeds
+            reject_ratio times the best view's (thesis 3.1.1); >= 1, ``math.inf`` disables.
+        loss: robust loss "none", "huber" or "cauchy", applied per keypoint to the squared
+            weighted residual.
+        loss_scale_px: the loss scale, in units of the weighted residual (px for weighting="none",
+            standard deviations for "mahalanobis").
+        initial_pose: (R, t) or a (4, 4) matrix, the starting pose in the reference frame.
+        max_iterations: Ceres iteration limit.
+
+    Returns:
+        PnPResult. A solve that hits the iteration limit or fails returns ``converged=False``.
+
+    Raises:
+        ValueError naming the argument: non-finite values, fewer than 4 usable keypoints, a
+        non-symmetric or non-positive-definite covariance, mismatched shapes, bad options, a
+        degenerate keypoint configuration, no usable view.
+    """
+    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    if not isinstance(points, (list, tuple)):
+        raise ValueError("points: expected a list of (N, 2) arrays, one per view")
+    if not isinstance(T_cam_ref, (list, tuple)):
+        raise ValueError("T_cam_ref: expected a list of (4, 4) arrays, one per view")
+    Ks = list(K) if isinstance(K, (list, tuple)) else [K] * len(points)
+    out = _mvpnp.solve(
+        object_points, list(points), Ks, list(T_cam_ref),
+        None if cov is None else list(cov), None if valid is None else list(valid),
+        w, i, _number(reject_ratio, "reject_ratio"), lo, _number(loss_scale_px, "loss_scale_px"),
+        _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), _NAMING_MULTI,
+    )
+    return PnPResult._make(out)
+
+
+def solve_stereo_pnp(
+    object_points,
+    left_points,
+    right_points,
+    K,
+    baseline: float,
+    left_cov=None,
+    right_cov=None,
+    *,
+    left_valid=None,
+    right_valid=None,
+    weighting: str = "mahalanobis",
+    init: str | None = None,
+    reject_ratio: float = 3.0,
+    loss: str = "none",
+    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    initial_pose=None,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+) -> PnPResult:
+    """Joint left/right PnP on a rectified horizontal stereo pair (thesis Eqs. 3.1 / 3.2).
+
+    Args:
+        object_points: (N, 3) model keypoints, m (N >= 4).
+        left_points, right_points: (N, 2) keypoints in the left / right image, px.
+        K: (3, 3) intrinsics shared by both cameras.
+        baseline: m, > 0; the right camera sits at +baseline along the left camera's x axis, so
+            u_right = u_left - fx * baseline / Z.
+        left_cov, right_cov: None, or (N, 2, 2) keypoint covariances, px^2 (both or neither).
+        left_valid, right_valid: None or (N,) bool; False = keypoint unusable in that view.
+        weighting, init, reject_ratio, loss, loss_scale_px, initial_pose, max_iterations:
+            as in ``solve_multiview_pnp``.
+
+    Returns:
+        PnPResult with the pose in the left camera; rms_px and views_used are (2,) = (left, right).
+
+    Raises:
+        ValueError naming the argument (``left_cov``, ``right_points``, ``baseline``, ...).
+
+    Example:
+        >>> res = solve_stereo_pnp(X, uv_left, uv_right, K, 0.12, cov_left, cov_right)
+        >>> res.R, res.t, res.rms_px, res.converged
+    """
+    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    out = _mvpnp.solve_stereo(
+        object_points, left_points, right_points, K, _number(baseline, "baseline"),
+        left_cov, right_cov, left_valid, right_valid,
+        w, i, _number(reject_ratio, "reject_ratio"), lo, _number(loss_scale_px, "loss_scale_px"),
+        _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int),
+    )
+    return PnPResult._make(out)
+
+
+def solve_pnp(
+    object_points,
+    points,
+    K,
+    cov=None,
+    *,
+    valid=None,
+    weighting: str = "mahalanobis",
+    init: str | None = None,
+    loss: str = "none",
+    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    initial_pose=None,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+) -> PnPResult:
+    """Single-view PnP, with covariances PVNet's uncertainty-driven PnP.
+
+    Args:
+        object_points: (N, 3) model keypoints, m (N >= 4).
+        points: (N, 2) image keypoints, px.
+        K: (3, 3) intrinsics.
+        cov: None or (N, 2, 2) covariances, px^2.
+        valid: None or (N,) bool.
+        weighting, init ("triangulate" does not apply), loss, loss_scale_px, initial_pose,
+            max_iterations: as in ``solve_multiview_pnp``.
+
+    Returns:
+        PnPResult (rms_px and views_used have one entry).
+
+    Raises:
+        ValueError naming the argument (``points``, ``cov``, ``K``, ...).
+    """
+    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    out = _mvpnp.solve(
+        object_points, [points], [K], [_EYE4], None if cov is None else [cov],
+        None if valid is None else [valid],
+        w, i, 3.0, lo, _number(loss_scale_px, "loss_scale_px"),
+        _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), _NAMING_MONO,
+    )
+    return PnPResult._make(out)
+
+
+def solve_stereo_pnp_batch(
+    object_points,
+    left_points,
+    right_points,
+    K,
+    baseline,
+    left_cov=None,
+    right_cov=None,
+    *,
+    left_valid=None,
+    right_valid=None,
+    weighting: str = "mahalanobis",
+    init: str | None = None,
+    reject_ratio: float = 3.0,
+    loss: str = "none",
+    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    initial_pose=None,
+    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    n_threads: int | None = None,
+) -> PnPBatchResult:
+    """B independent ``solve_stereo_pnp`` problems, solved in C++ on all cores without the GIL.
+
+    Args:
+        object_points: (B, N, 3) or (N, 3) shared, m.
+        left_points, right_points: (B, N, 2), px.
+        K: (3, 3) shared or (B, 3, 3).
+        baseline: scalar or (B,), m.
+        left_cov, right_cov: None or (B, N, 2, 2), px^2.
+        left_valid, right_valid: None or (B, N) bool.
+        initial_pose: None, (4, 4) shared or (B, 4, 4); with init=None it means init="given".
+        n_threads: worker threads; None = every core.
+        Other options as in ``solve_stereo_pnp``, shared by all problems.
+
+    Returns:
+        PnPBatchResult; a problem with bad input has its message in ``error[b]`` (the others are
+        solved), and row b equals what ``solve_stereo_pnp`` returns for problem b.
+
+    Raises:
+        ValueError for arguments that concern the whole batch (array shapes, options).
+    """
+    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    left = np.asarray(left_points, np.float64)
+    if left.ndim != 3 or left.shape[2] != 2:
+        raise ValueError(f"left_points: expected shape (B, N, 2), got {left.shape}")
+    try:
+        base = np.broadcast_to(np.asarray(baseline, np.float64), (left.shape[0],))
+    except (ValueError, TypeError):
+        raise ValueError(f"baseline: expected a scalar or shape ({left.shape[0]},)") from None
+    T0 = None
+    if initial_pose is not None:
+        T0 = np.asarray(initial_pose, np.float64) if not isinstance(initial_pose, tuple) else _pose_matrix(initial_pose)
+    if n_threads is None:
+        n_threads = 0
+    n_threads = _number(n_threads, "n_threads", int)
+    out = _mvpnp.solve_stereo_batch(
+        object_points, left, right_points, K, base, left_cov, right_cov, left_valid, right_valid,
+        w, i, _number(reject_ratio, "reject_ratio"), lo, _number(loss_scale_px, "loss_scale_px"),
+        T0, _number(max_iterations, "max_iterations", int), n_threads,
+    )
+    R, t, cost, rms, iters, conv, used, err = out
+    return PnPBatchResult(R, t, cost, rms, iters, conv, used, np.array(err, dtype=str))
+
+
+def epnp(object_points, points, K) -> tuple[np.ndarray, np.ndarray]:
+    """Classic EPnP (Lepetit et al. 2009) in C++: (N, 3) m, (N, 2) px, K (3, 3) -> R (3, 3), t (3,).
+
+    The same algorithm as ``cv2.solvePnP(..., flags=cv2.SOLVEPNP_EPNP)``; used for initialisation.
+    Raises ValueError for N < 4, non-finite input or a degenerate configuration.
+    """
+    R, t = _mvpnp.epnp(object_points, points, K)
+    return R, t
+
+
+def p3p4(object_points, points, K) -> tuple[np.ndarray, np.ndarray]:
+    """Classic PnP on exactly 4 points in C++: (4, 3) m, (4, 2) px, K (3, 3) -> R (3, 3), t (3,).
+
+    P3P (Grunert's quartic) on each triple of points, disambiguated by the reprojection error on all
+    four: the "lowest_variance" initialisation. (EPnP is unreliable with only 4 points.)
+    Raises ValueError for bad shapes, non-finite input or when no solution exists.
+    """
+    R, t = _mvpnp.p3p4(object_points, points, K)
+    return R, t
