@@ -350,8 +350,18 @@ int P3P(const Vector3d P[3], const Vector3d f[3], Matrix3d Rs[4], Vector3d ts[4]
     const double q = 1 + v * v - 2 * v * cb;
     if (!(q > 0.0) || !(u > 0.0) || !(v > 0.0)) continue;
     const double s1 = std::sqrt(b2 / q), s2 = u * s1, s3 = v * s1;
-    std::vector<Vector3d> src = {P[0], P[1], P[2]}, dst = {s1 * f[0], s2 * f[1], s3 * f[2]};
-    Kabsch(src, dst, &Rs[k], &ts[k]);
+    const Vector3d Q[3] = {s1 * f[0], s2 * f[1], s3 * f[2]};
+    // The two triangles are congruent: align orthonormal frames built on them (cheaper than an SVD).
+    const auto frame = [](const Vector3d* p) {
+      Matrix3d F;
+      const Vector3d e1 = (p[1] - p[0]).normalized();
+      const Vector3d d = p[2] - p[0];
+      const Vector3d e2 = (d - d.dot(e1) * e1).normalized();
+      F << e1, e2, e1.cross(e2);
+      return F;
+    };
+    Rs[k] = frame(Q) * frame(P).transpose();
+    ts[k] = Q[0] - Rs[k] * P[0];
     if (Rs[k].allFinite() && ts[k].allFinite()) ++k;
   }
   return k;
