@@ -198,6 +198,13 @@ def test_same_seed_same_bytes_other_seed_differs(dataset, tmp_path):
         (dataset / "heart_0/texture_3_pose_0/000000_L.png").read_bytes()
 
 
+def test_workers_do_not_change_the_output(dataset, tmp_path):
+    generate(tmp_path, ["mug_0"], [0], poses=1, frames=FRAMES, seed=3, progress=False, workers=2)
+    for p in sorted((tmp_path / "mug_0").rglob("*")):
+        if p.is_file():
+            assert p.read_bytes() == (dataset / p.relative_to(tmp_path)).read_bytes(), p
+
+
 def test_resume_skips_finished_frames(tmp_path):
     rep = generate(tmp_path, ["mug_0"], [1], poses=1, frames=3, progress=False, antialias=1)
     assert (rep.written, rep.skipped) == (3, 0)

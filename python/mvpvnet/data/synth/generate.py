@@ -25,7 +25,7 @@ from ..tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params
 from .io import atomic_write_bytes, encode_exr_depth, encode_png
 from .objects import OBJECT_NAMES, make_object, tod_obj_text
 from .render import GlassScene, add_sensor_noise, render_view
-from .scenes import camera_for_frame, rng_for, sequence_params
+from .scenes import camera_for_frame, rng_for, sequence_params, texture_pyramid
 
 __all__ = ["TOD_CAMERA", "rig_camera", "StereoFrame", "render_stereo_frame", "frame_files", "generate",
            "GenerateReport"]
@@ -206,7 +206,11 @@ def generate(out, objects=("mug_0",), textures=tuple(range(10)), poses=4, frames
     else:
         import multiprocessing as mp
 
-        pool = mp.get_context("spawn").Pool(int(workers))
+        # fork shares the textures built here; each worker builds its own ray-tracing scenes
+        for t in textures:
+            texture_pyramid(t, int(seed))
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        pool = mp.get_context(method).Pool(int(workers), initializer=_scene.cache_clear)
         results = pool.imap(_write_frame, jobs, chunksize=max(1, min(8, len(jobs) // (4 * int(workers)) or 1)))
     try:
         for wrote in results:

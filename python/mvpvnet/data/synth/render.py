@@ -121,11 +121,11 @@ class GlassScene:
         tex = texture_pyramid(int(texture_id), int(texture_seed))
         # all mip levels side by side, each with a one-pixel wrapped border, for two remaps per lookup
         padded = [cv2.copyMakeBorder(t, 1, 1, 1, 1, cv2.BORDER_WRAP) for t in tex]
-        self.tex_sizes = np.array([t.shape[0] for t in tex])
-        self.tex_offsets = np.concatenate([[0], np.cumsum([q.shape[1] for q in padded])[:-1]])
+        self.tex_sizes = np.array([t.shape[0] for t in tex], np.float32)
+        self.tex_offsets = np.concatenate([[0], np.cumsum([q.shape[1] for q in padded])[:-1]]).astype(np.float32)
         self.tex_atlas = np.zeros((padded[0].shape[0], sum(q.shape[1] for q in padded), 3), np.float32)
         for q, off in zip(padded, self.tex_offsets):
-            self.tex_atlas[:q.shape[0], off:off + q.shape[1]] = q
+            self.tex_atlas[:q.shape[0], int(off):int(off) + q.shape[1]] = q
         self.env = seq.environment
         self.max_bounces = int(max_bounces)
         self.sphere_c = self.mesh.bounding_sphere.primitive.center
@@ -143,7 +143,7 @@ class GlassScene:
         mx[:n], my[:n] = x, y
         border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
         out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
-        return out.reshape(rows * cols, -1)[:n].astype(np.float64)
+        return out.reshape(rows * cols, -1)[:n]
 
     def environment(self, d: np.ndarray) -> np.ndarray:
         h, w = self.env.shape[:2]
@@ -156,7 +156,7 @@ class GlassScene:
     def _texture(self, p: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
         """Trilinear (mip) texture lookup at table points p (N,3) for pixel footprints (N,) m."""
         texel = TEXTURE_TILE_M / self.tex_sizes[0]
-        lod = np.clip(np.log2(np.maximum(footprint_m / texel, 1e-6)), 0, len(self.tex_sizes) - 1.001)
+        lod = np.clip(np.log2(np.maximum(footprint_m / np.float32(texel), 1e-6)), 0, len(self.tex_sizes) - 1.001)
         lo = np.floor(lod).astype(np.int64)
         frac = (lod - lo)[:, None]
         u, v = p[:, 0] / TEXTURE_TILE_M, -p[:, 1] / TEXTURE_TILE_M  # rows along -y: reads unmirrored
@@ -197,18 +197,19 @@ class GlassScene:
         if (~down).any():
             col[~down] = self.environment(d[~down])
         if down.any():
-            od, dd = o[down], d[down]
+            # float32 is ample for shading (and twice as fast on the full-frame background)
+            od, dd = o[down].astype(np.float32), d[down].astype(np.float32)
             t = -od[:, 2] / dd[:, 2]
             p = od + t[:, None] * dd
-            foot = (path_m[down] + t) * pixel_rad / np.sqrt(np.abs(dd[:, 2]))
+            foot = (path_m[down].astype(np.float32) + t) * np.float32(pixel_rad) / np.sqrt(np.abs(dd[:, 2]))
             albedo = self._texture(p, foot)
             lt = self.seq.lighting
-            L = lt.position_w - p
+            L = lt.position_w.astype(np.float32) - p
             r2 = np.einsum("ij,ij->i", L, L)
             diffuse = lt.intensity * np.maximum(L[:, 2], 0) / np.sqrt(r2) / r2
             if shadows:
                 diffuse = diffuse * self._shadow(p)
-            shade = lt.ambient + diffuse[:, None] * lt.color[None]
+            shade = np.float32(lt.ambient) + diffuse[:, None] * lt.color[None].astype(np.float32)
             col[down] = albedo * shade
         return col
 
