@@ -1,5 +1,5 @@
 # make demo: a few minutes on a laptop-class CPU. Synthesises (once, cached under data/demo) a small
-# stereo set of one object over three procedural textures at 1/4 of TOD's resolution (320x180),
+# stereo set of one object over three procedural textures at half TOD's resolution (640x360),
 # trains the MONO network on textures 0-1 and evaluates it on the held-out texture 2 twice: as
 # Mono-18 (left view + PnP) and as Parallel-18 (the same weights on each view + the stereo PnP).
 name: demo
@@ -9,7 +9,7 @@ model:
   backbone: resnet18
   num_keypoints: 9
 data:
-  root: data/demo
+  root: data/demo_s050
   object: mug_0
   test_texture: 2
   val_fraction: 0.15
@@ -35,6 +35,7 @@ augment:
   rotation_deg: 15.0
   blur_p: 0.2
   background_p: 0.5
+  crop_px: [128, 160]   # object-centred crops: 4.5x fewer pixels per step than whole 640x360 images
 eval:
   priors: true
   modes: [mono, parallel]
@@ -44,4 +45,4 @@ synth:
   textures: [0, 1, 2]
   poses: 2
   frames: 30
-  scale: 0.25
+  scale: 0.5

@@ -109,3 +109,16 @@ def test_bad_shapes_raise():
         warp_views(images, masks, kp[0], similarity_matrix(1, 0, (0, 0)))
     with pytest.raises(ValueError, match="masks"):
         apply_augmentation(images, masks[:, :5], kp, AugmentParams(1, 0, 1, 1, 1, 0, 0, -1, 0))
+
+
+def test_object_crop_keeps_keypoints_on_the_object_and_rows_aligned():
+    from mvpvnet.augment import object_crop
+    images, masks, kp = _disc_views([(100, 60), (80, 60)])
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        out = object_crop(images, masks, kp, (32, 48), rng)
+        assert out.images.shape == (2, 32, 48, 3) and out.masks.shape == (2, 32, 48)
+        for v in range(2):
+            ys, xs = np.nonzero(out.masks[v])
+            assert np.linalg.norm([xs.mean() - out.keypoints_px[v, 0, 0], ys.mean() - out.keypoints_px[v, 0, 1]]) < 0.5
+        assert out.keypoints_px[0, 0, 1] == out.keypoints_px[1, 0, 1]  # same rows in both views

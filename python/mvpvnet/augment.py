@@ -21,7 +21,7 @@ import numpy as np
 
 __all__ = ["AugmentParams", "AugmentedViews", "sample_params", "apply_augmentation", "similarity_matrix",
            "warp_views", "color_jitter", "gaussian_blur", "replace_background", "procedural_background",
-           "BackgroundBank", "Augmenter"]
+           "BackgroundBank", "Augmenter", "object_crop"]
 
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -149,6 +149,7 @@ class BackgroundBank:
         self.images: list[np.ndarray] = []
         self.procedural_count = 0
         self._seed = int(seed)
+        self._procedural: dict = {}  # (index, h, w) -> image, generated once
         if folder is not None:
             folder = Path(folder)
             if not folder.is_dir():
@@ -172,8 +173,13 @@ class BackgroundBank:
             raise ValueError(f"index must be in [0, {len(self)}), got {index}")
         if index >= len(self.images):
             # procedural images are generated on demand from their own seed: same index, same image
-            g = np.random.default_rng((self._seed, index))
-            return procedural_background(g, height, width)
+            key = (index, height, width)
+            if key not in self._procedural:
+                if len(self._procedural) >= 256:  # stereo shifts vary the width: keep memory bounded
+                    self._procedural.clear()
+                g = np.random.default_rng((self._seed, index))
+                self._procedural[key] = procedural_background(g, height, width)
+            return self._procedural[key]
         src = self.images[index]
         sh, sw = src.shape[:2]
         zoom = max(height / sh, width / sw) * rng.uniform(1.0, 1.6)
@@ -254,6 +260,37 @@ def apply_augmentation(images: np.ndarray, masks: np.ndarray, keypoints_px: np.n
     return AugmentedViews(images, masks, np.asarray(keypoints_px, np.float64))
 
 
+def object_crop(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, crop_hw: Sequence[int],
+                rng: np.random.Generator, position: Sequence[float] = (0.2, 0.8)) -> AugmentedViews:
+    """Random (h, w) window holding each view's object centre at a uniform position inside it
+    (``position``: range of the centre's relative place in the window along each axis).
+
+    The window's row offset is shared by all views (a rectified pair stays row-aligned); each view's
+    column offset follows its own object (a horizontal shift, i.e. another principal point). Windows
+    reaching past the image are padded by edge replication (masks with 0). Keypoints move with the window.
+    """
+    images, masks, keypoints_px = _check_views(images, masks, keypoints_px)
+    V, H, W = masks.shape
+    h, w = int(crop_hw[0]), int(crop_hw[1])
+    centres = []
+    for v in range(V):
+        ys, xs = np.nonzero(masks[v])
+        centres.append((xs.mean(), ys.mean()) if len(xs) else (W / 2.0, H / 2.0))
+    fy = rng.uniform(*position)
+    y0 = int(round(np.mean([c[1] for c in centres]) - fy * h))
+    out_i = np.empty((V, h, w, 3), np.uint8)
+    out_m = np.zeros((V, h, w), bool)
+    kp = keypoints_px.copy()
+    for v in range(V):
+        x0 = int(round(centres[v][0] - rng.uniform(*position) * w))
+        A = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]])
+        out_i[v] = cv2.warpAffine(images[v], A, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        out_m[v] = cv2.warpAffine(masks[v].astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+        kp[v] = keypoints_px[v] - np.array([x0, y0], np.float64)
+    return AugmentedViews(out_i, out_m, kp)
+
+
 class Augmenter:
     """Callable bundle of the config section, the background bank and the rotation rule.
 
@@ -269,10 +306,19 @@ class Augmenter:
     def __call__(self, images, masks, keypoints_px, rng: np.random.Generator, center_px=None,
                  max_background_shift_px: float = 0.0) -> AugmentedViews:
         n_bg = 0 if self.backgrounds is None else len(self.backgrounds)
+        crop = self.cfg.get("crop_px")
+        if crop is not None:
+            # cut a window 1.6x the crop around the object first: the rest of the work is on few pixels
+            pre = (int(math.ceil(1.6 * crop[0])), int(math.ceil(1.6 * crop[1])))
+            images, masks, keypoints_px = object_crop(images, masks, keypoints_px, pre, rng, (0.5, 0.5))
+            center_px = ((pre[1] - 1) / 2.0, (pre[0] - 1) / 2.0)
         params = sample_params(rng, self.cfg, allow_rotation=self.allow_rotation, num_backgrounds=n_bg,
                                max_background_shift_px=max_background_shift_px)
-        return apply_augmentation(images, masks, keypoints_px, params, center_px=center_px,
-                                  backgrounds=self.backgrounds, rng=rng)
+        out = apply_augmentation(images, masks, keypoints_px, params, center_px=center_px,
+                                 backgrounds=self.backgrounds, rng=rng)
+        if crop is not None:
+            out = object_crop(out.images, out.masks, out.keypoints_px, crop, rng)
+        return out
 
 
 def _check_views(images, masks, keypoints_px):

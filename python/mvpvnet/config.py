@@ -79,6 +79,8 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "augment.rotation_deg": (_NUM, 30.0, "max rotation about the optical axis (mono/parallel only)"),
     "augment.background_p": (_NUM, 0.5, "probability of replacing the background"),
     "augment.background_dir": ((str, _NONE), None, "folder of background images; null = procedural + skimage.data"),
+    "augment.crop_px": ((list, _NONE), None, "train on random [height, width] crops that hold the object "
+                                               "(null = whole images, the thesis's protocol)"),
     # evaluation
     "eval.priors": ((bool,), True, "single-object priors of thesis §3.4"),
     "eval.modes": ((list,), [], "systems to evaluate the weights as; [] = the trained system"),
@@ -180,6 +182,10 @@ def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
         v = flat.get(key)
         if v is not None and (len(v) != 2 or not all(isinstance(x, _NUM) for x in v) or v[0] > v[1] or v[0] <= 0):
             raise ConfigError(f"config key {key!r} ({source}) must be [low, high] with 0 < low <= high, got {v!r}")
+    crop = flat.get("augment.crop_px")
+    if crop is not None and (len(crop) != 2 or not all(isinstance(x, int) and x >= 16 for x in crop)):
+        raise ConfigError(f"config key 'augment.crop_px' ({source}) must be null or [height, width] ints >= 16, "
+                          f"got {crop!r}")
     for key in ("augment.blur_p", "augment.background_p"):
         v = flat.get(key)
         if v is not None and not 0.0 <= v <= 1.0:

@@ -152,7 +152,7 @@ class ViewSampleSet(Dataset):
         if self.augmenter is not None:
             rng = np.random.default_rng((self.seed, self.epoch, j))
             fb = K[0, 0] * baseline
-            # a background plane 1-3 m behind the rig: disparity fb / Z
+            # the replaced background is a plane at least 1 m away: disparity up to f*b / 1 m
             out = self.augmenter(imgs, masks, kps, rng, center_px=(K[0, 2], K[1, 2]),
                                  max_background_shift_px=fb / 1.0 if self.views == 2 else 0.0)
             imgs, masks, kps = out
@@ -340,6 +340,8 @@ class Trainer:
         train_set = ViewSampleSet(self.dataset, self.train_idx, cfg["system"], augment_cfg=cfg["augment"],
                                   image_scale=cfg["data"]["image_scale"], seed=cfg["seed"], cache=cfg["data"]["cache"])
         _, _, _, K0, baseline0 = train_set.load_views(0)
+        # fp16 needs loss scaling; bf16 and fp32 do not (the scaler is then a no-op)
+        scaler = torch.amp.GradScaler(self.device.type, enabled=self.autocast_dtype == torch.float16)
         start_epoch, skip_batches, step = 0, 0, 0
         best_score, best_epoch, history = -math.inf, -1, []
         min_mask = None
@@ -352,6 +354,8 @@ class Trainer:
             net.load_state_dict(ck["model_state"])
             opt.load_state_dict(ck["optimizer_state"])
             sched.load_state_dict(ck["scheduler_state"])
+            if ck.get("scaler_state"):
+                scaler.load_state_dict(ck["scaler_state"])
             _set_rng_state(ck["rng_state"])
             start_epoch, skip_batches, step = ck["epoch"], ck["batch_in_epoch"], ck["global_step"]
             best_score, best_epoch, history = ck["best_score"], ck["best_epoch"], ck["history"]
@@ -364,7 +368,7 @@ class Trainer:
         logger = _Logger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and step > 0)
         t0 = time.time()
         stop = False
-        epoch = start_epoch
+        epochs_done = start_epoch
         mask_min_seen = min_mask
         try:
             for epoch in range(start_epoch, t["epochs"]):
@@ -386,10 +390,12 @@ class Trainer:
                     from .losses import pvnet_loss
                     loss = pvnet_loss(out, mask, kp)
                     opt.zero_grad(set_to_none=True)
-                    loss.total.backward()
+                    scaler.scale(loss.total).backward()
                     if t["grad_clip"] is not None:
+                        scaler.unscale_(opt)
                         torch.nn.utils.clip_grad_norm_(net.parameters(), t["grad_clip"])
-                    opt.step()
+                    scaler.step(opt)
+                    scaler.update()
                     step += 1
                     batch_in_epoch += 1
                     lt, ls, lv = (float(x.detach()) for x in loss)
@@ -403,6 +409,7 @@ class Trainer:
                 epoch_done = batch_in_epoch >= _n_batches(train_set, t, self.world)
                 if epoch_done:
                     sched.step()
+                    epochs_done = epoch + 1
                 minutes = (time.time() - t0 + elapsed_before) / 60
                 if t["max_minutes"] is not None and minutes >= t["max_minutes"]:
                     stop = True
@@ -412,7 +419,7 @@ class Trainer:
                 state_epoch, state_batch = (epoch + 1, 0) if epoch_done else (epoch, batch_in_epoch)
                 ck = None
                 if self.is_main:
-                    ck = self._checkpoint(net, opt, sched, K0, baseline0, mask_min_all, state_epoch, state_batch, step,
+                    ck = self._checkpoint(net, opt, sched, scaler, K0, baseline0, mask_min_all, state_epoch, state_batch, step,
                                           best_score, best_epoch, history, time.time() - t0 + elapsed_before)
                     if validate_now and self.val_idx:
                         metrics = self._validate(net, ck)
@@ -437,9 +444,9 @@ class Trainer:
         if not best_path.exists() and self.is_main:
             raise RuntimeError(f"training of {self.run_dir} ended before any checkpoint was written")
         return TrainResult(self.run_dir, self.test_texture, best_path, last_path, best_score, best_epoch,
-                           epoch + 1, step, time.time() - t0 + elapsed_before, history)
+                           epochs_done, step, time.time() - t0 + elapsed_before, history)
 
-    def _checkpoint(self, net, opt, sched, K, baseline, min_mask, epoch, batch_in_epoch, step, best_score,
+    def _checkpoint(self, net, opt, sched, scaler, K, baseline, min_mask, epoch, batch_in_epoch, step, best_score,
                     best_epoch, history, seconds) -> dict:
         return {
             "model_config": dict(net.config),
@@ -456,6 +463,7 @@ class Trainer:
             "diameter_m": float(getattr(self.dataset, "diameter_m", float("nan"))),
             "optimizer_state": opt.state_dict(),
             "scheduler_state": sched.state_dict(),
+            "scaler_state": scaler.state_dict() if scaler.is_enabled() else None,
             "rng_state": _rng_state(),
             "epoch": int(epoch),
             "batch_in_epoch": int(batch_in_epoch),
