@@ -82,6 +82,40 @@ def test_fresnel_and_snell():
     assert not refract(d, n, 1.5, 1.0)[3][0]
 
 
+def test_embree_first_hits_match_the_numpy_twin():
+    from mvpvnet.data.synth.render import _Intersector, has_embree
+
+    if not has_embree():
+        pytest.skip("embreex not installed")
+    mesh = make_object("mug_3").mesh
+    rng = np.random.default_rng(0)
+    origins = rng.normal(0, 0.02, (400, 3)) + np.array([0.0, -0.3, 0.05])
+    target = rng.uniform(mesh.bounds[0], mesh.bounds[1], (400, 3))
+    dirs = (target - origins) / np.linalg.norm(target - origins, axis=1, keepdims=True)
+    fast = _Intersector(mesh, use_embree=True).first_hit(origins, dirs)
+    slow = _Intersector(mesh, use_embree=False).first_hit(origins, dirs)
+    hit = slow[0] >= 0
+    assert hit.sum() > 100 and np.mean((fast[0] >= 0) == hit) > 0.99
+    both = hit & (fast[0] >= 0)
+    assert np.mean(fast[0][both] == slow[0][both]) > 0.98
+    np.testing.assert_allclose(fast[1][both], slow[1][both], atol=1e-6)
+
+
+def test_render_without_embree_matches(monkeypatch):
+    from mvpvnet.data.synth import render as render_mod
+
+    fast = render_stereo_frame("ball_0", 2, 0, 0, scale=0.125, antialias=1)
+    monkeypatch.setattr(render_mod, "has_embree", lambda: False)
+    import importlib
+
+    gen_mod = importlib.import_module("mvpvnet.data.synth.generate")
+    gen_mod._scene.cache_clear()
+    slow = render_stereo_frame("ball_0", 2, 0, 0, scale=0.125, antialias=1)
+    gen_mod._scene.cache_clear()
+    assert np.mean(fast.mask_left == slow.mask_left) > 0.995
+    assert np.mean(np.abs(fast.left.astype(int) - slow.left.astype(int)) <= 2) > 0.98
+
+
 # ------------------------------------------------------------------ layout and labels
 
 
