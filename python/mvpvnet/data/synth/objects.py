@@ -112,9 +112,9 @@ class SynthObject:
     @property
     def diameter_m(self) -> float:
         """Largest distance between two vertices of the procedural mesh (m)."""
-        v = self.mesh.convex_hull.vertices
-        d = np.linalg.norm(v[:, None] - v[None], axis=-1)
-        return float(d.max())
+        from scipy.spatial.distance import pdist
+
+        return float(pdist(self.mesh.convex_hull.vertices).max())
 
 
 # ----------------------------------------------------------------------------- mesh building
