@@ -474,40 +474,219 @@ struct ReprojectionResidual {
 
 using ReprojectionCost = ceres::AutoDiffCostFunction<ReprojectionResidual, 2, 3, 3>;
 
-// All observations in one residual block: the rotation is built once per evaluation instead of
-// once per keypoint. Only valid without a robust loss (Ceres applies a loss per block).
-struct AllResiduals {
-  const Observation* obs;
-  int n_obs;
-  template <typename T>
-  bool operator()(const T* aa, const T* t, T* res) const {
-    T R[9];
-    ceres::AngleAxisToRotationMatrix(aa, ceres::RowMajorAdapter3x3(R));
-    for (int k = 0; k < n_obs; ++k) {
-      const Observation& o = obs[k];
-      T p[3];
-      for (int r = 0; r < 3; ++r) p[r] = R[3 * r] * o.X[0] + R[3 * r + 1] * o.X[1] + R[3 * r + 2] * o.X[2] + t[r];
-      T q[3];
-      if (o.identity_view) {
-        q[0] = p[0];
-        q[1] = p[1];
-        q[2] = p[2];
-      } else {
-        for (int r = 0; r < 3; ++r)
-          q[r] = o.Rv[3 * r] * p[0] + o.Rv[3 * r + 1] * p[1] + o.Rv[3 * r + 2] * p[2] + o.tv[r];
+// ---------------------------------------------------------------- no robust loss: a fixed-size LM
+// Without a robust loss the problem is a plain 6-parameter least-squares problem. Building a
+// ceres::Problem for it costs more than solving it, so it is minimised here by Ceres' own
+// Levenberg-Marquardt trust-region loop (TrustRegionMinimizer + LevenbergMarquardtStrategy with
+// Ceres' default options: Jacobi scaling, radius 1e4, diagonal clamped to [1e-6, 1e32],
+// min_relative_decrease 1e-3, at most 5 consecutive invalid steps) on the 6x6 normal equations
+// (what DENSE_NORMAL_CHOLESKY solves), with the analytic Jacobian of the projection. The same
+// parameters (angle-axis, translation), tolerances, termination rules and step counts as the
+// Ceres solve it replaces; no heap allocation.
+struct LmObs {
+  double X[3];   // model point, m
+  double uv[2];  // observed, px
+  double W[4];   // residual weight, row-major 2x2
+};
+
+struct LmView {
+  Matrix3d R;    // camera_v <- reference
+  Vector3d t;
+  double K[5];   // fx, skew, cx, fy, cy
+  int begin, end;  // its observations
+};
+
+using Mat6 = Eigen::Matrix<double, 6, 6>;
+using Vec6 = Eigen::Matrix<double, 6, 1>;
+
+struct PoseProblem {
+  const LmObs* obs;
+  const LmView* views;
+  int n_views;
+
+  // 0.5 * sum |W r|^2; false when a point is not in front of its camera (as the Ceres residual).
+  bool Cost(const double* x, double* cost) const {
+    double Rr[9];
+    ceres::AngleAxisToRotationMatrix(x, ceres::RowMajorAdapter3x3(Rr));
+    const Matrix3d R = Eigen::Map<const RowMat3>(Rr);
+    const Vector3d t(x[3], x[4], x[5]);
+    double c = 0.0;
+    for (int v = 0; v < n_views; ++v) {
+      const LmView& view = views[v];
+      const Matrix3d M = view.R * R;
+      const Vector3d cv = view.R * t + view.t;
+      const double* K = view.K;
+      for (int k = view.begin; k < view.end; ++k) {
+        const LmObs& o = obs[k];
+        const Vector3d q = M * Eigen::Map<const Vector3d>(o.X) + cv;
+        if (!(q(2) > kMinDepth)) return false;
+        const double iz = 1.0 / q(2);
+        const double xn = q(0) * iz, yn = q(1) * iz;
+        const double r0 = K[0] * xn + K[1] * yn + (K[2] - o.uv[0]);
+        const double r1 = K[3] * yn + (K[4] - o.uv[1]);
+        const double e0 = o.W[0] * r0 + o.W[1] * r1, e1 = o.W[2] * r0 + o.W[3] * r1;
+        c += e0 * e0 + e1 * e1;
       }
-      if (!(q[2] > T(kMinDepth))) return false;
-      const T iz = 1.0 / q[2];
-      const T x = q[0] * iz, y = q[1] * iz;
-      const T r0 = o.K[0] * x + o.K[1] * y + (o.K[2] - o.uv[0]);
-      const T r1 = o.K[3] * y + (o.K[4] - o.uv[1]);
-      res[2 * k] = o.W[0] * r0 + o.W[1] * r1;
-      res[2 * k + 1] = o.W[2] * r0 + o.W[3] * r1;
     }
+    *cost = 0.5 * c;
+    return true;
+  }
+
+  // Cost, J^T J and J^T f at x (J: Jacobian of the weighted residuals w.r.t. x).
+  bool Linearize(const double* x, double* cost, Mat6* H, Vec6* g) const {
+    using Jet3 = ceres::Jet<double, 3>;
+    const Jet3 aa[3] = {Jet3(x[0], 0), Jet3(x[1], 1), Jet3(x[2], 2)};
+    Jet3 Rj[9];
+    ceres::AngleAxisToRotationMatrix(aa, ceres::RowMajorAdapter3x3(Rj));
+    Matrix3d R, dR[3];
+    for (int i = 0; i < 9; ++i) {
+      R(i / 3, i % 3) = Rj[i].a;
+      for (int k = 0; k < 3; ++k) dR[k](i / 3, i % 3) = Rj[i].v[k];
+    }
+    const Vector3d t(x[3], x[4], x[5]);
+    Mat6 Hs = Mat6::Zero();
+    Vec6 gs = Vec6::Zero();
+    double c = 0.0;
+    for (int v = 0; v < n_views; ++v) {
+      const LmView& view = views[v];
+      const Matrix3d M = view.R * R;
+      const Matrix3d dM0 = view.R * dR[0], dM1 = view.R * dR[1], dM2 = view.R * dR[2];
+      const Vector3d cv = view.R * t + view.t;
+      const double* K = view.K;
+      for (int k = view.begin; k < view.end; ++k) {
+        const LmObs& o = obs[k];
+        const Eigen::Map<const Vector3d> X(o.X);
+        const Vector3d q = M * X + cv;
+        if (!(q(2) > kMinDepth)) return false;
+        const double iz = 1.0 / q(2);
+        const double xn = q(0) * iz, yn = q(1) * iz;
+        const double r0 = K[0] * xn + K[1] * yn + (K[2] - o.uv[0]);
+        const double r1 = K[3] * yn + (K[4] - o.uv[1]);
+        const Eigen::Vector2d e(o.W[0] * r0 + o.W[1] * r1, o.W[2] * r0 + o.W[3] * r1);
+        c += e.squaredNorm();
+        // d(r0, r1)/dq, then through the weight: A = W dr/dq (2x3).
+        Eigen::Matrix<double, 2, 3> D;
+        D << K[0] * iz, K[1] * iz, -(K[0] * xn + K[1] * yn) * iz, 0.0, K[3] * iz, -K[3] * yn * iz;
+        Eigen::Matrix2d Wm;
+        Wm << o.W[0], o.W[1], o.W[2], o.W[3];
+        const Eigen::Matrix<double, 2, 3> A = Wm * D;
+        Eigen::Matrix<double, 3, 6> dq;
+        dq.col(0) = dM0 * X;
+        dq.col(1) = dM1 * X;
+        dq.col(2) = dM2 * X;
+        dq.rightCols<3>() = view.R;
+        const Eigen::Matrix<double, 2, 6> J = A * dq;
+        Hs.noalias() += J.transpose() * J;
+        gs.noalias() += J.transpose() * e;
+      }
+    }
+    *cost = 0.5 * c;
+    *H = Hs;
+    *g = gs;
     return true;
   }
 };
-using AllResidualsCost = ceres::AutoDiffCostFunction<AllResiduals, ceres::DYNAMIC, 3, 3>;
+
+struct LmSummary {
+  int steps = 0;           // Ceres' num_successful_steps + num_unsuccessful_steps
+  bool converged = false;  // Ceres' termination_type == CONVERGENCE
+  double cost = std::numeric_limits<double>::quiet_NaN();  // at the returned x
+};
+
+LmSummary MinimizeLm(const PoseProblem& p, double x[6], int max_iterations) {
+  constexpr double kFunctionTolerance = 1e-10, kParameterTolerance = 1e-10, kGradientTolerance = 1e-12;
+  constexpr double kMinDiagonal = 1e-6, kMaxDiagonal = 1e32, kMaxRadius = 1e16, kMinRadius = 1e-32;
+  constexpr double kMinRelativeDecrease = 1e-3;
+  constexpr int kMaxConsecutiveInvalidSteps = 5;
+  LmSummary s;
+  Eigen::Map<Vec6> xv(x);
+  double cost;
+  Mat6 H;
+  Vec6 g;
+  if (!p.Linearize(x, &cost, &H, &g)) return s;  // Ceres: FAILURE before any step
+  // Jacobi scaling, fixed at iteration 0: the scaled Jacobian is J diag(scale).
+  const Vec6 scale = (1.0 + H.diagonal().array().sqrt()).inverse().matrix();
+  double radius = 1e4, decrease_factor = 2.0;
+  bool reuse_diagonal = false;
+  Vec6 diagonal;
+  double x_norm = -1.0;  // as Ceres: unknown until the first accepted step
+  int invalid_steps = 0;
+  int iteration = 0;
+  bool successful = true;  // iteration 0 counts as a successful step
+  while (true) {
+    // FinalizeIterationAndCheckIfMinimizerCanContinue
+    ++s.steps;
+    if (iteration >= max_iterations) break;  // NO_CONVERGENCE
+    if (successful && g.lpNorm<Eigen::Infinity>() <= kGradientTolerance) {
+      s.converged = true;
+      break;
+    }
+    if (radius <= kMinRadius) {
+      s.converged = true;
+      break;
+    }
+    ++iteration;
+    successful = false;
+    // ComputeTrustRegionStep on the scaled normal equations.
+    const Mat6 Hs = scale.asDiagonal() * H * scale.asDiagonal();
+    const Vec6 gs = scale.cwiseProduct(g);
+    if (!reuse_diagonal) diagonal = Hs.diagonal().cwiseMax(kMinDiagonal).cwiseMin(kMaxDiagonal);
+    Mat6 A = Hs;
+    A.diagonal() += diagonal / radius;
+    Eigen::LLT<Mat6> llt(A);
+    Vec6 step;
+    bool valid = false;
+    double model_cost_change = 0.0;
+    if (llt.info() == Eigen::Success) {
+      step = -llt.solve(gs);
+      if (step.allFinite()) {
+        model_cost_change = -(step.dot(gs) + 0.5 * step.dot(Hs * step));
+        valid = model_cost_change > 0.0;
+      }
+    }
+    reuse_diagonal = true;
+    if (!valid) {  // HandleInvalidStep
+      if (++invalid_steps >= kMaxConsecutiveInvalidSteps) {  // FAILURE
+        s.cost = cost;
+        return s;
+      }
+      radius /= decrease_factor;
+      decrease_factor *= 2.0;
+      continue;
+    }
+    invalid_steps = 0;
+    const Vec6 delta = step.cwiseProduct(scale);
+    const Vec6 candidate = xv + delta;
+    double candidate_cost;
+    if (!p.Cost(candidate.data(), &candidate_cost)) candidate_cost = std::numeric_limits<double>::max();
+    if (delta.norm() <= kParameterTolerance * (x_norm + kParameterTolerance)) {
+      s.converged = true;
+      break;
+    }
+    if (std::abs(cost - candidate_cost) <= kFunctionTolerance * cost) {
+      s.converged = true;
+      break;
+    }
+    const double quality = candidate_cost >= std::numeric_limits<double>::max()
+                               ? std::numeric_limits<double>::lowest()
+                               : (cost - candidate_cost) / model_cost_change;
+    if (quality > kMinRelativeDecrease) {  // HandleSuccessfulStep
+      xv = candidate;
+      x_norm = xv.norm();
+      if (!p.Linearize(x, &cost, &H, &g)) return s;  // cannot happen: the cost was just evaluated
+      radius = std::min(kMaxRadius, radius / std::max(1.0 / 3.0, 1.0 - std::pow(2.0 * quality - 1.0, 3)));
+      decrease_factor = 2.0;
+      reuse_diagonal = false;
+      successful = true;
+    } else {  // HandleUnsuccessfulStep
+      radius /= decrease_factor;
+      decrease_factor *= 2.0;
+    }
+  }
+  s.cost = cost;
+  return s;
+}
+
 
 // Per-thread pool of observations and their cost functions, reused across solves.
 struct Slot {
@@ -518,7 +697,8 @@ struct Slot {
 
 struct ThreadResources {
   std::vector<std::unique_ptr<Slot>> slots;
-  std::vector<Observation> obs;  // contiguous copy for the one-block residual
+  std::vector<LmObs> lm_obs;
+  std::vector<LmView> lm_views;
   std::unique_ptr<ceres::Context> context{ceres::Context::Create()};
   Slot* Get(size_t i) {
     while (slots.size() <= i) slots.emplace_back(new Slot());
@@ -822,81 +1002,109 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
     CameraToReference(view, Rc, tc, &R0, &t0);
   }
 
-  // Ceres problem: one residual block per usable (view, keypoint).
-  ThreadResources& tr = Resources();
-  ceres::Problem::Options popts;
-  popts.cost_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
-  popts.loss_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
-  popts.disable_all_safety_checks = true;
-  popts.context = tr.context.get();
-  ceres::Problem problem(popts);
-  std::unique_ptr<ceres::LossFunction> loss;
-  if (o.loss == Loss::kHuber) loss.reset(new ceres::HuberLoss(o.loss_scale));
-  if (o.loss == Loss::kCauchy) loss.reset(new ceres::CauchyLoss(o.loss_scale));
-
   double pose[6];
   ceres::RotationMatrixToAngleAxis(R0.data(), pose);  // Eigen storage is column-major, as Ceres expects
   pose[3] = t0(0);
   pose[4] = t0(1);
   pose[5] = t0(2);
-  size_t k = 0;
-  for (int v = 0; v < V; ++v) {
-    const View& view = views[v];
-    if (view.rejected) continue;
-    const bool identity = view.R == Matrix3d::Identity() && view.t.isZero(0.0);
-    for (size_t j = 0; j < view.valid_idx.size(); ++j) {
-      const int i = view.valid_idx[j];
-      Slot* s = tr.Get(k++);
-      Observation& ob = s->obs;
-      for (int c = 0; c < 3; ++c) ob.X[c] = X[3 * i + c];
-      ob.uv[0] = view.points[2 * i];
-      ob.uv[1] = view.points[2 * i + 1];
-      const Eigen::Matrix2d& W = view.W[j];
-      ob.W[0] = W(0, 0);
-      ob.W[1] = W(0, 1);
-      ob.W[2] = W(1, 0);
-      ob.W[3] = W(1, 1);
-      for (int r = 0; r < 3; ++r) {
-        for (int c = 0; c < 3; ++c) ob.Rv[3 * r + c] = view.R(r, c);
-        ob.tv[r] = view.t(r);
+  ThreadResources& tr = Resources();
+  bool minimizer_converged = false;
+  if (o.loss == Loss::kNone) {
+    tr.lm_obs.clear();
+    tr.lm_views.clear();
+    for (int v = 0; v < V; ++v) {
+      const View& view = views[v];
+      if (view.rejected || view.valid_idx.empty()) continue;
+      LmView lv;
+      lv.R = view.R;
+      lv.t = view.t;
+      lv.K[0] = view.K(0, 0);
+      lv.K[1] = view.K(0, 1);
+      lv.K[2] = view.K(0, 2);
+      lv.K[3] = view.K(1, 1);
+      lv.K[4] = view.K(1, 2);
+      lv.begin = static_cast<int>(tr.lm_obs.size());
+      for (size_t j = 0; j < view.valid_idx.size(); ++j) {
+        const int i = view.valid_idx[j];
+        LmObs ob;
+        for (int c = 0; c < 3; ++c) ob.X[c] = X[3 * i + c];
+        ob.uv[0] = view.points[2 * i];
+        ob.uv[1] = view.points[2 * i + 1];
+        const Eigen::Matrix2d& W = view.W[j];
+        ob.W[0] = W(0, 0);
+        ob.W[1] = W(0, 1);
+        ob.W[2] = W(1, 0);
+        ob.W[3] = W(1, 1);
+        tr.lm_obs.push_back(ob);
       }
-      ob.K[0] = view.K(0, 0);
-      ob.K[1] = view.K(0, 1);
-      ob.K[2] = view.K(0, 2);
-      ob.K[3] = view.K(1, 1);
-      ob.K[4] = view.K(1, 2);
-      ob.identity_view = identity;
-      if (loss) problem.AddResidualBlock(&s->cost, loss.get(), pose, pose + 3);
+      lv.end = static_cast<int>(tr.lm_obs.size());
+      tr.lm_views.push_back(lv);
     }
+    const PoseProblem problem{tr.lm_obs.data(), tr.lm_views.data(), static_cast<int>(tr.lm_views.size())};
+    const LmSummary summary = MinimizeLm(problem, pose, o.max_iterations);
+    res.cost = summary.cost;
+    res.iterations = summary.steps;
+    minimizer_converged = summary.converged;
+  } else {
+    // Robust loss: a ceres::Problem with one residual block (and loss) per usable (view, keypoint).
+    ceres::Problem::Options popts;
+    popts.cost_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
+    popts.loss_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
+    popts.disable_all_safety_checks = true;
+    popts.context = tr.context.get();
+    ceres::Problem problem(popts);
+    std::unique_ptr<ceres::LossFunction> loss;
+    if (o.loss == Loss::kHuber) loss.reset(new ceres::HuberLoss(o.loss_scale));
+    if (o.loss == Loss::kCauchy) loss.reset(new ceres::CauchyLoss(o.loss_scale));
+    size_t k = 0;
+    for (int v = 0; v < V; ++v) {
+      const View& view = views[v];
+      if (view.rejected) continue;
+      const bool identity = view.R == Matrix3d::Identity() && view.t.isZero(0.0);
+      for (size_t j = 0; j < view.valid_idx.size(); ++j) {
+        const int i = view.valid_idx[j];
+        Slot* s = tr.Get(k++);
+        Observation& ob = s->obs;
+        for (int c = 0; c < 3; ++c) ob.X[c] = X[3 * i + c];
+        ob.uv[0] = view.points[2 * i];
+        ob.uv[1] = view.points[2 * i + 1];
+        const Eigen::Matrix2d& W = view.W[j];
+        ob.W[0] = W(0, 0);
+        ob.W[1] = W(0, 1);
+        ob.W[2] = W(1, 0);
+        ob.W[3] = W(1, 1);
+        for (int r = 0; r < 3; ++r) {
+          for (int c = 0; c < 3; ++c) ob.Rv[3 * r + c] = view.R(r, c);
+          ob.tv[r] = view.t(r);
+        }
+        ob.K[0] = view.K(0, 0);
+        ob.K[1] = view.K(0, 1);
+        ob.K[2] = view.K(0, 2);
+        ob.K[3] = view.K(1, 1);
+        ob.K[4] = view.K(1, 2);
+        ob.identity_view = identity;
+        problem.AddResidualBlock(&s->cost, loss.get(), pose, pose + 3);
+      }
+    }
+    ceres::Solver::Options so;
+    so.linear_solver_type = ceres::DENSE_NORMAL_CHOLESKY;
+    so.dense_linear_algebra_library_type = ceres::EIGEN;
+    so.num_threads = 1;
+    so.max_num_iterations = o.max_iterations;
+    so.function_tolerance = 1e-10;
+    so.parameter_tolerance = 1e-10;
+    so.gradient_tolerance = 1e-12;
+    so.logging_type = ceres::SILENT;
+    so.minimizer_progress_to_stdout = false;
+    ceres::Solver::Summary summary;
+    ceres::Solve(so, &problem, &summary);
+    res.cost = summary.final_cost;
+    res.iterations = summary.num_successful_steps + summary.num_unsuccessful_steps;
+    minimizer_converged = summary.termination_type == ceres::CONVERGENCE;
   }
-  // Without a robust loss all residuals share one block (same objective, fewer rotations built).
-  AllResiduals all{nullptr, static_cast<int>(k)};
-  std::unique_ptr<AllResidualsCost> all_cost;
-  if (!loss) {
-    tr.obs.resize(k);
-    for (size_t j = 0; j < k; ++j) tr.obs[j] = tr.slots[j]->obs;
-    all.obs = tr.obs.data();
-    all_cost.reset(new AllResidualsCost(&all, 2 * static_cast<int>(k), ceres::DO_NOT_TAKE_OWNERSHIP));
-    problem.AddResidualBlock(all_cost.get(), nullptr, pose, pose + 3);
-  }
-
-  ceres::Solver::Options so;
-  so.linear_solver_type = ceres::DENSE_NORMAL_CHOLESKY;
-  so.dense_linear_algebra_library_type = ceres::EIGEN;
-  so.num_threads = 1;
-  so.max_num_iterations = o.max_iterations;
-  so.function_tolerance = 1e-10;
-  so.parameter_tolerance = 1e-10;
-  so.gradient_tolerance = 1e-12;
-  so.logging_type = ceres::SILENT;
-  so.minimizer_progress_to_stdout = false;
-  ceres::Solver::Summary summary;
-  ceres::Solve(so, &problem, &summary);
 
   ceres::AngleAxisToRotationMatrix(pose, res.R.data());
   res.t = Vector3d(pose[3], pose[4], pose[5]);
-  res.cost = summary.final_cost;
-  res.iterations = summary.num_successful_steps + summary.num_unsuccessful_steps;
   bool in_front = true;
   res.rms_px.assign(V, std::numeric_limits<double>::quiet_NaN());
   res.views_used.assign(V, 0);
@@ -912,7 +1120,7 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
     }
     if (!view.valid_idx.empty()) res.rms_px[v] = std::sqrt(se / view.valid_idx.size());
   }
-  res.converged = summary.termination_type == ceres::CONVERGENCE && in_front && res.R.allFinite() &&
+  res.converged = minimizer_converged && in_front && res.R.allFinite() &&
                   res.t.allFinite() && std::isfinite(res.cost);
   return res;
 }
