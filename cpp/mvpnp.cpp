@@ -302,17 +302,55 @@ bool EpnpIndexed(const double* X, const double* uv, const std::vector<int>& idx,
 }
 
 // ---------------------------------------------------------------- P3P (Grunert, as in Haralick et al. 1994)
-// Real roots of a4 x^4 + ... + a0 (companion matrix; nearly-real pairs are kept, noise makes them complex).
+// Real roots of a4 x^4 + ... + a0 (Ferrari's closed form in complex arithmetic, then Newton polish;
+// nearly-real pairs are kept, noise makes them complex). Closed form: an eigen-solver of the
+// companion matrix costs about 1 us per quartic, more than the rest of the initialisation.
 int QuarticRoots(const double a[5], double roots[4]) {
   if (!(std::abs(a[0]) > 1e-14 * (std::abs(a[1]) + std::abs(a[2]) + std::abs(a[3]) + std::abs(a[4])))) return 0;
-  Eigen::Matrix4d C = Eigen::Matrix4d::Zero();
-  for (int i = 0; i < 4; ++i) C(0, i) = -a[i + 1] / a[0];
-  C(1, 0) = C(2, 1) = C(3, 2) = 1.0;
-  Eigen::EigenSolver<Eigen::Matrix4d> es(C, false);
-  if (es.info() != Eigen::Success) return 0;
+  using C = std::complex<double>;
+  const double B = a[1] / a[0], Cc = a[2] / a[0], D = a[3] / a[0], E = a[4] / a[0];
+  // Depressed quartic y^4 + p y^2 + q y + r, x = y - B / 4.
+  const double B2 = B * B;
+  const double p = Cc - 3.0 * B2 / 8.0;
+  const double q = D - B * Cc / 2.0 + B2 * B / 8.0;
+  const double r = E - B * D / 4.0 + B2 * Cc / 16.0 - 3.0 * B2 * B2 / 256.0;
+  C y[4];
+  const double scale = 1.0 + std::abs(p) + std::sqrt(std::abs(r));
+  if (std::abs(q) <= 1e-14 * scale * std::sqrt(scale)) {
+    // Biquadratic: y^2 = (-p +- sqrt(p^2 - 4 r)) / 2.
+    const C d = std::sqrt(C(p * p - 4.0 * r));
+    const C z1 = (-p + d) / 2.0, z2 = (-p - d) / 2.0;
+    y[0] = std::sqrt(z1);
+    y[1] = -y[0];
+    y[2] = std::sqrt(z2);
+    y[3] = -y[2];
+  } else {
+    // Resolvent cubic m^3 + p m^2 + (p^2 / 4 - r) m - q^2 / 8 = 0; any root m != 0 will do.
+    const double ca = p, cb = p * p / 4.0 - r, cc = -q * q / 8.0;
+    const double P = cb - ca * ca / 3.0, Q = 2.0 * ca * ca * ca / 27.0 - ca * cb / 3.0 + cc;
+    const C s = std::sqrt(C(Q * Q / 4.0 + P * P * P / 27.0));
+    C u = std::pow(-Q / 2.0 + s, 1.0 / 3.0);
+    if (std::abs(u) < 1e-300) u = std::pow(-Q / 2.0 - s, 1.0 / 3.0);
+    C m = 0.0;
+    const C w(-0.5, std::sqrt(3.0) / 2.0);
+    for (int k = 0; k < 3; ++k) {
+      const C uk = k == 0 ? u : (k == 1 ? u * w : u * w * w);
+      const C mk = (std::abs(uk) > 0.0 ? uk - P / (3.0 * uk) : C(0.0)) - ca / 3.0;
+      if (std::abs(mk) > std::abs(m)) m = mk;
+    }
+    if (!(std::abs(m) > 0.0)) return 0;
+    const C s2 = std::sqrt(2.0 * m);
+    const C h = p / 2.0 + m, g = q / (2.0 * s2);
+    const C d1 = std::sqrt(s2 * s2 - 4.0 * (h + g)), d2 = std::sqrt(s2 * s2 - 4.0 * (h - g));
+    y[0] = (s2 + d1) / 2.0;
+    y[1] = (s2 - d1) / 2.0;
+    y[2] = (-s2 + d2) / 2.0;
+    y[3] = (-s2 - d2) / 2.0;
+  }
   int k = 0;
   for (int i = 0; i < 4; ++i) {
-    const std::complex<double> z = es.eigenvalues()(i);
+    const C z = y[i] - B / 4.0;
+    if (!std::isfinite(z.real()) || !std::isfinite(z.imag())) continue;
     if (std::abs(z.imag()) > 1e-3 * (1.0 + std::abs(z.real()))) continue;
     double x = z.real();
     for (int it = 0; it < 3; ++it) {  // Newton polish
@@ -758,42 +796,45 @@ View MakeView(const ViewData& d, int v, int n, bool has_cov, const Options& o) {
   if (d.points == nullptr) Fail(ArgName(nm, Field::kPoints, v), "missing");
   if (has_cov != (d.cov != nullptr))
     Fail(ArgName(nm, Field::kCov, v), "covariances must be given for every view or for none");
-  const std::string kname = ArgName(nm, Field::kK, v);
-  if (!AllFinite(d.K, 9)) Fail(kname, "must be finite");
+  // Names are built only on failure (they cost a heap allocation each).
+  const auto kname = [&] { return ArgName(nm, Field::kK, v); };
+  if (!AllFinite(d.K, 9)) Fail(kname(), "must be finite");
   view.K = Eigen::Map<const RowMat3>(d.K);
   if (view.K(2, 0) != 0.0 || view.K(2, 1) != 0.0 || view.K(2, 2) != 1.0 || view.K(1, 0) != 0.0)
-    Fail(kname, "must be upper triangular with last row (0, 0, 1)");
-  if (!(view.K(0, 0) > 0.0) || !(view.K(1, 1) > 0.0)) Fail(kname, "focal lengths must be > 0");
-  const std::string tname = ArgName(nm, Field::kT, v);
-  if (!AllFinite(d.T_cam_ref, 16)) Fail(tname, "must be finite");
+    Fail(kname(), "must be upper triangular with last row (0, 0, 1)");
+  if (!(view.K(0, 0) > 0.0) || !(view.K(1, 1) > 0.0)) Fail(kname(), "focal lengths must be > 0");
+  const auto tname = [&] { return ArgName(nm, Field::kT, v); };
+  if (!AllFinite(d.T_cam_ref, 16)) Fail(tname(), "must be finite");
   const Matrix4d T = Eigen::Map<const RowMat4>(d.T_cam_ref);
   if ((T.row(3) - Eigen::RowVector4d(0, 0, 0, 1)).cwiseAbs().maxCoeff() > 1e-9)
-    Fail(tname, "last row must be (0, 0, 0, 1)");
+    Fail(tname(), "last row must be (0, 0, 0, 1)");
   view.R = T.topLeftCorner<3, 3>();
   view.t = T.topRightCorner<3, 1>();
-  if (!IsRotation(view.R)) Fail(tname, "rotation part must be orthonormal with det +1");
+  if (!IsRotation(view.R)) Fail(tname(), "rotation part must be orthonormal with det +1");
 
   view.points = d.points;
   view.cov = d.cov;
-  const std::string pname = ArgName(nm, Field::kPoints, v);
-  const std::string cname = ArgName(nm, Field::kCov, v);
+  const auto pname = [&] { return ArgName(nm, Field::kPoints, v); };
+  const auto cname = [&] { return ArgName(nm, Field::kCov, v); };
   view.valid_idx.reserve(n);
+  view.trace.reserve(n);
+  view.W.reserve(n);
   for (int i = 0; i < n; ++i) {
     if (d.valid != nullptr && d.valid[i] == 0) continue;
     if (!std::isfinite(d.points[2 * i]) || !std::isfinite(d.points[2 * i + 1]))
-      Fail(pname, "keypoint " + std::to_string(i) + " is not finite (mark it invalid instead)");
+      Fail(pname(), "keypoint " + std::to_string(i) + " is not finite (mark it invalid instead)");
     Eigen::Matrix2d Wi = Eigen::Matrix2d::Identity();
     double tr = 0.0;
     if (has_cov) {
       const double* c = d.cov + 4 * i;
-      const std::string at = "keypoint " + std::to_string(i);
-      if (!AllFinite(c, 4)) Fail(cname, at + ": covariance is not finite");
+      const auto at = [&] { return "keypoint " + std::to_string(i); };
+      if (!AllFinite(c, 4)) Fail(cname(), at() + ": covariance is not finite");
       const double scale = std::abs(c[0]) + std::abs(c[3]);
-      if (std::abs(c[1] - c[2]) > 1e-6 * scale) Fail(cname, at + ": covariance is not symmetric");
+      if (std::abs(c[1] - c[2]) > 1e-6 * scale) Fail(cname(), at() + ": covariance is not symmetric");
       const double a = c[0], b = 0.5 * (c[1] + c[2]), e = c[3];
       const double det = a * e - b * b;
       if (!(a > 0.0) || !(e > 0.0) || !(det > 1e-12 * a * e))
-        Fail(cname, at + ": covariance is not positive definite");
+        Fail(cname(), at() + ": covariance is not positive definite");
       tr = a + e;
       if (o.weighting != Weighting::kNone) {
         // Sigma^-1 = [[e, -b], [-b, a]] / det
@@ -805,7 +846,7 @@ View MakeView(const ViewData& d, int v, int n, bool has_cov, const Options& o) {
           const double l00 = std::sqrt(ia), l10 = ib / l00, l11 = std::sqrt(ie - l10 * l10);
           Wi << l00, l10, 0.0, l11;
         }
-        if (!Wi.allFinite()) Fail(cname, at + ": covariance is too ill-conditioned to invert");
+        if (!Wi.allFinite()) Fail(cname(), at() + ": covariance is too ill-conditioned to invert");
       }
     }
     view.valid_idx.push_back(i);
@@ -813,10 +854,22 @@ View MakeView(const ViewData& d, int v, int n, bool has_cov, const Options& o) {
     view.W.push_back(Wi);
   }
   if (has_cov && !view.valid_idx.empty()) {
-    std::vector<double> s = view.trace;
-    const size_t k = std::min<size_t>(4, s.size());
-    std::partial_sort(s.begin(), s.begin() + k, s.end());
-    view.score = std::accumulate(s.begin(), s.begin() + k, 0.0) * 4.0 / k;
+    // Sum of the 4 smallest traces (fewer: scaled to 4), without sorting a copy.
+    double lo[4];
+    int k = 0;
+    for (double tr : view.trace) {
+      int j;
+      if (k < 4) {
+        j = k++;
+      } else if (tr < lo[3]) {
+        j = 3;
+      } else {
+        continue;
+      }
+      lo[j] = tr;
+      for (; j > 0 && lo[j] < lo[j - 1]; --j) std::swap(lo[j], lo[j - 1]);
+    }
+    view.score = (lo[0] + (k > 1 ? lo[1] : 0.0) + (k > 2 ? lo[2] : 0.0) + (k > 3 ? lo[3] : 0.0)) * 4.0 / k;
   }
   return view;
 }
