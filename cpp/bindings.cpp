@@ -6,6 +6,7 @@
 #include <pybind11/stl.h>
 
 #include <Eigen/Core>
+#include <initializer_list>
 #include <string>
 #include <vector>
 
@@ -28,18 +29,21 @@ std::string ShapeStr(const py::array& a) {
   return s + (a.ndim() == 1 ? ",)" : ")");
 }
 
-std::string WantStr(const std::vector<py::ssize_t>& shape, const char* dims) {
+std::string WantStr(std::initializer_list<py::ssize_t> shape, const char* dims) {
   std::string s = "(";
-  for (size_t i = 0; i < shape.size(); ++i) {
+  size_t i = 0;
+  for (const py::ssize_t d : shape) {
     s += i ? ", " : "";
-    s += shape[i] >= 0 ? std::to_string(shape[i]) : std::string(1, dims[i]);
+    s += d >= 0 ? std::to_string(d) : std::string(1, dims[i]);
+    ++i;
   }
   return s + (shape.size() == 1 ? ",)" : ")");
 }
 
 // Converts h to a C-contiguous array of T with the given shape (-1: any size); raises naming `name`.
+// An array that already is C-contiguous float64 (bool) is used in place, without a copy.
 template <typename Arr>
-Arr AsArray(py::handle h, const std::string& name, const std::vector<py::ssize_t>& shape, const char* dims) {
+Arr AsArray(py::handle h, const std::string& name, std::initializer_list<py::ssize_t> shape, const char* dims) {
   if (h.is_none()) Fail(name, "missing (got None)");
   Arr a = Arr::ensure(h);
   if (!a) {
@@ -47,7 +51,12 @@ Arr AsArray(py::handle h, const std::string& name, const std::vector<py::ssize_t
     Fail(name, "cannot be read as a numeric array");
   }
   bool ok = a.ndim() == static_cast<py::ssize_t>(shape.size());
-  for (size_t i = 0; ok && i < shape.size(); ++i) ok = shape[i] < 0 || a.shape(i) == shape[i];
+  py::ssize_t i = 0;
+  for (const py::ssize_t d : shape) {
+    if (!ok) break;
+    ok = d < 0 || a.shape(i) == d;
+    ++i;
+  }
   if (!ok) Fail(name, "expected shape " + WantStr(shape, dims) + ", got " + ShapeStr(a));
   return a;
 }

@@ -6,7 +6,6 @@
 
 #include <Eigen/Dense>
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <complex>
 #include <limits>
@@ -325,27 +324,44 @@ int QuarticRoots(const double a[5], double roots[4]) {
     y[2] = std::sqrt(z2);
     y[3] = -y[2];
   } else {
-    // Resolvent cubic m^3 + p m^2 + (p^2 / 4 - r) m - q^2 / 8 = 0; any root m != 0 will do.
+    // Resolvent cubic m^3 + p m^2 + (p^2 / 4 - r) m - q^2 / 8 = 0: negative at 0 and increasing to
+    // +inf, so its largest root m is real and > 0 (all in real arithmetic from here on).
     const double ca = p, cb = p * p / 4.0 - r, cc = -q * q / 8.0;
     const double P = cb - ca * ca / 3.0, Q = 2.0 * ca * ca * ca / 27.0 - ca * cb / 3.0 + cc;
-    const C s = std::sqrt(C(Q * Q / 4.0 + P * P * P / 27.0));
-    C u = std::pow(-Q / 2.0 + s, 1.0 / 3.0);
-    if (std::abs(u) < 1e-300) u = std::pow(-Q / 2.0 - s, 1.0 / 3.0);
-    C m = 0.0;
-    const C w(-0.5, std::sqrt(3.0) / 2.0);
-    for (int k = 0; k < 3; ++k) {
-      const C uk = k == 0 ? u : (k == 1 ? u * w : u * w * w);
-      const C mk = (std::abs(uk) > 0.0 ? uk - P / (3.0 * uk) : C(0.0)) - ca / 3.0;
-      if (std::abs(mk) > std::abs(m)) m = mk;
+    const double disc = Q * Q / 4.0 + P * P * P / 27.0;
+    double m;
+    if (disc > 0.0) {
+      const double sd = std::sqrt(disc);
+      m = std::cbrt(-Q / 2.0 + sd) + std::cbrt(-Q / 2.0 - sd) - ca / 3.0;
+    } else {  // three real roots (P < 0): the largest, trigonometric form
+      const double rho = std::sqrt(-P / 3.0);
+      const double c = std::max(-1.0, std::min(1.0, -Q / (2.0 * rho * rho * rho)));
+      m = 2.0 * rho * std::cos(std::acos(c) / 3.0) - ca / 3.0;
     }
-    if (!(std::abs(m) > 0.0)) return 0;
-    const C s2 = std::sqrt(2.0 * m);
-    const C h = p / 2.0 + m, g = q / (2.0 * s2);
-    const C d1 = std::sqrt(s2 * s2 - 4.0 * (h + g)), d2 = std::sqrt(s2 * s2 - 4.0 * (h - g));
-    y[0] = (s2 + d1) / 2.0;
-    y[1] = (s2 - d1) / 2.0;
-    y[2] = (-s2 + d2) / 2.0;
-    y[3] = (-s2 - d2) / 2.0;
+    for (int it = 0; it < 2; ++it) {  // Newton polish of the cubic root
+      const double f = ((m + ca) * m + cb) * m + cc, df = (3.0 * m + 2.0 * ca) * m + cb;
+      if (!(df != 0.0)) break;
+      const double mn = m - f / df;
+      if (!std::isfinite(mn)) break;
+      m = mn;
+    }
+    if (!(m > 0.0) || !std::isfinite(m)) return 0;
+    // y^2 -+ s y + (p / 2 + m +- q / (2 s)) = 0, s = sqrt(2 m).
+    const double s = std::sqrt(2.0 * m), h = p / 2.0 + m, g = q / (2.0 * s);
+    const auto quadratic = [](double b, double c, C* y1, C* y2) {  // y^2 + b y + c = 0
+      const double d = b * b - 4.0 * c;
+      if (d >= 0.0) {
+        const double sq = std::sqrt(d);
+        *y1 = C((-b + sq) / 2.0, 0.0);
+        *y2 = C((-b - sq) / 2.0, 0.0);
+      } else {
+        const double sq = std::sqrt(-d);
+        *y1 = C(-b / 2.0, sq / 2.0);
+        *y2 = C(-b / 2.0, -sq / 2.0);
+      }
+    };
+    quadratic(-s, h + g, &y[0], &y[1]);
+    quadratic(s, h - g, &y[2], &y[3]);
   }
   int k = 0;
   for (int i = 0; i < 4; ++i) {
@@ -712,7 +728,8 @@ LmSummary MinimizeLm(const PoseProblem& p, double x[6], int max_iterations) {
       xv = candidate;
       x_norm = xv.norm();
       if (!p.Linearize(x, &cost, &H, &g)) return s;  // cannot happen: the cost was just evaluated
-      radius = std::min(kMaxRadius, radius / std::max(1.0 / 3.0, 1.0 - std::pow(2.0 * quality - 1.0, 3)));
+      const double e = 2.0 * quality - 1.0;
+      radius = std::min(kMaxRadius, radius / std::max(1.0 / 3.0, 1.0 - e * e * e));
       decrease_factor = 2.0;
       reuse_diagonal = false;
       successful = true;
@@ -881,7 +898,9 @@ void CameraToReference(const View& view, const Matrix3d& Rc, const Vector3d& tc,
 }
 
 // 0.5 * sum |W r|^2 over the usable observations of views not rejected (inf if a point is behind).
-double WeightedCost(const double* X, const std::vector<View>& views, const Matrix3d& R, const Vector3d& t) {
+// Stops early, returning a partial sum >= bound, once the cost cannot fall below bound.
+double WeightedCost(const double* X, const std::vector<View>& views, const Matrix3d& R, const Vector3d& t,
+                    double bound = kInf) {
   double cost = 0.0;
   for (const View& view : views) {
     if (view.rejected) continue;
@@ -894,6 +913,7 @@ double WeightedCost(const double* X, const std::vector<View>& views, const Matri
       const Vector3d h = view.K * (q / q(2));
       const Vector2d r = h.head<2>() - Vector2d(view.points[2 * i], view.points[2 * i + 1]);
       cost += 0.5 * (view.W[j] * r).squaredNorm();
+      if (cost >= bound) return cost;
     }
   }
   return cost;
@@ -1037,7 +1057,7 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
         Matrix3d Rr;
         Vector3d tr;
         CameraToReference(view, Rs[c], ts[c], &Rr, &tr);
-        const double cost = WeightedCost(X, views, Rr, tr);
+        const double cost = WeightedCost(X, views, Rr, tr, best_cost);
         if (cost < best_cost) {
           best_cost = cost;
           Rc = Rs[c];
@@ -1186,9 +1206,11 @@ void SolveBatch(const std::vector<BatchProblem>& problems, int n, const Options&
   if (B == 0) return;
   if (n_threads <= 0) n_threads = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
   n_threads = static_cast<int>(std::min<size_t>(n_threads, B));
-  std::atomic<size_t> next{0};
-  auto work = [&]() {
-    for (size_t b = next.fetch_add(1); b < B; b = next.fetch_add(1)) {
+  // Static split into contiguous chunks: every thread writes only its own rows, nothing is shared
+  // (solves cost about the same, so dynamic scheduling buys nothing).
+  auto work = [&](int part) {
+    const size_t begin = B * part / n_threads, end = B * (part + 1) / n_threads;
+    for (size_t b = begin; b < end; ++b) {
       try {
         const BatchProblem& pb = problems[b];
         if (pb.initial_pose != nullptr) {
@@ -1207,14 +1229,10 @@ void SolveBatch(const std::vector<BatchProblem>& problems, int n, const Options&
       }
     }
   };
-  if (n_threads == 1) {
-    work();
-    return;
-  }
   std::vector<std::thread> pool;
   pool.reserve(n_threads - 1);
-  for (int i = 0; i < n_threads - 1; ++i) pool.emplace_back(work);
-  work();
+  for (int i = 1; i < n_threads; ++i) pool.emplace_back(work, i);
+  work(0);
   for (auto& th : pool) th.join();
 }
 
