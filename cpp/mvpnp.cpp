@@ -547,6 +547,7 @@ struct LmView {
   Matrix3d R;    // camera_v <- reference
   Vector3d t;
   double K[5];   // fx, skew, cx, fy, cy
+  bool identity;   // R == I (every view of a rectified stereo rig)
   int begin, end;  // its observations
 };
 
@@ -618,22 +619,30 @@ struct PoseProblem {
         const double r1 = K[3] * yn + (K[4] - o.uv[1]);
         const Eigen::Vector2d e(o.W[0] * r0 + o.W[1] * r1, o.W[2] * r0 + o.W[3] * r1);
         c += e.squaredNorm();
-        // d(r0, r1)/dq, then through the weight: A = W dr/dq (2x3).
-        Eigen::Matrix<double, 2, 3> D;
-        D << K[0] * iz, K[1] * iz, -(K[0] * xn + K[1] * yn) * iz, 0.0, K[3] * iz, -K[3] * yn * iz;
-        Eigen::Matrix2d Wm;
-        Wm << o.W[0], o.W[1], o.W[2], o.W[3];
-        const Eigen::Matrix<double, 2, 3> A = Wm * D;
-        Eigen::Matrix<double, 3, 6> dq;
-        dq.col(0) = dM0 * X;
-        dq.col(1) = dM1 * X;
-        dq.col(2) = dM2 * X;
-        dq.rightCols<3>() = view.R;
-        const Eigen::Matrix<double, 2, 6> J = A * dq;
-        Hs.noalias() += J.transpose() * J;
-        gs.noalias() += J.transpose() * e;
+        // A = W dr/dq (2x3); J = A [dq/daa | dq/dt] (2x6) with dq/dt = R_v.
+        const double d00 = K[0] * iz, d01 = K[1] * iz, d02 = -(K[0] * xn + K[1] * yn) * iz;
+        const double d11 = K[3] * iz, d12 = -K[3] * yn * iz;
+        const double A[2][3] = {{o.W[0] * d00, o.W[0] * d01 + o.W[1] * d11, o.W[0] * d02 + o.W[1] * d12},
+                                {o.W[2] * d00, o.W[2] * d01 + o.W[3] * d11, o.W[2] * d02 + o.W[3] * d12}};
+        const Vector3d u[3] = {dM0 * X, dM1 * X, dM2 * X};
+        double J[2][6];
+        for (int r = 0; r < 2; ++r) {
+          for (int j = 0; j < 3; ++j) J[r][j] = A[r][0] * u[j](0) + A[r][1] * u[j](1) + A[r][2] * u[j](2);
+          if (view.identity) {
+            for (int j = 0; j < 3; ++j) J[r][3 + j] = A[r][j];
+          } else {
+            for (int j = 0; j < 3; ++j)
+              J[r][3 + j] = A[r][0] * view.R(0, j) + A[r][1] * view.R(1, j) + A[r][2] * view.R(2, j);
+          }
+        }
+        for (int i = 0; i < 6; ++i) {  // upper triangle only; mirrored below
+          gs(i) += J[0][i] * e(0) + J[1][i] * e(1);
+          for (int j = i; j < 6; ++j) Hs(i, j) += J[0][i] * J[0][j] + J[1][i] * J[1][j];
+        }
       }
     }
+    for (int i = 0; i < 6; ++i)
+      for (int j = 0; j < i; ++j) Hs(i, j) = Hs(j, i);
     *cost = 0.5 * c;
     *H = Hs;
     *g = gs;
@@ -1091,6 +1100,7 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
       LmView lv;
       lv.R = view.R;
       lv.t = view.t;
+      lv.identity = view.R == Matrix3d::Identity();
       lv.K[0] = view.K(0, 0);
       lv.K[1] = view.K(0, 1);
       lv.K[2] = view.K(0, 2);
@@ -1171,7 +1181,8 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
     so.minimizer_progress_to_stdout = false;
     ceres::Solver::Summary summary;
     ceres::Solve(so, &problem, &summary);
-    res.cost = summary.final_cost;
+    // Ceres reports -1 when the start cannot be evaluated (a point behind its camera): NaN, as above.
+    res.cost = summary.iterations.empty() ? std::numeric_limits<double>::quiet_NaN() : summary.final_cost;
     res.iterations = summary.num_successful_steps + summary.num_unsuccessful_steps;
     minimizer_converged = summary.termination_type == ceres::CONVERGENCE;
   }

@@ -70,10 +70,11 @@ struct Options {
 struct Result {
   Eigen::Matrix3d R = Eigen::Matrix3d::Identity();
   Eigen::Vector3d t = Eigen::Vector3d::Zero();
-  double cost = 0.0;                 // Ceres final cost: 0.5 * sum_i rho(|r_i|^2), r weighted
+  double cost = 0.0;                 // final cost: 0.5 * sum_i rho(|r_i|^2), r weighted; NaN if the
+                                     // start pose puts a used point behind its camera
   std::vector<double> rms_px;        // (V,) plain pixel RMS over each view's valid keypoints
-  int iterations = 0;                // Ceres successful + unsuccessful steps
-  bool converged = false;            // Ceres CONVERGENCE and every used point in front of its camera
+  int iterations = 0;                // successful + unsuccessful LM steps, as Ceres counts them
+  bool converged = false;            // LM CONVERGENCE and every used point in front of its camera
   std::vector<std::uint8_t> views_used;  // (V,) 1 where the view entered the solve
   std::string init;                  // which initialisation ran
 };

@@ -64,11 +64,13 @@ class PnPResult(NamedTuple):
     """Result of one solve.
 
     R: (3, 3) rotation and t: (3,) translation (m) of the object in the reference camera
-    (``x_ref = R @ X + t``). cost: Ceres' final cost ``0.5 * sum rho(|weighted residual|^2)``
-    (weighted as chosen; views rejected or unused contribute nothing). rms_px: (V,) plain pixel RMS
-    reprojection error of each view over its valid keypoints, rejected views included (NaN for a
-    view without valid keypoints). iterations: Ceres steps taken. converged: Ceres reported
-    convergence and every used keypoint lies in front of its camera. views_used: (V,) bool, False
+    (``x_ref = R @ X + t``). cost: the final cost ``0.5 * sum rho(|weighted residual|^2)`` of
+    Ceres' Levenberg-Marquardt loop (weighted as chosen; views rejected or unused contribute
+    nothing; NaN when the starting pose puts a used keypoint behind its camera). rms_px: (V,)
+    plain pixel RMS reprojection error of each view over its valid keypoints, rejected views
+    included (NaN for a view without valid keypoints). iterations: Levenberg-Marquardt steps
+    taken (Ceres' count, the start included). converged: the solve reported convergence and
+    every used keypoint lies in front of its camera. views_used: (V,) bool, False
     for a view rejected by the variance test or without valid keypoints. init: the initialisation
     that ran ("lowest_variance", "triangulate", "epnp" or "given"; "epnp" also when the 4-point
     lowest-variance set was degenerate).
@@ -121,6 +123,8 @@ def _codes(weighting, init, loss, initial_pose):
 
 
 def _number(x, name: str, kind=float):
+    if type(x) is kind:  # the common case, without the checks below (bool is not int here)
+        return x
     try:
         if kind is int:
             if isinstance(x, bool) or int(x) != x:
