@@ -41,4 +41,5 @@ dev: system $(BIN)/python
 	cmake -S . -B build/dev -DCMAKE_BUILD_TYPE=Release -DPython_EXECUTABLE=$(abspath $(BIN)/python) \
 	  -Dpybind11_DIR=$$($(BIN)/python -m pybind11 --cmakedir) >/dev/null
 	cmake --build build/dev -j2
-	cp build/dev/_mvpnp*.so python/mvpvnet/
+	@# replace atomically: a running process may have the old file mapped
+	for f in build/dev/_mvpnp*.so; do cp $$f python/mvpvnet/.$$(basename $$f).tmp && mv -f python/mvpvnet/.$$(basename $$f).tmp python/mvpvnet/$$(basename $$f); done
