@@ -1182,7 +1182,7 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
     ceres::Solver::Summary summary;
     ceres::Solve(so, &problem, &summary);
     // Ceres reports -1 when the start cannot be evaluated (a point behind its camera): NaN, as above.
-    res.cost = summary.iterations.empty() ? std::numeric_limits<double>::quiet_NaN() : summary.final_cost;
+    res.cost = summary.final_cost < 0.0 ? std::numeric_limits<double>::quiet_NaN() : summary.final_cost;
     res.iterations = summary.num_successful_steps + summary.num_unsuccessful_steps;
     minimizer_converged = summary.termination_type == ceres::CONVERGENCE;
   }
