@@ -3,7 +3,9 @@
 Problems: 1280x720, fx = fy = 675.6 px, rectified stereo baseline 0.12 m, object 0.45-1.0 m away,
 9 keypoints (8 on a 5-10 cm object + its centre), anisotropic keypoint covariances (sigma 0.5-3 px)
 and noise drawn from them. Timings are microseconds per solve, the median over repeats of the mean
-over all problems; accuracy is the median rotation (deg) / translation (mm) error to the truth.
+over all problems, wall clock and CPU time (all threads of the process; on a shared machine the CPU
+time is the steadier figure); accuracy is the median rotation (deg) / translation (mm) error to the
+truth.
 
 Usage: python benchmarks/bench_pnp.py [n_problems=2000] [repeats=5]
 """
@@ -71,14 +73,15 @@ def rot_err_deg(Ra, Rb):
 
 
 def timed(fn, repeats, count):
-    """fn() solves `count` problems and returns (R (B,3,3), t (B,3)); -> (us per solve, R, t)."""
-    times = []
+    """fn() solves `count` problems and returns (R (B,3,3), t (B,3)); -> ((wall, cpu) us per solve, (R, t))."""
+    times, cpu = [], []
     out = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         times.append((time.perf_counter() - t0) / count * 1e6)
-    return float(np.median(times)), out
+        cpu.append((time.process_time() - c0) / count * 1e6)
+    return (float(np.median(times)), float(np.median(cpu))), out
 
 
 def main(n_problems=2000, repeats=5):
@@ -113,14 +116,19 @@ def main(n_problems=2000, repeats=5):
                  *timed(loop(lambda b: ours(solve_pnp(X[b], L[b], K))), repeats, B), B, "left view"))
     n_cores = os.cpu_count() or 1
 
-    def batch(weighted):
+    def batch(weighted, n_threads):
         def run():
-            r = solve_stereo_pnp_batch(X, L, Rr, K, BASELINE, CL if weighted else None, CR if weighted else None)
+            r = solve_stereo_pnp_batch(X, L, Rr, K, BASELINE, CL if weighted else None, CR if weighted else None,
+                                       n_threads=n_threads)
             return r.R, r.t
         return run
 
-    rows.append(("ours stereo weighted, batch", *timed(batch(True), repeats, B), B, f"{n_cores} threads"))
-    rows.append(("ours stereo unweighted, batch", *timed(batch(False), repeats, B), B, f"{n_cores} threads"))
+    for nt in sorted({1, n_cores}):
+        rows.append(("ours stereo weighted, batch", *timed(batch(True, nt), repeats, B), B,
+                     f"{nt} thread{'s' if nt > 1 else ''}"))
+    for nt in sorted({1, n_cores}):
+        rows.append(("ours stereo unweighted, batch", *timed(batch(False, nt), repeats, B), B,
+                     f"{nt} thread{'s' if nt > 1 else ''}"))
 
     def cv2_solve(flag):
         def one(b):
@@ -181,16 +189,17 @@ def main(n_problems=2000, repeats=5):
     rows.append(("scipy least_squares reference", *timed(ref_run, max(1, repeats // 2), n_ref), n_ref,
                  "stereo weighted, from EPnP"))
 
-    base_us = rows[0][1]
-    print(f"\nTOD-like problems: {B}, repeats: {repeats}, cores: {n_cores}; "
+    base_us = rows[0][1][0]
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"\nTOD-like problems: {B}, repeats: {repeats}, cores: {n_cores}, load average (1 min) {load:.1f}; "
           f"time = median over repeats of us per solve\n")
-    print("| solver | us / solve | x ours stereo weighted | solves / s | median rot err (deg) | "
+    print("| solver | us / solve | CPU us / solve | x ours stereo weighted | solves / s | median rot err (deg) | "
           "median t err (mm) | problems | note |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
-    for name, us, (Rs, ts), count, note in rows:
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for name, (us, cpu_us), (Rs, ts), count, note in rows:
         rerr = np.median(rot_err_deg(Rs, Rt[:count]))
         terr = np.median(np.linalg.norm(ts - tt[:count], axis=1)) * 1e3
-        print(f"| {name} | {us:.1f} | {us / base_us:.2f} | {1e6 / us:,.0f} | {rerr:.3f} | {terr:.2f} | "
+        print(f"| {name} | {us:.1f} | {cpu_us:.1f} | {us / base_us:.2f} | {1e6 / us:,.0f} | {rerr:.3f} | {terr:.2f} | "
               f"{count} | {note} |")
 
 

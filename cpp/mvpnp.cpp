@@ -195,7 +195,14 @@ struct EpnpSolver {
                          l(6) * x(0) * x(3) + l(7) * x(1) * x(3) + l(8) * x(2) * x(3) +
                          l(9) * x(3) * x(3));
       }
-      *betas += Eigen::HouseholderQR<Eigen::Matrix<double, 6, 4>>(A).solve(b);  // as OpenCV's qr_solve
+      // Least squares A dx = b (OpenCV: qr_solve) by the normal equations, 4x4: several times cheaper
+      // than a QR of the 6x4 A and the same solution for a full-rank A; QR where it is not.
+      const Eigen::Matrix4d AtA = A.transpose() * A;
+      const Eigen::LLT<Eigen::Matrix4d> llt(AtA);
+      Eigen::Vector4d dx;
+      if (llt.info() == Eigen::Success) dx = llt.solve(A.transpose() * b);
+      if (llt.info() != Eigen::Success || !dx.allFinite()) dx = Eigen::HouseholderQR<Eigen::Matrix<double, 6, 4>>(A).solve(b);
+      *betas += dx;
     }
   }
 
