@@ -2,6 +2,7 @@
 
 #include <ceres/ceres.h>
 #include <ceres/rotation.h>
+#include <ceres/tiny_solver.h>
 #include <glog/logging.h>
 
 #include <Eigen/Dense>
@@ -535,15 +536,12 @@ struct ReprojectionResidual {
 
 using ReprojectionCost = ceres::AutoDiffCostFunction<ReprojectionResidual, 2, 3, 3>;
 
-// ---------------------------------------------------------------- no robust loss: a fixed-size LM
+// ---------------------------------------------------------------- no robust loss: ceres::TinySolver
 // Without a robust loss the problem is a plain 6-parameter least-squares problem. Building a
-// ceres::Problem for it costs more than solving it, so it is minimised here by Ceres' own
-// Levenberg-Marquardt trust-region loop (TrustRegionMinimizer + LevenbergMarquardtStrategy with
-// Ceres' default options: Jacobi scaling, radius 1e4, diagonal clamped to [1e-6, 1e32],
-// min_relative_decrease 1e-3, at most 5 consecutive invalid steps) on the 6x6 normal equations
-// (what DENSE_NORMAL_CHOLESKY solves), with the analytic Jacobian of the projection. The same
-// parameters (angle-axis, translation), tolerances, termination rules and step counts as the
-// Ceres solve it replaces; no heap allocation.
+// ceres::Problem for it costs more than solving it, so it is minimised by ceres::TinySolver, Ceres'
+// dense Levenberg-Marquardt for small problems (Jacobi scaling, 6x6 normal equations by LDLT; its
+// buffers, kept per thread, are reallocated only when the number of residuals changes), with the
+// analytic Jacobian below. The same parameters as the robust path: angle-axis, translation.
 struct LmObs {
   double X[3];   // model point, m
   double uv[2];  // observed, px
@@ -558,206 +556,93 @@ struct LmView {
   int begin, end;  // its observations
 };
 
-using Mat6 = Eigen::Matrix<double, 6, 6>;
-using Vec6 = Eigen::Matrix<double, 6, 1>;
-
-struct PoseProblem {
+// TinySolver functor: residual 2k, 2k+1 = W_k r_k of observation k; jacobian column-major (2n x 6).
+struct PoseResiduals {
+  using Scalar = double;
+  enum { NUM_RESIDUALS = Eigen::Dynamic, NUM_PARAMETERS = 6 };
   const LmObs* obs;
   const LmView* views;
   int n_views;
+  int n_obs;
 
-  // 0.5 * sum |W r|^2; false when a point is not in front of its camera (as the Ceres residual).
-  bool Cost(const double* x, double* cost) const {
-    double Rr[9];
-    ceres::AngleAxisToRotationMatrix(x, ceres::RowMajorAdapter3x3(Rr));
-    const Matrix3d R = Eigen::Map<const RowMat3>(Rr);
-    const Vector3d t(x[3], x[4], x[5]);
-    double c = 0.0;
-    for (int v = 0; v < n_views; ++v) {
-      const LmView& view = views[v];
-      const Matrix3d M = view.R * R;
-      const Vector3d cv = view.R * t + view.t;
-      const double* K = view.K;
-      for (int k = view.begin; k < view.end; ++k) {
-        const LmObs& o = obs[k];
-        const Vector3d q = M * Eigen::Map<const Vector3d>(o.X) + cv;
-        if (!(q(2) > kMinDepth)) return false;
-        const double iz = 1.0 / q(2);
-        const double xn = q(0) * iz, yn = q(1) * iz;
-        const double r0 = K[0] * xn + K[1] * yn + (K[2] - o.uv[0]);
-        const double r1 = K[3] * yn + (K[4] - o.uv[1]);
-        const double e0 = o.W[0] * r0 + o.W[1] * r1, e1 = o.W[2] * r0 + o.W[3] * r1;
-        c += e0 * e0 + e1 * e1;
-      }
-    }
-    *cost = 0.5 * c;
-    return true;
-  }
+  int NumResiduals() const { return 2 * n_obs; }
 
-  // Cost, J^T J and J^T f at x (J: Jacobian of the weighted residuals w.r.t. x).
-  bool Linearize(const double* x, double* cost, Mat6* H, Vec6* g) const {
-    using Jet3 = ceres::Jet<double, 3>;
-    const Jet3 aa[3] = {Jet3(x[0], 0), Jet3(x[1], 1), Jet3(x[2], 2)};
-    Jet3 Rj[9];
-    ceres::AngleAxisToRotationMatrix(aa, ceres::RowMajorAdapter3x3(Rj));
+  // False when a point is not in front of its camera. TinySolver ignores the return value of a
+  // trial step's evaluation, so the residuals are then NaN: the step's cost change is NaN and
+  // TinySolver rejects it (as Ceres rejects a step whose residual evaluation fails).
+  bool operator()(const double* x, double* residuals, double* jacobian) const {
     Matrix3d R, dR[3];
-    for (int i = 0; i < 9; ++i) {
-      R(i / 3, i % 3) = Rj[i].a;
-      for (int k = 0; k < 3; ++k) dR[k](i / 3, i % 3) = Rj[i].v[k];
+    if (jacobian != nullptr) {
+      using Jet3 = ceres::Jet<double, 3>;
+      const Jet3 aa[3] = {Jet3(x[0], 0), Jet3(x[1], 1), Jet3(x[2], 2)};
+      Jet3 Rj[9];
+      ceres::AngleAxisToRotationMatrix(aa, ceres::RowMajorAdapter3x3(Rj));
+      for (int i = 0; i < 9; ++i) {
+        R(i / 3, i % 3) = Rj[i].a;
+        for (int k = 0; k < 3; ++k) dR[k](i / 3, i % 3) = Rj[i].v[k];
+      }
+    } else {
+      double Rr[9];
+      ceres::AngleAxisToRotationMatrix(x, ceres::RowMajorAdapter3x3(Rr));
+      R = Eigen::Map<const RowMat3>(Rr);
     }
     const Vector3d t(x[3], x[4], x[5]);
-    Mat6 Hs = Mat6::Zero();
-    Vec6 gs = Vec6::Zero();
-    double c = 0.0;
+    const int m = 2 * n_obs;  // column stride of the jacobian
     for (int v = 0; v < n_views; ++v) {
       const LmView& view = views[v];
       const Matrix3d M = view.R * R;
-      const Matrix3d dM0 = view.R * dR[0], dM1 = view.R * dR[1], dM2 = view.R * dR[2];
+      Matrix3d dM[3];
+      if (jacobian != nullptr)
+        for (int k = 0; k < 3; ++k) dM[k] = view.R * dR[k];
       const Vector3d cv = view.R * t + view.t;
       const double* K = view.K;
       for (int k = view.begin; k < view.end; ++k) {
         const LmObs& o = obs[k];
         const Eigen::Map<const Vector3d> X(o.X);
         const Vector3d q = M * X + cv;
-        if (!(q(2) > kMinDepth)) return false;
+        if (!(q(2) > kMinDepth)) {
+          std::fill(residuals, residuals + m, std::numeric_limits<double>::quiet_NaN());
+          return false;
+        }
         const double iz = 1.0 / q(2);
         const double xn = q(0) * iz, yn = q(1) * iz;
         const double r0 = K[0] * xn + K[1] * yn + (K[2] - o.uv[0]);
         const double r1 = K[3] * yn + (K[4] - o.uv[1]);
-        const Eigen::Vector2d e(o.W[0] * r0 + o.W[1] * r1, o.W[2] * r0 + o.W[3] * r1);
-        c += e.squaredNorm();
+        residuals[2 * k] = o.W[0] * r0 + o.W[1] * r1;
+        residuals[2 * k + 1] = o.W[2] * r0 + o.W[3] * r1;
+        if (jacobian == nullptr) continue;
         // A = W dr/dq (2x3); J = A [dq/daa | dq/dt] (2x6) with dq/dt = R_v.
         const double d00 = K[0] * iz, d01 = K[1] * iz, d02 = -(K[0] * xn + K[1] * yn) * iz;
         const double d11 = K[3] * iz, d12 = -K[3] * yn * iz;
         const double A[2][3] = {{o.W[0] * d00, o.W[0] * d01 + o.W[1] * d11, o.W[0] * d02 + o.W[1] * d12},
                                 {o.W[2] * d00, o.W[2] * d01 + o.W[3] * d11, o.W[2] * d02 + o.W[3] * d12}};
-        const Vector3d u[3] = {dM0 * X, dM1 * X, dM2 * X};
-        double J[2][6];
+        const Vector3d u[3] = {dM[0] * X, dM[1] * X, dM[2] * X};
         for (int r = 0; r < 2; ++r) {
-          for (int j = 0; j < 3; ++j) J[r][j] = A[r][0] * u[j](0) + A[r][1] * u[j](1) + A[r][2] * u[j](2);
+          double* J = jacobian + 2 * k + r;  // row 2k + r; column j at J[j * m]
+          for (int j = 0; j < 3; ++j) J[j * m] = A[r][0] * u[j](0) + A[r][1] * u[j](1) + A[r][2] * u[j](2);
           if (view.identity) {
-            for (int j = 0; j < 3; ++j) J[r][3 + j] = A[r][j];
+            for (int j = 0; j < 3; ++j) J[(3 + j) * m] = A[r][j];
           } else {
             for (int j = 0; j < 3; ++j)
-              J[r][3 + j] = A[r][0] * view.R(0, j) + A[r][1] * view.R(1, j) + A[r][2] * view.R(2, j);
+              J[(3 + j) * m] = A[r][0] * view.R(0, j) + A[r][1] * view.R(1, j) + A[r][2] * view.R(2, j);
           }
-        }
-        for (int i = 0; i < 6; ++i) {  // upper triangle only; mirrored below
-          gs(i) += J[0][i] * e(0) + J[1][i] * e(1);
-          for (int j = i; j < 6; ++j) Hs(i, j) += J[0][i] * J[0][j] + J[1][i] * J[1][j];
         }
       }
     }
-    for (int i = 0; i < 6; ++i)
-      for (int j = 0; j < i; ++j) Hs(i, j) = Hs(j, i);
-    *cost = 0.5 * c;
-    *H = Hs;
-    *g = gs;
     return true;
   }
 };
 
-struct LmSummary {
-  int steps = 0;           // Ceres' num_successful_steps + num_unsuccessful_steps
-  bool converged = false;  // Ceres' termination_type == CONVERGENCE
-  double cost = std::numeric_limits<double>::quiet_NaN();  // at the returned x
-};
+using PoseSolver = ceres::TinySolver<PoseResiduals>;
 
-LmSummary MinimizeLm(const PoseProblem& p, double x[6], int max_iterations) {
-  constexpr double kFunctionTolerance = 1e-10, kParameterTolerance = 1e-10, kGradientTolerance = 1e-12;
-  constexpr double kMinDiagonal = 1e-6, kMaxDiagonal = 1e32, kMaxRadius = 1e16, kMinRadius = 1e-32;
-  constexpr double kMinRelativeDecrease = 1e-3;
-  constexpr int kMaxConsecutiveInvalidSteps = 5;
-  LmSummary s;
-  Eigen::Map<Vec6> xv(x);
-  double cost;
-  Mat6 H;
-  Vec6 g;
-  if (!p.Linearize(x, &cost, &H, &g)) return s;  // Ceres: FAILURE before any step
-  // Jacobi scaling, fixed at iteration 0: the scaled Jacobian is J diag(scale).
-  const Vec6 scale = (1.0 + H.diagonal().array().sqrt()).inverse().matrix();
-  double radius = 1e4, decrease_factor = 2.0;
-  bool reuse_diagonal = false;
-  Vec6 diagonal;
-  double x_norm = -1.0;  // as Ceres: unknown until the first accepted step
-  int invalid_steps = 0;
-  int iteration = 0;
-  bool successful = true;  // iteration 0 counts as a successful step
-  while (true) {
-    // FinalizeIterationAndCheckIfMinimizerCanContinue
-    ++s.steps;
-    if (iteration >= max_iterations) break;  // NO_CONVERGENCE
-    if (successful && g.lpNorm<Eigen::Infinity>() <= kGradientTolerance) {
-      s.converged = true;
-      break;
-    }
-    if (radius <= kMinRadius) {
-      s.converged = true;
-      break;
-    }
-    ++iteration;
-    successful = false;
-    // ComputeTrustRegionStep on the scaled normal equations.
-    const Mat6 Hs = scale.asDiagonal() * H * scale.asDiagonal();
-    const Vec6 gs = scale.cwiseProduct(g);
-    if (!reuse_diagonal) diagonal = Hs.diagonal().cwiseMax(kMinDiagonal).cwiseMin(kMaxDiagonal);
-    Mat6 A = Hs;
-    A.diagonal() += diagonal / radius;
-    Eigen::LLT<Mat6> llt(A);
-    Vec6 step;
-    bool valid = false;
-    double model_cost_change = 0.0;
-    if (llt.info() == Eigen::Success) {
-      step = -llt.solve(gs);
-      if (step.allFinite()) {
-        model_cost_change = -(step.dot(gs) + 0.5 * step.dot(Hs * step));
-        valid = model_cost_change > 0.0;
-      }
-    }
-    reuse_diagonal = true;
-    if (!valid) {  // HandleInvalidStep
-      if (++invalid_steps >= kMaxConsecutiveInvalidSteps) {  // FAILURE
-        s.cost = cost;
-        return s;
-      }
-      radius /= decrease_factor;
-      decrease_factor *= 2.0;
-      continue;
-    }
-    invalid_steps = 0;
-    const Vec6 delta = step.cwiseProduct(scale);
-    const Vec6 candidate = xv + delta;
-    double candidate_cost;
-    if (!p.Cost(candidate.data(), &candidate_cost)) candidate_cost = std::numeric_limits<double>::max();
-    if (delta.norm() <= kParameterTolerance * (x_norm + kParameterTolerance)) {
-      s.converged = true;
-      break;
-    }
-    if (std::abs(cost - candidate_cost) <= kFunctionTolerance * cost) {
-      s.converged = true;
-      break;
-    }
-    const double quality = candidate_cost >= std::numeric_limits<double>::max()
-                               ? std::numeric_limits<double>::lowest()
-                               : (cost - candidate_cost) / model_cost_change;
-    if (quality > kMinRelativeDecrease) {  // HandleSuccessfulStep
-      xv = candidate;
-      x_norm = xv.norm();
-      if (!p.Linearize(x, &cost, &H, &g)) return s;  // cannot happen: the cost was just evaluated
-      const double e = 2.0 * quality - 1.0;
-      radius = std::min(kMaxRadius, radius / std::max(1.0 / 3.0, 1.0 - e * e * e));
-      decrease_factor = 2.0;
-      reuse_diagonal = false;
-      successful = true;
-    } else {  // HandleUnsuccessfulStep
-      radius /= decrease_factor;
-      decrease_factor *= 2.0;
-    }
-  }
-  s.cost = cost;
-  return s;
-}
-
+// TinySolver's stopping tests (values as on the robust path): max |J_s^T f| with the Jacobi-scaled
+// Jacobian J_s; |dx| <= tol * (|x| + tol); and |2 * cost change| < tol, which unlike Ceres'
+// function_tolerance is absolute (squared weighted px). Its default 1e-6 for the latter stops
+// noise-free solves at costs ~1e-12 and ~2e-7 deg of rotation; the function test is the one that ends
+// most solves, so 1e-10 costs about 0.5 us per solve over 1e-8 and buys margin for small costs.
+constexpr double kTinyGradientTolerance = 1e-10;
+constexpr double kTinyParameterTolerance = 1e-10;
+constexpr double kTinyFunctionTolerance = 1e-10;
 
 // Per-thread pool of observations and their cost functions, reused across solves.
 struct Slot {
@@ -770,6 +655,8 @@ struct ThreadResources {
   std::vector<std::unique_ptr<Slot>> slots;
   std::vector<LmObs> lm_obs;
   std::vector<LmView> lm_views;
+  std::vector<double> lm_residuals;
+  PoseSolver pose_solver;  // keeps its buffers between solves of the same size
   std::unique_ptr<ceres::Context> context{ceres::Context::Create()};
   Slot* Get(size_t i) {
     while (slots.size() <= i) slots.emplace_back(new Slot());
@@ -1130,11 +1017,30 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
       lv.end = static_cast<int>(tr.lm_obs.size());
       tr.lm_views.push_back(lv);
     }
-    const PoseProblem problem{tr.lm_obs.data(), tr.lm_views.data(), static_cast<int>(tr.lm_views.size())};
-    const LmSummary summary = MinimizeLm(problem, pose, o.max_iterations);
-    res.cost = summary.cost;
-    res.iterations = summary.steps;
-    minimizer_converged = summary.converged;
+    const PoseResiduals f{tr.lm_obs.data(), tr.lm_views.data(), static_cast<int>(tr.lm_views.size()),
+                          static_cast<int>(tr.lm_obs.size())};
+    // TinySolver does not check its start: a start that cannot be evaluated is reported here.
+    tr.lm_residuals.resize(f.NumResiduals());
+    if (!f(pose, tr.lm_residuals.data(), nullptr)) {
+      res.cost = std::numeric_limits<double>::quiet_NaN();
+      res.iterations = 0;
+    } else {
+      PoseSolver& solver = tr.pose_solver;
+      // Its loop runs from iteration 1 while iteration < max_num_iterations: + 1 allows
+      // max_iterations LM steps, as Ceres' max_num_iterations does on the robust path.
+      solver.options.max_num_iterations = o.max_iterations + 1;
+      solver.options.gradient_tolerance = kTinyGradientTolerance;
+      solver.options.parameter_tolerance = kTinyParameterTolerance;
+      solver.options.function_tolerance = kTinyFunctionTolerance;
+      Eigen::Map<PoseSolver::Parameters> x(pose);
+      PoseSolver::Parameters xv = x;
+      const PoseSolver::Summary& summary = solver.Solve(f, &xv);
+      x = xv;
+      res.cost = summary.final_cost;
+      // LM steps tried, accepted or not; at the limit TinySolver's counter has run one past.
+      res.iterations = summary.status == PoseSolver::HIT_MAX_ITERATIONS ? summary.iterations - 1 : summary.iterations;
+      minimizer_converged = summary.status != PoseSolver::HIT_MAX_ITERATIONS;
+    }
   } else {
     // Robust loss: a ceres::Problem with one residual block (and loss) per usable (view, keypoint).
     ceres::Problem::Options popts;

@@ -60,7 +60,7 @@ struct Options {
   double reject_ratio = 3.0;   // worst view score > ratio * best -> worst view dropped; inf = never
   Loss loss = Loss::kNone;
   double loss_scale = 2.0;     // robust loss scale, in units of the (weighted) residual
-  int max_iterations = 50;
+  int max_iterations = 50;     // at most this many LM steps
   bool has_initial_pose = false;
   Eigen::Matrix3d initial_R = Eigen::Matrix3d::Identity();
   Eigen::Vector3d initial_t = Eigen::Vector3d::Zero();
@@ -73,8 +73,13 @@ struct Result {
   double cost = 0.0;                 // final cost: 0.5 * sum_i rho(|r_i|^2), r weighted; NaN if the
                                      // start pose puts a used point behind its camera
   std::vector<double> rms_px;        // (V,) plain pixel RMS over each view's valid keypoints
-  int iterations = 0;                // successful + unsuccessful LM steps, as Ceres counts them
-  bool converged = false;            // LM CONVERGENCE and every used point in front of its camera
+  // Without a robust loss (ceres::TinySolver): LM steps tried, accepted or rejected. With one
+  // (ceres::Solve): successful + unsuccessful steps as Ceres counts them, the start included.
+  int iterations = 0;
+  // The minimiser stopped on a convergence test (TinySolver: gradient, relative step, cost or cost
+  // change too small, not HIT_MAX_ITERATIONS; Ceres: CONVERGENCE) and every used point lies in front
+  // of its camera.
+  bool converged = false;
   std::vector<std::uint8_t> views_used;  // (V,) 1 where the view entered the solve
   std::string init;                  // which initialisation ran
 };

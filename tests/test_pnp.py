@@ -273,6 +273,33 @@ def test_not_converged_is_reported():
     assert np.all(np.isfinite(res.R)) and not np.allclose(res.R, np.eye(3))
 
 
+def test_iteration_count_and_limit_agree():
+    # without a robust loss `iterations` counts LM steps tried: a limit of that many steps gives the
+    # same converged solve, one step fewer stops at the limit unconverged
+    rng = np.random.default_rng(18)
+    for _ in range(10):
+        X, R, t, pts, covs = make_problem(rng, RIGS[2])
+        start = (Rotation.from_rotvec([0.0, 0.3, 0.0]).as_matrix() @ R, t + np.array([0.01, 0.0, 0.03]))
+        full = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1], initial_pose=start)
+        assert full.converged and full.iterations >= 2
+        same = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1], initial_pose=start,
+                                max_iterations=full.iterations)
+        assert same.converged and same.iterations == full.iterations and same.cost == full.cost
+        short = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1], initial_pose=start,
+                                 max_iterations=full.iterations - 1)
+        assert not short.converged and short.iterations == full.iterations - 1
+        assert short.cost >= full.cost  # the last step tried may be one that was not taken
+
+
+@pytest.mark.parametrize("loss", ["none", "huber"])
+def test_start_behind_the_camera_is_reported(loss):
+    rng = np.random.default_rng(19)
+    X, R, t, pts, covs = make_problem(rng, RIGS[2])
+    res = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1], loss=loss,
+                           initial_pose=(R, t * np.array([1.0, 1.0, -1.0])))
+    assert not res.converged and np.isnan(res.cost)
+
+
 # ----------------------------------------------------------------------------- EPnP
 def test_epnp_agrees_with_opencv():
     # Without noise both are exact. With noise EPnP depends on its control points, i.e. on the signs

@@ -17,8 +17,11 @@ Residual of keypoint i in view v: ``r = pi(K_v x_v) - x_vi`` (px). Weightings:
 - ``"none"`` (Eq. 3.1): plain pixel residuals;
 - ``"inverse_cov"``: ``Sigma^-1 r`` (squares the weights; the variant of some public code, for ablation).
 
-Without covariances every weighting is ``"none"``. The reported ``cost`` is Ceres' final cost,
-``0.5 * sum rho(|weighted r|^2)`` over the views used (rho = identity without a robust loss).
+Without covariances every weighting is ``"none"``. The pose is refined by Levenberg-Marquardt: by
+``ceres::TinySolver`` with an analytic Jacobian without a robust loss (the default), by
+``ceres::Solve`` on a ``ceres::Problem`` with ``"huber"`` / ``"cauchy"``. The reported ``cost`` is the
+minimiser's final cost, ``0.5 * sum rho(|weighted r|^2)`` over the views used (rho = identity without
+a robust loss).
 """
 from __future__ import annotations
 
@@ -65,12 +68,14 @@ class PnPResult(NamedTuple):
 
     R: (3, 3) rotation and t: (3,) translation (m) of the object in the reference camera
     (``x_ref = R @ X + t``). cost: the final cost ``0.5 * sum rho(|weighted residual|^2)`` of
-    Ceres' Levenberg-Marquardt loop (weighted as chosen; views rejected or unused contribute
+    the Levenberg-Marquardt minimiser (weighted as chosen; views rejected or unused contribute
     nothing; NaN when the starting pose puts a used keypoint behind its camera). rms_px: (V,)
     plain pixel RMS reprojection error of each view over its valid keypoints, rejected views
     included (NaN for a view without valid keypoints). iterations: Levenberg-Marquardt steps
-    taken (Ceres' count, the start included). converged: the solve reported convergence and
-    every used keypoint lies in front of its camera. views_used: (V,) bool, False
+    tried, accepted or rejected (with a robust loss Ceres' count, which also counts the start).
+    converged: the minimiser stopped on a convergence test (TinySolver: gradient, step, cost or
+    cost change too small, not the iteration limit; Ceres: CONVERGENCE) and every used keypoint
+    lies in front of its camera. views_used: (V,) bool, False
     for a view rejected by the variance test or without valid keypoints. init: the initialisation
     that ran ("lowest_variance", "triangulate", "epnp" or "given"; "epnp" also when the 4-point
     lowest-variance set was degenerate).
@@ -208,7 +213,7 @@ def solve_multiview_pnp(
         loss_scale_px: the loss scale, in units of the weighted residual (px for weighting="none",
             standard deviations for "mahalanobis").
         initial_pose: (R, t) or a (4, 4) matrix, the starting pose in the reference frame.
-        max_iterations: Ceres iteration limit.
+        max_iterations: at most this many Levenberg-Marquardt steps.
 
     Returns:
         PnPResult. A solve that hits the iteration limit or fails returns ``converged=False``.
