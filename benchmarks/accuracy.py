@@ -6,7 +6,7 @@ right views), Stereo-18 and Stereo-34 on the other textures, evaluates each on t
 thesis's summary layout (AUC, <2 cm, MAE per object) with the training time of every model. The full
 tables go to ``<out>/report.md`` (mvpvnet.report layout) and the raw numbers to ``<out>/accuracy.json``.
 
-    python benchmarks/accuracy.py --objects mug_0 heart_0 bottle_0 --textures 1 2 --minutes 2
+    python benchmarks/accuracy.py --objects mug_0 heart_0 bottle_0 --textures 1 2 --minutes 1
     python benchmarks/accuracy.py --gpu-timing     # s/epoch at full resolution (1280x720), one epoch
 
 Every model gets the same wall-clock budget (``--minutes``); the numbers are only comparable between
@@ -35,13 +35,15 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--objects", nargs="+", default=["mug_0", "heart_0", "bottle_0"])
     p.add_argument("--textures", nargs="+", type=int, default=[1, 2], help="held-out textures (one model each)")
-    p.add_argument("--train-textures", nargs="+", type=int, default=[0, 1, 2, 3],
+    p.add_argument("--train-textures", nargs="+", type=int, default=[0, 1, 2],
                    help="textures synthesised (the held-out ones must be among them)")
     p.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
     p.add_argument("--poses", type=int, default=2)
-    p.add_argument("--frames", type=int, default=30)
-    p.add_argument("--scale", type=float, default=0.25, help="image scale of TOD's 1280x720 rig")
-    p.add_argument("--minutes", type=float, default=2.0, help="training wall time per model")
+    p.add_argument("--frames", type=int, default=24)
+    p.add_argument("--scale", type=float, default=0.5, help="image scale of TOD's 1280x720 rig")
+    p.add_argument("--crop", nargs=2, type=int, default=[128, 160], metavar=("H", "W"),
+                   help="object-centred training crops (as configs/demo.yaml); 0 0 = whole images")
+    p.add_argument("--minutes", type=float, default=1.0, help="training wall time per model")
     p.add_argument("--epochs", type=int, default=150, help="epoch cap (the time budget usually ends first)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--test-samples", type=int, default=30, help="frames evaluated per held-out texture")
@@ -103,7 +105,8 @@ def main(argv=None) -> int:
                     f"data.root={args.data}", f"data.object={obj}", f"data.test_texture={tex}", f"name={name}",
                     f"train.out_dir={out}", f"train.epochs={args.epochs}", f"train.max_minutes={args.minutes}",
                     f"train.batch_size={args.batch_size}", "train.val_every=1000", "data.max_val_samples=12",
-                    "augment.rotation_deg=15.0" if label in ("Mono", "Pr-18") else "augment.rotation_deg=0.0"])
+                    "augment.rotation_deg=15.0" if label in ("Mono", "Pr-18") else "augment.rotation_deg=0.0",
+                    f"augment.crop_px={list(args.crop) if args.crop[0] > 0 else None}"])
                 from mvpvnet.train import train
                 t0 = time.time()
                 res = train(cfg)[0]

@@ -122,3 +122,18 @@ def test_object_crop_keeps_keypoints_on_the_object_and_rows_aligned():
             ys, xs = np.nonzero(out.masks[v])
             assert np.linalg.norm([xs.mean() - out.keypoints_px[v, 0, 0], ys.mean() - out.keypoints_px[v, 0, 1]]) < 0.5
         assert out.keypoints_px[0, 0, 1] == out.keypoints_px[1, 0, 1]  # same rows in both views
+
+
+def test_random_window_moves_keypoints_with_pixels():
+    from mvpvnet.augment import random_window
+    images, masks, kp = _disc_views([(100, 60)])
+    hits = 0
+    for seed in range(40):
+        out = random_window(images, masks, kp, (40, 50), np.random.default_rng(seed))
+        assert out.images.shape == (1, 40, 50, 3)
+        ys, xs = np.nonzero(out.masks[0])
+        u, v = out.keypoints_px[0, 0]
+        if 5 <= u <= 44 and 5 <= v <= 34:  # the whole disc is inside: its centre is the moved keypoint
+            hits += 1
+            assert np.linalg.norm([xs.mean() - u, ys.mean() - v]) < 0.5
+    assert hits > 0

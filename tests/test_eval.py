@@ -25,7 +25,8 @@ def trained(tmp_path_factory):
     generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=4, scale=0.1, seed=0)
     out = tmp_path_factory.mktemp("runs")
     cfg = load_config(DEMO, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
-                             "train.max_steps=2", "data.val_fraction=0", "train.threads=1", "name=e"])
+                             "train.max_steps=2", "data.val_fraction=0", "train.threads=1", "name=e",
+                             "augment.crop_px=null"])
     return root, train(cfg)[0]
 
 

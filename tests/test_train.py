@@ -29,10 +29,14 @@ def tiny_root(tmp_path_factory):
     return root
 
 
+def tiny_overrides(root, out):
+    return [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
+            "data.max_val_samples=2", "train.max_minutes=null", "train.threads=1", "train.log_every=1",
+            "augment.background_p=0.5", "augment.crop_px=[48, 64]"]
+
+
 def tiny_cfg(root, out, *extra):
-    return load_config(DEMO, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1",
-                              "train.batch_size=2", "data.max_val_samples=2", "train.max_minutes=null",
-                              "train.threads=1", "train.log_every=1", "augment.background_p=0.5", *extra])
+    return load_config(DEMO, tiny_overrides(root, out) + list(extra))
 
 
 def _states_equal(a, b):
@@ -74,8 +78,7 @@ def test_training_is_deterministic_for_a_seed(tiny_root, tmp_path):
 
 def test_resume_after_sigkill_continues_exactly(tiny_root, tmp_path):
     common = ["data.val_fraction=0", "train.checkpoint_every=1", "train.val_every=1000"]
-    cfg_args = [f"data.root={tiny_root}", f"train.out_dir={tmp_path}", "data.test_texture=1", "train.batch_size=2",
-                "train.max_minutes=null", "train.threads=1", "name=killed", "train.epochs=100", *common]
+    cfg_args = tiny_overrides(tiny_root, tmp_path) + ["name=killed", "train.epochs=100", *common]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "mvpvnet.cli.train", "--config", str(DEMO), *cfg_args],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

@@ -21,7 +21,7 @@ import numpy as np
 
 __all__ = ["AugmentParams", "AugmentedViews", "sample_params", "apply_augmentation", "similarity_matrix",
            "warp_views", "color_jitter", "gaussian_blur", "replace_background", "procedural_background",
-           "BackgroundBank", "Augmenter", "object_crop"]
+           "BackgroundBank", "Augmenter", "object_crop", "random_window"]
 
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -261,7 +261,7 @@ def apply_augmentation(images: np.ndarray, masks: np.ndarray, keypoints_px: np.n
 
 
 def object_crop(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, crop_hw: Sequence[int],
-                rng: np.random.Generator, position: Sequence[float] = (0.2, 0.8)) -> AugmentedViews:
+                rng: np.random.Generator, position: Sequence[float] = (0.1, 0.9)) -> AugmentedViews:
     """Random (h, w) window holding each view's object centre at a uniform position inside it
     (``position``: range of the centre's relative place in the window along each axis).
 
@@ -291,11 +291,29 @@ def object_crop(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray,
     return AugmentedViews(out_i, out_m, kp)
 
 
+def random_window(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, crop_hw: Sequence[int],
+                  rng: np.random.Generator) -> AugmentedViews:
+    """A uniformly placed (h, w) window, the same for every view (edge-replicated where it overhangs)."""
+    images, masks, keypoints_px = _check_views(images, masks, keypoints_px)
+    V, H, W = masks.shape
+    h, w = int(crop_hw[0]), int(crop_hw[1])
+    y0 = int(rng.integers(min(0, H - h), max(0, H - h) + 1))
+    x0 = int(rng.integers(min(0, W - w), max(0, W - w) + 1))
+    A = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]])
+    out_i = np.stack([cv2.warpAffine(images[v], A, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+                      for v in range(V)])
+    out_m = np.stack([cv2.warpAffine(masks[v].astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0 for v in range(V)])
+    return AugmentedViews(out_i, out_m, keypoints_px - np.array([x0, y0], np.float64))
+
+
 class Augmenter:
     """Callable bundle of the config section, the background bank and the rotation rule.
 
     ``Augmenter(cfg_augment, allow_rotation=True)(images, masks, keypoints_px, rng, center_px=None)``.
     """
+
+    negative_crop_p = 0.3  # share of training crops drawn anywhere in the image (only with crop_px)
 
     def __init__(self, cfg: dict, *, allow_rotation: bool, seed: int = 0):
         self.cfg = dict(cfg)
@@ -308,9 +326,13 @@ class Augmenter:
         n_bg = 0 if self.backgrounds is None else len(self.backgrounds)
         crop = self.cfg.get("crop_px")
         if crop is not None:
-            # cut a window 1.6x the crop around the object first: the rest of the work is on few pixels
+            # cut a window 1.6x the crop first, so the rest of the work is on few pixels: around the object,
+            # or (with p = negative_crop_p) anywhere, which teaches the network what is not the object
             pre = (int(math.ceil(1.6 * crop[0])), int(math.ceil(1.6 * crop[1])))
-            images, masks, keypoints_px = object_crop(images, masks, keypoints_px, pre, rng, (0.5, 0.5))
+            if rng.random() < self.negative_crop_p:
+                images, masks, keypoints_px = random_window(images, masks, keypoints_px, pre, rng)
+            else:
+                images, masks, keypoints_px = object_crop(images, masks, keypoints_px, pre, rng, (0.5, 0.5))
             center_px = ((pre[1] - 1) / 2.0, (pre[0] - 1) / 2.0)
         params = sample_params(rng, self.cfg, allow_rotation=self.allow_rotation, num_backgrounds=n_bg,
                                max_background_shift_px=max_background_shift_px)
