@@ -492,7 +492,8 @@ class Trainer:
               if x is not None and not (isinstance(x, float) and math.isnan(x))]
         if mode == "mono":
             ap = ap[:1]
-        return {"add_s": float(s.add_s), "mask_ap70": float(np.mean(ap)) if ap else 0.0,
+        add_s = 0.0 if s.add_s is None or math.isnan(s.add_s) else float(s.add_s)  # NaN: every frame failed
+        return {"add_s": add_s, "mask_ap70": float(np.mean(ap)) if ap else 0.0,
                 "mae_m": float(s.mae_m), "n_failed": int(s.n_failed)}
 
 
