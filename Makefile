@@ -26,7 +26,7 @@ test: install
 	$(BIN)/python -m pytest -q tests
 
 demo: install
-	$(BIN)/python benchmarks/bench_pnp.py
+	$(BIN)/python -m mvpvnet.demo
 
 bench: install
 	$(BIN)/python -m pip install -q ".[bench]"
