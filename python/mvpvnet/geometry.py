@@ -1,6 +1,6 @@
 """Small, pure numpy geometry shared by every part (float64, metres and pixels).
 
-Conventions (docs/design.md): a pose (R, t) maps model points into a camera, ``x_cam = R @ X + t``.
+Conventions (docs/conventions.md): a pose (R, t) maps model points into a camera, ``x_cam = R @ X + t``.
 A rig view v has intrinsics K_v and extrinsic T_v = camera_v <- reference (4x4); for a rectified
 horizontal stereo rig with baseline b, T_right = [I | (-b, 0, 0)], so u_R = u_L - f*b/Z.
 """

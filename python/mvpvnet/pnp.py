@@ -1,7 +1,7 @@
 """Multi-view PnP: the object pose from 2D keypoints seen by 1, 2 or N calibrated cameras.
 
 Thin Python face of the C++/Ceres solver ``mvpvnet._mvpnp`` (thesis Eqs. 3.1 / 3.2; the corrected
-equations are in docs/design.md, "Multi-view PnP"). There is one implementation for every number of
+equations are in docs/conventions.md, "Solver"). There is one implementation for every number of
 views; ``solve_pnp`` (one view, PVNet's uncertainty PnP) and ``solve_stereo_pnp`` (rectified stereo)
 are views of it.
 

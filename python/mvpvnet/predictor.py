@@ -1,6 +1,6 @@
 """End-to-end pose prediction: PVNet -> single-object priors -> RANSAC voting -> multi-view PnP.
 
-Systems (docs/design.md): ``mode="mono"`` runs a views=1 net on the left image and solves PnP on one
+Systems (docs/conventions.md): ``mode="mono"`` runs a views=1 net on the left image and solves PnP on one
 view; ``"parallel"`` runs the same views=1 net on left and right (one batched forward); ``"stereo"``
 runs a views=2 net on the stacked pair. Both stereo modes then solve the covariance-weighted
 two-view PnP with lowest-variance initialisation and view rejection.
