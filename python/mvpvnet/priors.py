@@ -79,15 +79,8 @@ def unimodal_mask(
 
     Returns the (B, H, W) bool mask (unchanged where no noisy centre was found).
     """
-    if not isinstance(mask, torch.Tensor) or mask.ndim != 3:
-        raise ValueError(f"mask: expected a (B, H, W) bool tensor, got {getattr(mask, 'shape', type(mask).__name__)}")
-    if not isinstance(vector_field, torch.Tensor) or vector_field.ndim != 5 or vector_field.shape[2] != 2:
-        raise ValueError(
-            f"vector_field: expected a (B, K, 2, H, W) tensor, got {getattr(vector_field, 'shape', type(vector_field).__name__)}"
-        )
+    _voting.check_mask_and_field(mask, vector_field)
     B, H, W = mask.shape
-    if vector_field.shape[0] != B or vector_field.shape[3:] != (H, W):
-        raise ValueError(f"vector_field: shape {tuple(vector_field.shape)} does not match mask {tuple(mask.shape)}")
     K = vector_field.shape[1]
     if not -K <= int(centre_index) < K:
         raise ValueError(f"centre_index: {centre_index} out of range for K={K}")

@@ -53,7 +53,8 @@ class VotingResult(NamedTuple):
     valid: torch.Tensor
 
 
-def _check_inputs(mask, vector_field, n_hypotheses, inlier_cos, max_rounds, confidence, round_hypotheses, min_pixels):
+def check_mask_and_field(mask, vector_field) -> None:
+    """Raise ValueError unless mask is a (B, H, W) tensor and vector_field a matching (B, K, 2, H, W) one."""
     if not isinstance(mask, torch.Tensor) or mask.ndim != 3:
         raise ValueError(f"mask: expected a (B, H, W) bool tensor, got {getattr(mask, 'shape', type(mask).__name__)}")
     if not isinstance(vector_field, torch.Tensor) or vector_field.ndim != 5 or vector_field.shape[2] != 2:
@@ -63,6 +64,10 @@ def _check_inputs(mask, vector_field, n_hypotheses, inlier_cos, max_rounds, conf
     B, H, W = mask.shape
     if vector_field.shape[0] != B or vector_field.shape[3:] != (H, W):
         raise ValueError(f"vector_field: shape {tuple(vector_field.shape)} does not match mask {tuple(mask.shape)}")
+
+
+def _check_inputs(mask, vector_field, n_hypotheses, inlier_cos, max_rounds, confidence, round_hypotheses, min_pixels):
+    check_mask_and_field(mask, vector_field)
     if not vector_field.is_floating_point():
         raise ValueError(f"vector_field: expected floating point values, got {vector_field.dtype}")
     if int(n_hypotheses) < 1:
