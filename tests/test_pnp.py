@@ -104,12 +104,14 @@ RIGS = {
 }
 
 
-@pytest.mark.parametrize("n_views", [1, 2, 3])
-@pytest.mark.parametrize("init", ["lowest_variance", "epnp", "triangulate", "given", None])
+# "triangulate" needs a rectified stereo pair, so it runs on the 2-view rig only.
+VIEW_INIT_CASES = [(n, init) for n in (1, 2, 3) for init in ("lowest_variance", "epnp", "triangulate", "given", None)
+                   if init != "triangulate" or n == 2]
+
+
+@pytest.mark.parametrize("n_views,init", VIEW_INIT_CASES)
 @pytest.mark.parametrize("weighting", ["mahalanobis", "none", "inverse_cov"])
 def test_exact_recovery_without_noise(n_views, init, weighting):
-    if init == "triangulate" and n_views != 2:
-        pytest.skip("triangulate needs a stereo pair")
     rng = np.random.default_rng(100 * n_views + len(str(init)))
     rig = RIGS[n_views]
     for _ in range(5):
