@@ -104,7 +104,7 @@ def main(argv=None) -> int:
                 cfg = load_config(ROOT / "configs" / cfg_file, [
                     f"data.root={args.data}", f"data.object={obj}", f"data.test_texture={tex}", f"name={name}",
                     f"train.out_dir={out}", f"train.epochs={args.epochs}", f"train.max_minutes={args.minutes}",
-                    f"train.batch_size={args.batch_size}", "train.val_every=1000", "data.max_val_samples=12",
+                    f"train.batch_size={args.batch_size}", "train.overwrite=true", "train.val_every=1000", "data.max_val_samples=12",
                     "augment.rotation_deg=15.0" if label in ("Mono", "Pr-18") else "augment.rotation_deg=0.0",
                     f"augment.crop_px={list(args.crop) if args.crop[0] > 0 else None}"])
                 from mvpvnet.train import train

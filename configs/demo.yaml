@@ -20,6 +20,7 @@ data:
 train:
   epochs: 60
   max_minutes: 11.0
+  overwrite: true        # the demo retrains into its own run folder each time
   batch_size: 8
   optimizer: adam
   lr: 1.0e-3

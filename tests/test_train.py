@@ -65,6 +65,14 @@ def test_two_steps_write_a_usable_checkpoint(tiny_root, tmp_path):
     assert not [p for p in run.iterdir() if ".tmp" in p.name]
 
 
+def test_a_second_run_of_the_same_name_does_not_overwrite(tiny_root, tmp_path):
+    first = train(tiny_cfg(tiny_root, tmp_path, "train.max_steps=1", "name=keep", "train.overwrite=false"))[0]
+    before = first.last_checkpoint.read_bytes()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(tiny_cfg(tiny_root, tmp_path, "train.max_steps=1", "name=keep", "train.overwrite=false"))
+    assert first.last_checkpoint.read_bytes() == before
+
+
 def test_training_is_deterministic_for_a_seed(tiny_root, tmp_path):
     states = []
     for name in ("d1", "d2"):

@@ -51,6 +51,7 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     # optimisation
     "train.epochs": ((int,), 150, "epochs"),
     "train.max_steps": ((int, _NONE), None, "stop after this many optimiser steps (null = no cap)"),
+    "train.overwrite": ((bool,), False, "replace the checkpoints of an earlier run of the same name (else an error; --resume continues it)"),
     "train.max_minutes": (_NUM + (_NONE,), None, "stop at the end of the epoch past this wall time"),
     "train.batch_size": ((int,), 8, "samples per optimiser step (per process under DDP)"),
     "train.optimizer": ((str,), "adam", "adam | adamw | sgd"),

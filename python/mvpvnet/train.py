@@ -329,6 +329,11 @@ class Trainer:
     def fit(self, resume: bool = False) -> TrainResult:
         from tqdm.auto import tqdm
         cfg, t = self.cfg, self.cfg["train"]
+        earlier = [p.name for p in (self.run_dir / "last.pt", self.run_dir / "best.pt") if p.is_file()]
+        if earlier and not resume and not t["overwrite"]:
+            raise FileExistsError(
+                f"{self.run_dir} already holds a run ({', '.join(earlier)}): pass --resume to continue it, "
+                f"train.overwrite=true to replace it, or pick another name=")
         if t["threads"] is not None:
             torch.set_num_threads(t["threads"])
         torch.use_deterministic_algorithms(True, warn_only=True)

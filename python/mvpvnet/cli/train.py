@@ -39,7 +39,11 @@ def main(argv=None) -> int:
         print(dump_config(cfg))
         return 0
     from ..train import train
-    results = train(cfg, resume=args.resume)
+    try:
+        results = train(cfg, resume=args.resume)
+    except (ConfigError, FileExistsError, FileNotFoundError) as exc:
+        print(f"mvpvnet-train: {exc}", file=sys.stderr)
+        return 2
     if int(os.environ.get("RANK", "0")) == 0:
         for r in results:
             print(f"T{r.test_texture}: best {r.best_checkpoint} (epoch {r.best_epoch}, score {r.best_score:.3f}); "
