@@ -898,11 +898,13 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
   views.reserve(V);
   for (int v = 0; v < V; ++v) views.push_back(MakeView(data[v], v, n, has_cov, o));
 
-  // View rejection (thesis 3.1.1): drop the worst view when its score > ratio * best.
+  // View rejection (thesis 3.1.1): drop the worst view when its score > ratio * best. The best view
+  // is the one the initialisation solves alone, so only a view with >= 4 usable keypoints can be it;
+  // otherwise rejection could leave fewer than 4 observations.
   int best = -1, worst = -1;
   for (int v = 0; v < V; ++v) {
     if (!std::isfinite(views[v].score)) continue;
-    if (best < 0 || views[v].score < views[best].score) best = v;
+    if (views[v].valid_idx.size() >= 4 && (best < 0 || views[v].score < views[best].score)) best = v;
     if (worst < 0 || views[v].score > views[worst].score) worst = v;
   }
   if (best >= 0 && worst != best && views[worst].score > o.reject_ratio * views[best].score)

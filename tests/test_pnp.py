@@ -255,6 +255,20 @@ def test_view_rejection_fires_exactly_past_the_ratio(ratio):
         assert list(res2.views_used) == [not rejected, True]
 
 
+def test_rejection_keeps_the_only_solvable_view():
+    # left: 3 usable keypoints with a low score; right: all 9, much noisier. The left view cannot be
+    # solved alone, so it cannot be the best view and the right one must not be rejected.
+    rng = np.random.default_rng(11)
+    X, R, t, pts, _ = make_problem(rng, RIGS[2], noise=0.0)
+    n = len(X)
+    left_valid = np.zeros(n, bool)
+    left_valid[:3] = True
+    res = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, np.tile(np.eye(2), (n, 1, 1)),
+                           np.tile(30.0 * np.eye(2), (n, 1, 1)), left_valid=left_valid)
+    assert res.converged and res.views_used[1]
+    assert rot_err_deg(res.R, R) < 1e-6 and np.linalg.norm(res.t - t) < 1e-9
+
+
 def test_rejected_view_has_no_weight():
     rng = np.random.default_rng(10)
     X, R, t, pts, covs = make_problem(rng, RIGS[2], sigma_scale=[1.0, 10.0])
