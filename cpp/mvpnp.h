@@ -29,7 +29,7 @@ enum class Weighting : int {
 
 enum class Init : int {
   kAuto = 0,            // lowest_variance with covariances, else epnp
-  kLowestVariance = 1,  // EPnP on the 4 lowest-variance keypoints of the best view
+  kLowestVariance = 1,  // P3P on the triples of the 4 lowest-variance keypoints of the best view
   kTriangulate = 2,     // rectified stereo: disparity -> 3D, then Kabsch
   kEpnp = 3,            // EPnP on all valid keypoints of the best view
   kGiven = 4,           // the caller's pose

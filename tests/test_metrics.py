@@ -63,7 +63,8 @@ def test_adds_matches_brute_force_reference_and_batches():
     for b in range(4):
         est = pts @ Rs[b].T + ts[b]
         gt = pts + [0, 0, 0.5]
-        ref = np.mean([min(np.linalg.norm(e - g) for g in gt) for e in est])
+        # for each true point the closest estimated point (Hinterstoisser's ADD-S)
+        ref = np.mean([min(np.linalg.norm(g - e) for e in est) for g in gt])
         assert batch[b] == pytest.approx(ref, rel=1e-12)
         assert add_error_m(Rs[b], ts[b], I3, [0, 0, 0.5], pts) == pytest.approx(
             np.mean([np.linalg.norm(e - g) for e, g in zip(est, gt)]))

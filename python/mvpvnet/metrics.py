@@ -107,9 +107,10 @@ def add_error_m(R_est, t_est, R_gt, t_gt, points):
 
 
 def adds_error_m(R_est, t_est, R_gt, t_gt, points, chunk: int = 1024):
-    """ADD-S (m): mean over estimated points of the distance to the closest true point.
+    """ADD-S (m): mean over the true points of the distance to the closest estimated point
+    (Hinterstoisser et al., as in PVNet: avg over x1 of min over x2 |(R x1 + t) - (R_est x2 + t_est)|).
 
-    Brute force in chunks of ``chunk`` estimated points (memory O(chunk·N)); exact.
+    Brute force in chunks of ``chunk`` true points (memory O(chunk·N)); exact.
     """
     Re, te, Rg, tg, batched = _pose_pair(R_est, t_est, R_gt, t_gt)
     X = _points(points)
@@ -117,7 +118,7 @@ def adds_error_m(R_est, t_est, R_gt, t_gt, points, chunk: int = 1024):
     est, gt = np.broadcast_arrays(est, gt)
     closest = np.empty(est.shape[:-1])
     for s in range(0, X.shape[0], chunk):
-        d = np.linalg.norm(est[..., s:s + chunk, None, :] - gt[..., None, :, :], axis=-1)
+        d = np.linalg.norm(gt[..., s:s + chunk, None, :] - est[..., None, :, :], axis=-1)
         closest[..., s:s + chunk] = d.min(axis=-1)
     return _out(closest.mean(axis=-1), batched)
 

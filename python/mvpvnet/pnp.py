@@ -202,8 +202,9 @@ def solve_multiview_pnp(
             keypoint unusable in that view, its point / covariance may then hold anything, even NaN.
         weighting: "mahalanobis" (default), "none" or "inverse_cov" (see the module docstring).
         init: None picks "given" when initial_pose is set, else "lowest_variance" with covariances,
-            else "epnp". "lowest_variance": EPnP on the 4 lowest-variance keypoints of the best
-            view (lowest score = sum of those 4 traces); "epnp": EPnP on all valid keypoints of the
+            else "epnp". "lowest_variance": P3P on every triple of the 4 lowest-variance keypoints of
+            the best view (lowest score = sum of those 4 traces), the candidate with the lowest
+            weighted cost over all observations kept; "epnp": EPnP on all valid keypoints of the
             best view (the view with the most keypoints without covariances); "triangulate": two
             rectified views, disparity -> depth, then Kabsch; "given": initial_pose.
         reject_ratio: with covariances, the worst view is dropped when its score exceeds
@@ -381,7 +382,15 @@ def solve_stereo_pnp_batch(
         raise ValueError(f"baseline: expected a scalar or shape ({left.shape[0]},)") from None
     T0 = None
     if initial_pose is not None:
-        T0 = np.asarray(initial_pose, np.float64) if not isinstance(initial_pose, tuple) else _pose_matrix(initial_pose)
+        if isinstance(initial_pose, (tuple, list)) and len(initial_pose) == 2 and np.shape(initial_pose[0]) == (3, 3):
+            T0 = _pose_matrix(initial_pose)
+        else:
+            try:
+                T0 = np.asarray(initial_pose, np.float64)
+            except (TypeError, ValueError):
+                raise ValueError("initial_pose: expected (R, t), a (4, 4) or a (B, 4, 4) array") from None
+            if T0.ndim not in (2, 3) or T0.shape[-2:] != (4, 4):
+                raise ValueError(f"initial_pose: expected (R, t), a (4, 4) or a (B, 4, 4) array, got shape {T0.shape}")
     if n_threads is None:
         n_threads = 0
     n_threads = _number(n_threads, "n_threads", int)
