@@ -21,7 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import load_config
+from .config import ConfigError, load_config
 
 __all__ = ["DemoResult", "run_demo", "main", "DEFAULT_CONFIG"]
 
@@ -37,11 +37,12 @@ class DemoResult:
     seconds: dict
 
 
-def _demo_config_path() -> Path | None:
-    if DEFAULT_CONFIG.is_file():
-        return DEFAULT_CONFIG
-    cwd = Path.cwd() / "configs" / "demo.yaml"
-    return cwd if cwd.is_file() else None
+def _demo_config_path() -> Path:
+    for path in (DEFAULT_CONFIG, Path.cwd() / "configs" / "demo.yaml"):
+        if path.is_file():
+            return path
+    raise FileNotFoundError(f"configs/demo.yaml: not found beside the package ({DEFAULT_CONFIG}) nor in "
+                            f"{Path.cwd()}; run the demo from the repository root (make demo)")
 
 
 def synthesize(cfg: dict) -> Path:
@@ -83,7 +84,11 @@ def main(argv=None) -> int:
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__)
         return 0
-    cfg = load_config(_demo_config_path(), argv)
+    try:
+        cfg = load_config(_demo_config_path(), argv)
+    except (ConfigError, FileNotFoundError) as exc:
+        print(f"mvpvnet.demo: {exc}", file=sys.stderr)
+        return 2
     start = time.time()
     res = run_demo(cfg)
     print()

@@ -32,9 +32,17 @@ import numpy as np
 import torch
 
 __all__ = ["SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
-           "load_checkpoint", "systems_for", "SYSTEM_LABELS", "format_summary_table"]
+           "load_checkpoint", "systems_for", "SYSTEM_LABELS", "system_label", "format_summary_table"]
 
-SYSTEM_LABELS = {"mono": "Mono", "parallel": "Pr-18", "stereo": "St-18"}
+SYSTEM_LABELS = {"mono": "Mono", "parallel": "Pr-18", "stereo": "St-18"}  # the thesis's names, ResNet18
+
+
+def system_label(mode: str, backbone: str = "resnet18") -> str:
+    """Thesis name of a system: Mono, Pr-18, St-18, St-34 (Mono-34 / Pr-34 for a ResNet34 mono net)."""
+    depth = backbone.replace("resnet", "")
+    if mode == "mono":
+        return "Mono" if depth == "18" else f"Mono-{depth}"
+    return {"parallel": "Pr", "stereo": "St"}.get(mode, mode) + f"-{depth}"
 _METRIC_COLUMNS = ("p2d", "add_s", "lt_2cm", "mae_m", "cm5_deg5", "auc", "mask_ap70_left", "mask_ap70_right")
 _METRIC_HEAD = {"p2d": "P2D", "add_s": "ADD(-S)", "lt_2cm": "<2cm", "mae_m": "MAE", "cm5_deg5": "5c5d",
                 "auc": "AUC", "mask_ap70_left": "APL", "mask_ap70_right": "APR"}
@@ -71,6 +79,7 @@ class EvaluationReport:
     files: dict = field(default_factory=dict)
     checkpoint: str = ""
     summary_objects: dict = field(default_factory=dict)  # (object, system label, texture) -> Summary
+    labels: dict = field(default_factory=dict)  # system -> thesis name (depends on the backbone)
 
 
 def systems_for(views: int) -> tuple[str, ...]:
@@ -120,11 +129,7 @@ def _make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool
     kwargs = dict(mode=mode, priors=priors, device=device)
     if ck.get("min_mask_pixels"):
         kwargs["min_mask_pixels"] = int(ck["min_mask_pixels"])
-    try:
-        return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
-    except TypeError:
-        kwargs.pop("min_mask_pixels", None)
-        return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
+    return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
 
 
 def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
@@ -225,13 +230,14 @@ def _average_summaries(per_texture: dict) -> dict:
     return out
 
 
-def format_summary_table(summaries: dict, object_name: str) -> str:
+def format_summary_table(summaries: dict, object_name: str, labels: dict | None = None) -> str:
     """Markdown: one table per system (rows T<k> + Average; thesis §4.4 columns), failed counts below."""
+    labels = {**SYSTEM_LABELS, **(labels or {})}
     lines = []
     for system, per in summaries.items():
         cols = [c for c in _METRIC_COLUMNS if not (system == "mono" and c == "mask_ap70_right")]
         head = [c if not (system == "mono" and c == "mask_ap70_left") else "AP" for c in cols]
-        lines.append(f"{SYSTEM_LABELS.get(system, system)} on {object_name}")
+        lines.append(f"{labels.get(system, system)} on {object_name}")
         lines.append("")
         lines.append("| " + " | ".join([object_name] + [_METRIC_HEAD.get(h, h) for h in head]) + " |")
         lines.append("|" + "---|" * (len(cols) + 1))
@@ -310,19 +316,21 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     summary_objs: dict = {}
     samples: dict = {}
     skipped = 0
+    labels = {m: system_label(m, ck["model_config"].get("backbone", "resnet18")) for m in modes}
     for mode in modes:
         summaries[mode] = {}
         samples[mode] = []
         for t in textures:
             res = evaluate_indices(net, ck, dataset, per_tex_idx[t], mode=mode, priors=priors, device=device,
                                    progress=progress, keep_predictions=overlay_idx,
-                                   desc=f"{SYSTEM_LABELS[mode]} T{t}")
-            summary_objs[(object_name, SYSTEM_LABELS[mode], t)] = summarize(res.records)
-            summaries[mode][t] = _summary_dict(summary_objs[(object_name, SYSTEM_LABELS[mode], t)])
+                                   desc=f"{labels[mode]} T{t}")
+            summary_objs[(object_name, labels[mode], t)] = summarize(res.records)
+            summaries[mode][t] = _summary_dict(summary_objs[(object_name, labels[mode], t)])
             samples[mode] += res.samples
             skipped += res.skipped
         summaries[mode]["average"] = _average_summaries({t: summaries[mode][t] for t in textures})
-    report = EvaluationReport(summaries, samples, None, checkpoint=str(checkpoint), summary_objects=summary_objs)
+    report = EvaluationReport(summaries, samples, None, checkpoint=str(checkpoint), summary_objects=summary_objs,
+                              labels=labels)
     if out_dir is None:
         out_dir = Path(checkpoint).resolve().parent / "eval"
     write_outputs(report, Path(out_dir), dataset=dataset, ck=ck, object_name=object_name,
@@ -368,7 +376,7 @@ def write_outputs(report: EvaluationReport, out_dir: Path, *, dataset, ck: dict,
     # BOP CSV
     files["bop_csv"] = _write_bop(report, out_dir / "bop", object_name)
     # tables
-    md = format_summary_table(report.summaries, object_name)
+    md = format_summary_table(report.summaries, object_name, report.labels)
     published = _published_rows(object_name, report)
     (out_dir / "summary.md").write_text(md + "\n" + published)
     files["summary_md"] = out_dir / "summary.md"
@@ -382,7 +390,7 @@ def write_outputs(report: EvaluationReport, out_dir: Path, *, dataset, ck: dict,
     files["overlays"] = viz.write_overlays(ov_dir, dataset, report.samples, overlay_indices, ck)
     files["accuracy_curve"] = viz.accuracy_curve_png(
         out_dir / "accuracy_curve.png",
-        {SYSTEM_LABELS.get(m, m): [s.record.add_s_m for s in ss if s.record.detected and s.record.mae_m <= 1.0]
+        {report.labels.get(m, m): [s.record.add_s_m for s in ss if s.record.detected and s.record.mae_m <= 1.0]
          for m, ss in report.samples.items()},
         title=f"{object_name}: ADD(-S) accuracy vs threshold")
     report.files = files
@@ -425,7 +433,7 @@ def _published_rows(object_name: str, report: EvaluationReport) -> str:
             lines.append(f"| {method} (published) | " + " | ".join("-" if v is None else f"{v:g}" for v in vals) + " |")
     for m, per in report.summaries.items():
         a = per["average"]
-        lines.append(f"| {SYSTEM_LABELS.get(m, m)} (this run) | {_pct(a.get('auc'))} | {_pct(a.get('lt_2cm'))} | {_mm(a.get('mae_m'))} |")
+        lines.append(f"| {report.labels.get(m, SYSTEM_LABELS.get(m, m))} (this run) | {_pct(a.get('auc'))} | {_pct(a.get('lt_2cm'))} | {_mm(a.get('mae_m'))} |")
     return "\n".join(lines) + "\n"
 
 

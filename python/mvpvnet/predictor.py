@@ -29,8 +29,9 @@ PRIORS = ("detection", "unimodal")
 class PosePrediction:
     """Pose of the object in one image (pair).
 
-    R: (3, 3), t: (3,) m, the object in the left camera (``x = R X + t``); NaN when ``valid`` is False.
-    valid: a pose was solved (False: no usable view or a degenerate solve; never an identity pose).
+    R: (3, 3), t: (3,) m, the object in the left camera (``x = R X + t``); see ``valid``.
+    valid: a converged pose was solved (False: no usable view, a degenerate or unconverged solve; R, t are
+        then NaN, or the unconverged pose for inspection, never an identity pose).
     keypoints_px: (V, K, 2) voted keypoints per view (V = 1 for mono, 2 otherwise), px.
     keypoint_cov_px2: (V, K, 2, 2) their covariances (Eq. 2.4 plus ``cov_floor_px2``), px^2.
     keypoint_valid: (V, K) bool, keypoints voting could place.
@@ -316,9 +317,13 @@ class Predictor:
         used = np.zeros(V, bool)
         used[usable] = np.asarray(res.views_used, bool)
         R, t = np.asarray(res.R, np.float64), np.asarray(res.t, np.float64).reshape(3)
-        ok = bool(np.all(np.isfinite(R)) and np.all(np.isfinite(t)))
-        return PosePrediction(R if ok else nan_R, t if ok else nan_t, ok, views_used=used, pnp=res,
-                              error=None if ok else "PnP returned a non-finite pose", **common)
+        finite = bool(np.all(np.isfinite(R)) and np.all(np.isfinite(t)))
+        ok = finite and bool(res.converged)
+        error = None if ok else ("PnP returned a non-finite pose" if not finite else
+                                 "PnP did not converge (iteration limit, or a keypoint behind a camera)")
+        # a pose that did not converge is kept for inspection but not reported as valid
+        return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,
+                              error=error, **common)
 
     def __repr__(self) -> str:
         return (f"Predictor(mode={self.mode!r}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "

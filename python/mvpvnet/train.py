@@ -327,6 +327,15 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------ fit
     def fit(self, resume: bool = False) -> TrainResult:
+        """Train this split (resume from last.pt when asked); deterministic algorithms only while it runs."""
+        before = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled())
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        try:
+            return self._fit(resume)
+        finally:
+            torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+    def _fit(self, resume: bool) -> TrainResult:
         from tqdm.auto import tqdm
         cfg, t = self.cfg, self.cfg["train"]
         earlier = [p.name for p in (self.run_dir / "last.pt", self.run_dir / "best.pt") if p.is_file()]
@@ -336,7 +345,6 @@ class Trainer:
                 f"train.overwrite=true to replace it, or pick another name=")
         if t["threads"] is not None:
             torch.set_num_threads(t["threads"])
-        torch.use_deterministic_algorithms(True, warn_only=True)
         net, opt, sched = self._build()
         model = net
         if self.world > 1:
