@@ -165,7 +165,9 @@ class Predictor:
         """Build from a checkpoint dict with ``model_config`` and ``model_state`` (and optionally
         ``keypoints_3d``, ``K``, ``baseline``, ``min_mask_pixels``); arguments given here win.
 
-        ``mode`` defaults to "stereo" for a views=2 net and "mono" otherwise. The file is unpickled
+        ``mode`` defaults to "stereo" for a views=2 net and "mono" otherwise. The checkpoint's ``K``
+        is that of the images the network was trained on (after ``data.image_scale``, stored as
+        ``image_scale``): feed images of that size, or pass the ``K`` of yours. The file is unpickled
         (it holds numpy arrays): load only checkpoints you trust.
         """
         try:
