@@ -31,6 +31,8 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from .metrics import is_failed
+
 __all__ = ["SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
            "load_checkpoint", "systems_for", "SYSTEM_LABELS", "system_label", "format_summary_table"]
 
@@ -369,7 +371,7 @@ def write_outputs(report: EvaluationReport, out_dir: Path, *, dataset, ck: dict,
             for s in ss:
                 r = s.record
                 lab = None if r.labelled_errors_m is None else float(np.nanmean(r.labelled_errors_m))
-                w.writerow([m, s.texture, s.pose, s.frame, int(r.detected), int(not r.detected or r.mae_m > 1.0),
+                w.writerow([m, s.texture, s.pose, s.frame, int(r.detected), int(is_failed(r)),
                             *(_fmt(x) for x in (r.p2d_px, r.mae_m, r.add_s_m, r.rotation_deg, r.translation_m,
                                                 r.model_add_s_m, lab, r.mask_iou_left, r.mask_iou_right, s.time_ms))])
     files["per_sample_csv"] = out_dir / "per_sample.csv"
@@ -390,7 +392,7 @@ def write_outputs(report: EvaluationReport, out_dir: Path, *, dataset, ck: dict,
     files["overlays"] = viz.write_overlays(ov_dir, dataset, report.samples, overlay_indices, ck)
     files["accuracy_curve"] = viz.accuracy_curve_png(
         out_dir / "accuracy_curve.png",
-        {report.labels.get(m, m): [s.record.add_s_m for s in ss if s.record.detected and s.record.mae_m <= 1.0]
+        {report.labels.get(m, m): [s.record.add_s_m for s in ss if not is_failed(s.record)]
          for m, ss in report.samples.items()},
         title=f"{object_name}: ADD(-S) accuracy vs threshold")
     report.files = files

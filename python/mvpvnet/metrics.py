@@ -38,6 +38,8 @@ __all__ = [
     "Summary",
     "evaluate_pose",
     "summarize",
+    "is_failed",
+    "FAILURE_MAE_M",
     "SYMMETRIC_PREFIXES",
     "is_symmetric",
 ]
@@ -354,7 +356,15 @@ def _share(flags):
     return float(np.mean(flags)) if len(flags) else float("nan")
 
 
-def summarize(records: Iterable[PoseRecord], *, failure_mae_m: float = 1.0, p2d_threshold_px: float = 5.0,
+FAILURE_MAE_M = 1.0  # thesis §4.4: a sample whose MAE exceeds 1 m is a failed detection
+
+
+def is_failed(record: "PoseRecord", failure_mae_m: float = FAILURE_MAE_M) -> bool:
+    """True for a failed detection: no pose, or MAE above ``failure_mae_m`` (excluded from averages)."""
+    return not record.detected or not record.mae_m <= failure_mae_m
+
+
+def summarize(records: Iterable[PoseRecord], *, failure_mae_m: float = FAILURE_MAE_M, p2d_threshold_px: float = 5.0,
               add_fraction: float = 0.10, abs_threshold_m: float = 0.02, rotation_threshold_deg: float = 5.0,
               translation_threshold_m: float = 0.05, auc_max_threshold_m: float = 0.10,
               mask_min_iou: float = 0.7) -> Summary:
@@ -368,7 +378,7 @@ def summarize(records: Iterable[PoseRecord], *, failure_mae_m: float = 1.0, p2d_
     for i, r in enumerate(recs):
         if not isinstance(r, PoseRecord):
             raise ValueError(f"records[{i}]: expected PoseRecord, got {type(r).__name__}")
-    kept = [r for r in recs if r.detected and r.mae_m <= failure_mae_m]
+    kept = [r for r in recs if not is_failed(r, failure_mae_m)]
     n_failed = len(recs) - len(kept)
 
     def optional(getter):
