@@ -31,7 +31,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from . import _mvpnp
-from .geometry import stereo_right_transform
+from .geometry import pose_to_matrix, stereo_right_transform
 
 __all__ = [
     "PnPResult",
@@ -149,10 +149,7 @@ def _pose_matrix(initial_pose):
         t = np.asarray(initial_pose[1], np.float64).reshape(-1)
         if R.shape != (3, 3) or t.shape != (3,):
             raise ValueError(f"initial_pose: expected (R (3,3), t (3,)), got shapes {R.shape} and {t.shape}")
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = t
-        return T
+        return pose_to_matrix(R, t)
     try:
         T = np.asarray(initial_pose, np.float64)
     except (TypeError, ValueError):
