@@ -77,6 +77,10 @@ def gpu_timing(args) -> int:
     return 0
 
 
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.gpu_timing:
@@ -119,8 +123,9 @@ def main(argv=None) -> int:
                 avg = rep.summaries[modes[0]]["average"]
                 records.append({"object": obj, "texture": tex, "system": label, "train_s": train_s,
                                 "steps": res.steps_done, "epochs": res.epochs_done, **avg})
-                print(f"{obj} T{tex} {label}: MAE {1000 * avg['mae_m']:.1f} mm, <2cm {avg['lt_2cm']:.2f}, "
-                      f"AUC {avg['auc']:.3f}, failed {avg['n_failed']}/{avg['n']}, trained {train_s:.0f} s "
+                mae = "-" if avg["mae_m"] is None else f"{1000 * avg['mae_m']:.1f} mm"  # None: every frame failed
+                print(f"{obj} T{tex} {label}: MAE {mae}, <2cm {_fmt(avg['lt_2cm'], '.2f')}, "
+                      f"AUC {_fmt(avg['auc'], '.3f')}, failed {avg['n_failed']}/{avg['n']}, trained {train_s:.0f} s "
                       f"({res.steps_done} steps)", flush=True)
                 (out / "accuracy.json").write_text(json.dumps(records, indent=1, default=float))
     paths = write_report(out, results, title="mvpvnet synthetic leave-one-texture-out benchmark")
@@ -134,8 +139,8 @@ def main(argv=None) -> int:
             rs = [r for r in records if r["system"] == label and r["object"] == obj]
             print(f"| {label} | {obj} | {sum(r['train_s'] for r in rs) / len(rs):.0f} | "
                   f"{sum(r['steps'] for r in rs) / len(rs):.0f} |")
-    mono = [r["mae_m"] for r in records if r["system"] == "Mono"]
-    par = [r["mae_m"] for r in records if r["system"] == "Pr-18"]
+    mono = [r["mae_m"] for r in records if r["system"] == "Mono" and r["mae_m"] is not None]
+    par = [r["mae_m"] for r in records if r["system"] == "Pr-18" and r["mae_m"] is not None]
     if mono and par:
         m, p = sum(mono) / len(mono), sum(par) / len(par)
         print(f"\nmean MAE Mono {1000 * m:.1f} mm, Pr-18 {1000 * p:.1f} mm: {m / p:.1f}x lower with both views "
