@@ -691,6 +691,20 @@ struct View {
   bool rejected = false;
 };
 
+// Model point, observation and residual weight of usable keypoint j of a view (both solver paths).
+template <class Obs>
+void FillPointAndWeight(const double* X, const View& view, size_t j, Obs* ob) {
+  const int i = view.valid_idx[j];
+  for (int c = 0; c < 3; ++c) ob->X[c] = X[3 * i + c];
+  ob->uv[0] = view.points[2 * i];
+  ob->uv[1] = view.points[2 * i + 1];
+  const Eigen::Matrix2d& W = view.W[j];
+  ob->W[0] = W(0, 0);
+  ob->W[1] = W(0, 1);
+  ob->W[2] = W(1, 0);
+  ob->W[3] = W(1, 1);
+}
+
 void CheckOptions(const Options& o) {
   if (static_cast<int>(o.weighting) < 0 || static_cast<int>(o.weighting) > 2)
     Fail("weighting", "unknown value");
@@ -1004,16 +1018,8 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
       lv.K[4] = view.K(1, 2);
       lv.begin = static_cast<int>(tr.lm_obs.size());
       for (size_t j = 0; j < view.valid_idx.size(); ++j) {
-        const int i = view.valid_idx[j];
         LmObs ob;
-        for (int c = 0; c < 3; ++c) ob.X[c] = X[3 * i + c];
-        ob.uv[0] = view.points[2 * i];
-        ob.uv[1] = view.points[2 * i + 1];
-        const Eigen::Matrix2d& W = view.W[j];
-        ob.W[0] = W(0, 0);
-        ob.W[1] = W(0, 1);
-        ob.W[2] = W(1, 0);
-        ob.W[3] = W(1, 1);
+        FillPointAndWeight(X, view, j, &ob);
         tr.lm_obs.push_back(ob);
       }
       lv.end = static_cast<int>(tr.lm_obs.size());
@@ -1060,17 +1066,9 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
       if (view.rejected) continue;
       const bool identity = view.R == Matrix3d::Identity() && view.t.isZero(0.0);
       for (size_t j = 0; j < view.valid_idx.size(); ++j) {
-        const int i = view.valid_idx[j];
         Slot* s = tr.Get(k++);
         Observation& ob = s->obs;
-        for (int c = 0; c < 3; ++c) ob.X[c] = X[3 * i + c];
-        ob.uv[0] = view.points[2 * i];
-        ob.uv[1] = view.points[2 * i + 1];
-        const Eigen::Matrix2d& W = view.W[j];
-        ob.W[0] = W(0, 0);
-        ob.W[1] = W(0, 1);
-        ob.W[2] = W(1, 0);
-        ob.W[3] = W(1, 1);
+        FillPointAndWeight(X, view, j, &ob);
         for (int r = 0; r < 3; ++r) {
           for (int c = 0; c < 3; ++c) ob.Rv[3 * r + c] = view.R(r, c);
           ob.tv[r] = view.t(r);
