@@ -455,40 +455,25 @@ int P3PCandidates(const double* X, const double* uv, const int idx[4], const Mat
 // Classic PnP on exactly 4 points: P3P on each triple, the pose with the lowest reprojection error
 // on all 4 wins (disambiguation by the remaining point).
 bool P3PFour(const double* X, const double* uv, const int idx[4], const Matrix3d& K, Matrix3d* R, Vector3d* t) {
-  const Matrix3d Kinv = K.inverse();
-  Vector3d Pm[4], fb[4];
-  for (int k = 0; k < 4; ++k) {
-    const int i = idx[k];
-    Pm[k] = Vector3d(X[3 * i], X[3 * i + 1], X[3 * i + 2]);
-    fb[k] = (Kinv * Vector3d(uv[2 * i], uv[2 * i + 1], 1.0)).normalized();
-  }
+  Matrix3d Rs[16];
+  Vector3d ts[16];
+  const int nc = P3PCandidates(X, uv, idx, K, Rs, ts);
   double best = kInf;
-  for (int drop = 0; drop < 4; ++drop) {
-    Vector3d P[3], f[3];
-    for (int k = 0, j = 0; k < 4; ++k)
-      if (k != drop) {
-        P[j] = Pm[k];
-        f[j++] = fb[k];
+  for (int s = 0; s < nc; ++s) {
+    double err = 0.0;
+    for (int k = 0; k < 4; ++k) {
+      const int i = idx[k];
+      const Vector3d q = K * (Rs[s] * Vector3d(X[3 * i], X[3 * i + 1], X[3 * i + 2]) + ts[s]);
+      if (!(q(2) > 0.0)) {
+        err = kInf;
+        break;
       }
-    Matrix3d Rs[4];
-    Vector3d ts[4];
-    const int ns = P3P(P, f, Rs, ts);
-    for (int s = 0; s < ns; ++s) {
-      double err = 0.0;
-      for (int k = 0; k < 4; ++k) {
-        const Vector3d q = K * (Rs[s] * Pm[k] + ts[s]);
-        if (!(q(2) > 0.0)) {
-          err = kInf;
-          break;
-        }
-        const int i = idx[k];
-        err += (q.head<2>() / q(2) - Vector2d(uv[2 * i], uv[2 * i + 1])).squaredNorm();
-      }
-      if (err < best) {
-        best = err;
-        *R = Rs[s];
-        *t = ts[s];
-      }
+      err += (q.head<2>() / q(2) - Vector2d(uv[2 * i], uv[2 * i + 1])).squaredNorm();
+    }
+    if (err < best) {
+      best = err;
+      *R = Rs[s];
+      *t = ts[s];
     }
   }
   return std::isfinite(best);
