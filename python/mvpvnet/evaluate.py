@@ -31,6 +31,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from .geometry import scale_intrinsics
 from .metrics import is_failed
 
 __all__ = ["SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
@@ -173,10 +174,8 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             K = np.asarray(s.K, np.float64)
             H, W = s.left.shape[:2]
             h, w = _scale_image(s.left, scale).shape[:2]
-            Ks = K.copy()
             sx, sy = w / W, h / H
-            Ks[0, 0] *= sx; Ks[0, 2] = sx * (Ks[0, 2] + 0.5) - 0.5  # noqa: E702
-            Ks[1, 1] *= sy; Ks[1, 2] = sy * (Ks[1, 2] + 0.5) - 0.5  # noqa: E702
+            Ks = scale_intrinsics(K, sx, sy)
             key = Ks.tobytes() + np.float64(s.baseline).tobytes()
             if key not in predictors:
                 ck_view = dict(ck, baseline=float(s.baseline))

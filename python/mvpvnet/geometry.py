@@ -15,6 +15,7 @@ __all__ = [
     "stereo_right_transform",
     "kabsch",
     "pose_to_matrix",
+    "scale_intrinsics",
 ]
 
 
@@ -74,3 +75,13 @@ def kabsch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
     d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     return R, mu_d - R @ mu_s
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K (3,3) of an image resized by (sx, sy), pixel centres at integer coordinates -> new K (3,3)."""
+    K2 = np.array(K, dtype=np.float64, copy=True)
+    K2[0, 0] *= sx
+    K2[0, 2] = sx * (K2[0, 2] + 0.5) - 0.5
+    K2[1, 1] *= sy
+    K2[1, 2] = sy * (K2[1, 2] + 0.5) - 0.5
+    return K2

@@ -32,6 +32,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from .augment import Augmenter
 from .config import dump_config, validate
+from .geometry import scale_intrinsics
 
 __all__ = ["TrainResult", "ViewSampleSet", "Trainer", "train", "select_precision", "save_checkpoint_atomic",
            "split_indices", "view_layout", "resize_views", "run_dir_for"]
@@ -68,12 +69,7 @@ def resize_views(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray
     kp = keypoints_px.copy()
     kp[..., 0] = sx * (kp[..., 0] + 0.5) - 0.5
     kp[..., 1] = sy * (kp[..., 1] + 0.5) - 0.5
-    K2 = np.array(K, dtype=np.float64, copy=True)
-    K2[0, 0] *= sx
-    K2[0, 2] = sx * (K2[0, 2] + 0.5) - 0.5
-    K2[1, 1] *= sy
-    K2[1, 2] = sy * (K2[1, 2] + 0.5) - 0.5
-    return imgs, msk, kp, K2
+    return imgs, msk, kp, scale_intrinsics(K, sx, sy)
 
 
 def sample_views(sample, views: Sequence[int]):
