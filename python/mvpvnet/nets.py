@@ -42,8 +42,16 @@ def normalize_rgb(images) -> torch.Tensor:
     if isinstance(images, np.ndarray):
         if images.ndim not in (3, 4) or images.shape[-1] != 3:
             raise ValueError(f"images: expected numpy (B, H, W, 3) or (H, W, 3) RGB, got shape {images.shape}")
-        x = torch.from_numpy(np.ascontiguousarray(images))
-        channel_last = True
+        # numpy, single-threaded: torch's thread pool costs more than the arithmetic on data-loader-sized images
+        if images.dtype == np.uint8:
+            x = images.astype(np.float32) / np.float32(255.0)
+        elif np.issubdtype(images.dtype, np.floating):
+            x = images.astype(np.float32, copy=False)
+        else:
+            raise ValueError(f"images: expected uint8 or float values, got {images.dtype}")
+        x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
+        x = x[None] if x.ndim == 3 else x
+        return torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
     elif isinstance(images, torch.Tensor):
         x = images
         if x.ndim not in (3, 4):
@@ -101,26 +109,38 @@ class _BasicBlock(nn.Module):
         return self.relu(out + identity)
 
 
-class ResNetBackbone(nn.Module):
-    """ResNet18/34 with output stride 8: layer3 and layer4 keep stride 1 and dilate by 2 and 4.
+def stage_channels(width: float) -> tuple[int, int, int, int]:
+    """Channels of the four ResNet stages for a width multiplier (1.0: torchvision's 64, 128, 256, 512)."""
+    return tuple(max(8, int(round(c * width / 8.0)) * 8) for c in (64, 128, 256, 512))
 
+
+class ResNetBackbone(nn.Module):
+    """ResNet18/34 with output stride 8 (default) or 16.
+
+    Stride 8: layer3 and layer4 keep stride 1 and dilate by 2 and 4 (PVNet's backbone). Stride 16: layer3
+    strides as in torchvision and layer4 dilates by 2 -- a quarter of layer4's arithmetic.
+    ``width`` scales every stage's channels (1.0 = torchvision; smaller is the CPU-sized variant).
     Parameter names match torchvision's ``resnet18`` / ``resnet34`` (without ``fc``). ``forward``
-    returns the features at 1/2 (after conv1, 64 ch), 1/4 (layer1, 64 ch), 1/8 (layer2, 128 ch) and the
-    final layer4 output (512 ch, still 1/8).
+    returns the features at 1/2 (after conv1), 1/4 (layer1), 1/8 (layer2) and the final layer4 output
+    (1/8 or 1/16).
     """
 
-    def __init__(self, layers: Sequence[int], in_channels: int = 3):
+    def __init__(self, layers: Sequence[int], in_channels: int = 3, width: float = 1.0, output_stride: int = 8):
         super().__init__()
-        self.inplanes = 64
+        if output_stride not in (8, 16):
+            raise ValueError(f"output_stride: expected 8 or 16, got {output_stride!r}")
+        c1, c2, c3, c4 = stage_channels(width)
+        self.channels = (c1, c2, c3, c4)
+        self.inplanes = c1
         self.dilation = 1
-        self.conv1 = nn.Conv2d(in_channels, 64, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.conv1 = nn.Conv2d(in_channels, c1, 7, 2, 3, bias=False)
+        self.bn1 = nn.BatchNorm2d(c1)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, 2, 1)
-        self.layer1 = self._make_layer(64, layers[0])
-        self.layer2 = self._make_layer(128, layers[1], stride=2)
-        self.layer3 = self._make_layer(256, layers[2], stride=2, dilate=True)
-        self.layer4 = self._make_layer(512, layers[3], stride=2, dilate=True)
+        self.layer1 = self._make_layer(c1, layers[0])
+        self.layer2 = self._make_layer(c2, layers[1], stride=2)
+        self.layer3 = self._make_layer(c3, layers[2], stride=2, dilate=output_stride == 8)
+        self.layer4 = self._make_layer(c4, layers[3], stride=2, dilate=True)
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
@@ -173,7 +193,8 @@ class PVNet(nn.Module):
     8 and cropped back). Returns ``PVNetOutput(seg (B,V,2,H,W), vector_field (B,V,K,2,H,W))``.
     """
 
-    def __init__(self, num_keypoints: int = 9, backbone: str = "resnet18", views: int = 1, pretrained=None):
+    def __init__(self, num_keypoints: int = 9, backbone: str = "resnet18", views: int = 1, pretrained=None,
+                 width: float = 1.0, output_stride: int = 8):
         super().__init__()
         if not isinstance(num_keypoints, int) or num_keypoints < 1:
             raise ValueError(f"num_keypoints: expected a positive int, got {num_keypoints!r}")
@@ -181,17 +202,25 @@ class PVNet(nn.Module):
             raise ValueError(f"backbone: expected one of {sorted(_BACKBONE_LAYERS)}, got {backbone!r}")
         if views not in (1, 2):
             raise ValueError(f"views: expected 1 or 2, got {views!r}")
+        if not isinstance(width, (int, float)) or isinstance(width, bool) or not 0.125 <= float(width) <= 1.0:
+            raise ValueError(f"width: expected a number in [0.125, 1], got {width!r}")
         self.num_keypoints = num_keypoints
         self.views = views
         self.backbone_name = backbone
+        self.width = float(width)
+        self.output_stride = int(output_stride)
         cin = 3 * views
-        self.backbone = ResNetBackbone(_BACKBONE_LAYERS[backbone], in_channels=cin)
-        self.head8s = nn.Sequential(nn.Conv2d(512, 256, 3, 1, 1, bias=False), nn.BatchNorm2d(256), nn.ReLU(True))
-        self.conv8s = _conv_bn_lrelu(256 + 128, 128)
-        self.conv4s = _conv_bn_lrelu(128 + 64, 64)
-        self.conv2s = _conv_bn_lrelu(64 + 64, 32)
+        self.backbone = ResNetBackbone(_BACKBONE_LAYERS[backbone], in_channels=cin, width=self.width,
+                                       output_stride=self.output_stride)
+        c1, c2, _, c4 = self.backbone.channels
+        d8, d4, d2 = (max(8, int(round(c * self.width / 8.0)) * 8) for c in (128, 64, 32))
+        head = c2 * 2  # 256 at full width
+        self.head8s = nn.Sequential(nn.Conv2d(c4, head, 3, 1, 1, bias=False), nn.BatchNorm2d(head), nn.ReLU(True))
+        self.conv8s = _conv_bn_lrelu(head + c2, d8)
+        self.conv4s = _conv_bn_lrelu(d8 + c1, d4)
+        self.conv2s = _conv_bn_lrelu(d4 + c1, d2)
         self.convraw = nn.Sequential(
-            _conv_bn_lrelu(32 + cin, 32), nn.Conv2d(32, views * (2 + 2 * num_keypoints), 1, 1)
+            _conv_bn_lrelu(d2 + cin, d2), nn.Conv2d(d2, views * (2 + 2 * num_keypoints), 1, 1)
         )
         if pretrained is not None:
             self.load_backbone(pretrained)
@@ -199,7 +228,13 @@ class PVNet(nn.Module):
     @property
     def config(self) -> dict:
         """Keyword arguments that rebuild this network (without weights): ``PVNet(**net.config)``."""
-        return {"num_keypoints": self.num_keypoints, "backbone": self.backbone_name, "views": self.views}
+        cfg = {"num_keypoints": self.num_keypoints, "backbone": self.backbone_name, "views": self.views}
+        # the CPU-sized variant's knobs are stored only when they differ from the thesis network
+        if self.width != 1.0:
+            cfg["width"] = self.width
+        if self.output_stride != 8:
+            cfg["output_stride"] = self.output_stride
+        return cfg
 
     def load_backbone(self, path) -> None:
         """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored)."""
@@ -233,10 +268,14 @@ class PVNet(nn.Module):
             shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
             raise ValueError(f"x: expected (B, {3 * self.views}, H, W) tensor, got {shape}")
         B, _, H, W = x.shape
-        ph, pw = (-H) % 8, (-W) % 8
+        m = self.output_stride
+        ph, pw = (-H) % m, (-W) % m
         xp = F.pad(x, (0, pw, 0, ph)) if (ph or pw) else x
         x2s, x4s, x8s, x32 = self.backbone(xp)
-        fm = self.conv8s(torch.cat([self.head8s(x32), x8s], 1))
+        top = self.head8s(x32)
+        if m == 16:
+            top = F.interpolate(top, scale_factor=2, mode="bilinear", align_corners=False)
+        fm = self.conv8s(torch.cat([top, x8s], 1))
         fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
         fm = self.conv4s(torch.cat([fm, x4s], 1))
         fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
