@@ -350,3 +350,20 @@ def test_tod_reader_loads_output(dataset):
         assert np.abs(s.t - frame.t).max() < 1e-6 and np.abs(s.R - frame.R).max() < 1e-5
         assert np.array_equal(s.left, frame.left) and np.array_equal(s.right, frame.right)
         assert np.array_equal(s.mask_left, frame.mask_left) and np.array_equal(s.mask_right, frame.mask_right)
+
+
+def test_texture_per_pose_gives_each_sequence_its_own_table():
+    from mvpvnet.data.synth.generate import texture_seed
+    assert texture_seed(3, 0, 7, False) == texture_seed(3, 5, 7, False) == 7
+    seeds = {texture_seed(3, p, 7, True) for p in range(6)}
+    assert len(seeds) == 6 and texture_seed(3, 1, 7, True) == texture_seed(3, 1, 7, True)
+    a = render_stereo_frame("ball_0", 4, 0, 0, scale=0.125, antialias=1, texture_per_pose=True)
+    b = render_stereo_frame("ball_0", 4, 1, 0, scale=0.125, antialias=1, texture_per_pose=True)
+    c = render_stereo_frame("ball_0", 4, 1, 0, scale=0.125, antialias=1, texture_per_pose=False)
+    same = render_stereo_frame("ball_0", 4, 1, 0, scale=0.125, antialias=1, texture_per_pose=True)
+    assert np.array_equal(b.left, same.left)  # deterministic
+    # same object placement and camera as without the option; only the table differs
+    assert np.allclose(b.t, c.t) and np.array_equal(b.mask_left, c.mask_left)
+    bg = ~c.mask_left
+    assert np.abs(b.left[bg].astype(int) - c.left[bg].astype(int)).mean() > 10
+    assert not np.allclose(a.t, b.t)

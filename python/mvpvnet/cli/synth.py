@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", action="store_true", help="also write NNNNNN_Dt.exr / NNNNNN_Do.exr depth")
     p.add_argument("--antialias", type=int, default=2, help="n x n samples per object pixel (1 = off; default 2)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
+    p.add_argument("--texture-per-pose", action="store_true",
+                   help="a new instance of each texture family for every pose sequence (training variety)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -39,7 +41,7 @@ def main(argv=None) -> int:
     try:
         report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
                           seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
-                          workers=args.workers)
+                          workers=args.workers, texture_per_pose=args.texture_per_pose)
     except ValueError as exc:
         print(f"mvpvnet-synth: {exc}", file=sys.stderr)
         return 2

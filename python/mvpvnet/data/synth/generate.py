@@ -27,7 +27,7 @@ from .objects import OBJECT_NAMES, make_object, tod_obj_text
 from .render import GlassScene, add_sensor_noise, render_view
 from .scenes import camera_for_frame, rng_for, sequence_params, texture_pyramid
 
-__all__ = ["TOD_CAMERA", "rig_camera", "StereoFrame", "render_stereo_frame", "frame_files", "generate",
+__all__ = ["TOD_CAMERA", "rig_camera", "texture_seed", "StereoFrame", "render_stereo_frame", "frame_files", "generate",
            "GenerateReport"]
 
 # TOD's rectified rig at full resolution (1280 x 720)
@@ -63,11 +63,19 @@ class StereoFrame:
     depth_transparent_m: np.ndarray
 
 
+def texture_seed(texture: int, pose: int, seed: int, texture_per_pose: bool) -> int:
+    """Seed of the table image of sequence (texture, pose): one image per texture id, as on TOD's
+    real tables, or (``texture_per_pose``) a new instance of the texture's family for every pose."""
+    if not texture_per_pose:
+        return int(seed)
+    return int(rng_for(seed, "texture-instance", int(texture), int(pose)).integers(0, 2 ** 31 - 1))
+
+
 @lru_cache(maxsize=4)
-def _scene(obj_name: str, texture: int, pose: int, seed: int):
+def _scene(obj_name: str, texture: int, pose: int, seed: int, texture_per_pose: bool = False):
     obj = make_object(obj_name)
     seq = sequence_params(obj, texture, pose, seed)
-    return obj, seq, GlassScene(obj.mesh, seq, texture, seed)
+    return obj, seq, GlassScene(obj.mesh, seq, texture, texture_seed(texture, pose, seed, texture_per_pose))
 
 
 def _target(obj, cam: Camera, T_cam_world: np.ndarray, T_world_model: np.ndarray) -> Target:
@@ -83,8 +91,11 @@ def _target(obj, cam: Camera, T_cam_world: np.ndarray, T_world_model: np.ndarray
 
 
 def render_stereo_frame(obj_name: str, texture: int, pose: int, frame: int, scale: float = 0.25, seed: int = 0,
-                        antialias: int = 2) -> StereoFrame:
-    """Render frame ``frame`` of sequence (object, texture, pose) (deterministic for the arguments)."""
+                        antialias: int = 2, texture_per_pose: bool = False) -> StereoFrame:
+    """Render frame ``frame`` of sequence (object, texture, pose) (deterministic for the arguments).
+
+    texture_per_pose: each pose sequence gets its own instance of the texture family (see :func:`texture_seed`).
+    """
     if obj_name not in OBJECT_NAMES:
         raise ValueError(f"obj_name: unknown object {obj_name!r}; expected one of {', '.join(OBJECT_NAMES)}")
     if not 0 <= int(texture) <= 9:
@@ -92,7 +103,7 @@ def render_stereo_frame(obj_name: str, texture: int, pose: int, frame: int, scal
     if int(pose) < 0 or int(frame) < 0:
         raise ValueError(f"pose and frame must be >= 0, got {pose}, {frame}")
     cam = rig_camera(scale)
-    obj, seq, scene = _scene(obj_name, int(texture), int(pose), int(seed))
+    obj, seq, scene = _scene(obj_name, int(texture), int(pose), int(seed), bool(texture_per_pose))
     rng = rng_for(seed, "frame", obj_name, texture, pose, frame)
     T_left = camera_for_frame(seq, obj, int(frame), cam.baseline, rng)
     T_right = stereo_right_transform(cam.baseline) @ T_left
@@ -121,12 +132,12 @@ def frame_files(seq_dir, frame: int, depth: bool = False) -> dict:
 
 def _write_frame(job) -> bool:
     """Render and write one frame unless all its files exist. Returns True when it wrote."""
-    out, obj_name, texture, pose, frame, scale, seed, depth, antialias = job
+    out, obj_name, texture, pose, frame, scale, seed, depth, antialias, per_pose = job
     seq_dir = Path(out) / obj_name / f"texture_{texture}_pose_{pose}"
     files = frame_files(seq_dir, frame, depth)
     if all(p.exists() for p in files.values()):
         return False
-    f = render_stereo_frame(obj_name, texture, pose, frame, scale, seed, antialias)
+    f = render_stereo_frame(obj_name, texture, pose, frame, scale, seed, antialias, per_pose)
     blobs = {"L": encode_png(f.left), "R": encode_png(f.right),
              "L_pbtxt": format_key_targets(f.targets[0]).encode(), "R_pbtxt": format_key_targets(f.targets[1]).encode(),
              "mask": encode_png(f.mask_left.astype(np.uint8) * 255),
@@ -152,13 +163,15 @@ class GenerateReport:
 
 def generate(out, objects=("mug_0",), textures=tuple(range(10)), poses=4, frames=80, scale: float = 0.25,
              seed: int = 0, depth: bool = False, antialias: int = 2, progress: bool = True,
-             workers: int = 1) -> GenerateReport:
+             workers: int = 1, texture_per_pose: bool = False) -> GenerateReport:
     """Write a synthetic TOD-layout dataset under ``out`` (see the module docstring); resumable.
 
     objects: TOD object names. textures: texture ids 0..9. poses: number of pose sequences per
     texture (ids 0..poses-1) or an explicit list of ids. frames: frames per sequence. scale: image
     scale of TOD's 1280 x 720 rig. antialias: n x n samples per pixel on the object (1 = off).
     workers: processes rendering frames in parallel (the output does not depend on it).
+    texture_per_pose: a new instance of each texture family for every pose sequence (more variety for
+    training sets; TOD itself has one table per texture id).
     Frames whose files all exist are skipped; every file is written atomically.
     """
     objects = [objects] if isinstance(objects, str) else list(objects)
@@ -195,8 +208,8 @@ def generate(out, objects=("mug_0",), textures=tuple(range(10)), poses=4, frames
                 if not dp.exists():
                     atomic_write_bytes(dp, format_data_params(
                         DataParams(int(cam.resx), int(cam.resy), n_kp, cam)).encode())
-                jobs += [(os.fspath(out), name, t, p, f, float(scale), int(seed), bool(depth), int(antialias))
-                         for f in range(int(frames))]
+                jobs += [(os.fspath(out), name, t, p, f, float(scale), int(seed), bool(depth), int(antialias),
+                          bool(texture_per_pose)) for f in range(int(frames))]
     start = time.perf_counter()
     written = skipped = 0
     bar = tqdm(total=len(jobs), desc="mvpvnet-synth", unit="frame", disable=not progress)
@@ -208,7 +221,8 @@ def generate(out, objects=("mug_0",), textures=tuple(range(10)), poses=4, frames
 
         # fork shares the textures built here; each worker builds its own ray-tracing scenes
         for t in textures:
-            texture_pyramid(t, int(seed))
+            if not texture_per_pose:
+                texture_pyramid(t, int(seed))
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
         pool = mp.get_context(method).Pool(int(workers), initializer=_scene.cache_clear)
         results = pool.imap(_write_frame, jobs, chunksize=max(1, min(8, len(jobs) // (4 * int(workers)) or 1)))
