@@ -105,3 +105,59 @@ def test_bad_arguments_and_input_shapes():
         net(torch.zeros(1, 3, 16, 16))
     with pytest.raises(ValueError, match="x"):
         net(torch.zeros(6, 16, 16))
+
+
+def _torchvision_layout_state(backbone="resnet18"):
+    torch.manual_seed(1)
+    src = PVNet(backbone=backbone, views=1).backbone.state_dict()
+    src["fc.weight"] = torch.zeros(1000, 512)
+    return src
+
+
+def test_imagenet_weights_load_from_the_hub_cache(tmp_path, monkeypatch):
+    from mvpvnet.nets import IMAGENET_URLS
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    (tmp_path / "checkpoints").mkdir()
+    src = _torchvision_layout_state()
+    torch.save(src, tmp_path / "checkpoints" / IMAGENET_URLS["resnet18"].rsplit("/", 1)[1])
+    mono = PVNet(views=1, pretrained="imagenet")
+    for k, v in mono.backbone.state_dict().items():
+        assert torch.equal(v, src[k]), k
+    stereo = PVNet(views=2, pretrained="imagenet")
+    w = stereo.backbone.conv1.weight
+    # the 6-channel stem: each view's half holds the RGB filters, halved
+    assert torch.equal(w[:, :3], src["conv1.weight"] / 2) and torch.equal(w[:, 3:], src["conv1.weight"] / 2)
+    with pytest.raises(ValueError, match="width 1 only"):
+        PVNet(pretrained="imagenet", width=0.5)
+
+
+def test_imagenet_offline_fails_at_once_naming_url_and_path_option(tmp_path, monkeypatch):
+    import socket
+    import time
+    from mvpvnet.nets import IMAGENET_URLS
+
+    def unreachable(*a, **k):
+        raise OSError("Network is unreachable")
+
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    monkeypatch.setattr(socket, "create_connection", unreachable)
+    t0 = time.time()
+    with pytest.raises(ValueError) as err:
+        PVNet(backbone="resnet34", pretrained="imagenet")
+    assert time.time() - t0 < 5
+    assert IMAGENET_URLS["resnet34"] in str(err.value) and "model.pretrained=PATH" in str(err.value)
+
+
+def test_cpu_variant_width_and_output_stride():
+    net = PVNet(num_keypoints=3, views=1, width=0.25, output_stride=16).eval()
+    assert net.config == {"num_keypoints": 3, "backbone": "resnet18", "views": 1, "width": 0.25, "output_stride": 16}
+    assert count_parameters(PVNet(**net.config)) == count_parameters(net) < count_parameters(PVNet(3)) / 10
+    with torch.no_grad():
+        x2s, x4s, x8s, top = net.backbone(torch.randn(1, 3, 64, 96))
+        out = net(torch.randn(2, 3, 37, 51))  # not a multiple of 16
+    assert top.shape == (1, 128, 4, 6) and x8s.shape == (1, 32, 8, 12)
+    assert out.seg.shape == (2, 1, 2, 37, 51) and out.vector_field.shape == (2, 1, 3, 2, 37, 51)
+    with pytest.raises(ValueError, match="output_stride"):
+        PVNet(output_stride=32)
+    with pytest.raises(ValueError, match="width"):
+        PVNet(width=0)

@@ -19,6 +19,9 @@ __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "normalize_rgb",
+    "IMAGENET_URLS",
+    "imagenet_weights_path",
+    "stage_channels",
     "PVNetOutput",
     "ResNetBackbone",
     "PVNet",
@@ -172,6 +175,39 @@ class ResNetBackbone(nn.Module):
         return x2s, x4s, x8s, x32
 
 
+# torchvision's IMAGENET1K_V1 weights; the 8 hex digits are the start of the file's SHA-256 (checked on download)
+IMAGENET_URLS = {
+    "resnet18": "https://download.pytorch.org/models/resnet18-f37072fd.pth",
+    "resnet34": "https://download.pytorch.org/models/resnet34-b627a593.pth",
+}
+
+
+def imagenet_weights_path(backbone: str, timeout_s: float = 10.0) -> str:
+    """Local path of torchvision's ImageNet weights for ``backbone``, downloaded once (hash checked) into
+    ``torch.hub.get_dir()/checkpoints``. Offline, raises ValueError at once naming the URL and the
+    ``model.pretrained=PATH`` alternative."""
+    from urllib.parse import urlparse
+    if backbone not in IMAGENET_URLS:
+        raise ValueError(f"pretrained: no ImageNet weights known for {backbone!r}")
+    url = IMAGENET_URLS[backbone]
+    cached = os.path.join(torch.hub.get_dir(), "checkpoints", os.path.basename(urlparse(url).path))
+    if os.path.isfile(cached):
+        return cached
+    hint = (f"pretrained: could not download the ImageNet weights {url} ({{}}); fetch that file on a machine "
+            f"with internet access and pass model.pretrained=PATH, or put it at {cached}")
+    import socket
+    host = urlparse(url).hostname
+    try:  # a quick reachability test, so an offline machine fails at once instead of hanging
+        socket.create_connection((host, 443), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ValueError(hint.format(f"{host} unreachable: {exc}")) from None
+    try:
+        torch.hub.load_state_dict_from_url(url, map_location="cpu", check_hash=True, progress=True)
+    except Exception as exc:  # urllib/hash errors: report them as the user's next step, not a traceback
+        raise ValueError(hint.format(f"{type(exc).__name__}: {exc}")) from None
+    return cached
+
+
 def _conv_bn_lrelu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, k, 1, k // 2, bias=False), nn.BatchNorm2d(cout), nn.LeakyReLU(0.1, inplace=True)
@@ -185,12 +221,16 @@ class PVNet(nn.Module):
         num_keypoints: K, keypoints per view (8 FPS + centre = 9 by default).
         backbone: "resnet18" or "resnet34".
         views: 1 (mono, 3-channel input) or 2 (stereo: left channels 0-2, right 3-5).
-        pretrained: path of a torchvision-layout ResNet ``state_dict`` (``torch.save(resnet.state_dict())``)
-            or None to train from scratch. For views=2 the 3-channel conv1 kernel is repeated per view and
+        pretrained: path of a torchvision-layout ResNet ``state_dict`` (``torch.save(resnet.state_dict())``),
+            ``"imagenet"`` for torchvision's published weights (downloaded once), or None to train from scratch. For views=2 the 3-channel conv1 kernel is repeated per view and
             divided by the number of views, so a stacked pair of identical images sees the same response.
+        width: channel multiplier of every stage and of the decoder (1.0 = the thesis network; e.g. 0.25
+            for the CPU-sized variant, which then trains from scratch).
+        output_stride: 8 (the thesis network: layer3/layer4 dilated) or 16 (layer3 strided: the CPU-sized
+            variant; the decoder upsamples once more).
 
     ``forward(x)``: x float32 (B, 3*views, H, W) ImageNet-normalised RGB, any H, W (padded to a multiple of
-    8 and cropped back). Returns ``PVNetOutput(seg (B,V,2,H,W), vector_field (B,V,K,2,H,W))``.
+    the output stride and cropped back). Returns ``PVNetOutput(seg (B,V,2,H,W), vector_field (B,V,K,2,H,W))``.
     """
 
     def __init__(self, num_keypoints: int = 9, backbone: str = "resnet18", views: int = 1, pretrained=None,
@@ -237,7 +277,15 @@ class PVNet(nn.Module):
         return cfg
 
     def load_backbone(self, path) -> None:
-        """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored)."""
+        """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored).
+
+        ``path="imagenet"``: torchvision's published ImageNet weights of this backbone, fetched once into
+        the torch hub cache (see :func:`imagenet_weights_path`).
+        """
+        if isinstance(path, str) and path == "imagenet":
+            if self.width != 1.0:
+                raise ValueError(f"pretrained: ImageNet weights exist for width 1 only, this network has width {self.width}")
+            path = imagenet_weights_path(self.backbone_name)
         if not isinstance(path, (str, os.PathLike)) or not os.path.isfile(path):
             raise ValueError(f"pretrained: no such file {path!r}")
         state = torch.load(path, map_location="cpu", weights_only=True)
