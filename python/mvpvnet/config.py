@@ -34,7 +34,10 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     # network
     "model.backbone": ((str,), "resnet18", "resnet18 | resnet34"),
     "model.num_keypoints": ((int,), 9, "keypoints voted for (8 FPS + centre)"),
-    "model.pretrained": ((str, _NONE), None, "path of a torchvision-layout ResNet state_dict, or null"),
+    "model.pretrained": ((str, _NONE), None, "imagenet (torchvision's weights, downloaded once), the path of a "
+                                             "torchvision-layout ResNet state_dict, or null (from scratch)"),
+    "model.width": (_NUM, 1.0, "channel multiplier (1 = the thesis network; < 1 = the CPU-sized variant)"),
+    "model.output_stride": ((int,), 8, "8 (the thesis network) | 16 (the CPU-sized variant)"),
     # data
     "data.root": ((str,), "data/demo", "dataset root in the TOD layout"),
     "data.object": ((str,), "mug_0", "object name (folder under data.root)"),
@@ -59,6 +62,9 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "train.weight_decay": (_NUM, 0.0, "weight decay"),
     "train.lr_milestones": ((list,), [20, 40, 60, 80, 100, 120], "epochs at which the lr is multiplied by lr_gamma"),
     "train.lr_gamma": (_NUM, 0.5, "lr decay factor at each milestone"),
+    "train.lr_schedule": ((str,), "step", "step (lr_milestones, per epoch) | onecycle (warm-up then cosine "
+                                          "decay over train.max_steps, per optimiser step)"),
+    "train.warmup_fraction": (_NUM, 0.15, "onecycle: share of the steps spent warming up"),
     "train.grad_clip": (_NUM + (_NONE,), None, "max gradient norm (null = no clipping)"),
     "train.precision": ((str,), "auto", "auto (bf16 on capable CPUs, fp16 AMP on CUDA) | fp32 | bf16 | fp16"),
     "train.device": ((str,), "auto", "auto | cpu | cuda | cuda:N"),
@@ -101,6 +107,8 @@ _CHOICES = {
     "model.backbone": ("resnet18", "resnet34"),
     "train.optimizer": ("adam", "adamw", "sgd"),
     "train.precision": ("auto", "fp32", "bf16", "fp16"),
+    "train.lr_schedule": ("step", "onecycle"),
+    "model.output_stride": (8, 16),
     "eval.diameter": ("max_distance", "bbox_diagonal"),
 }
 
@@ -191,6 +199,15 @@ def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
         v = flat.get(key)
         if v is not None and not 0.0 <= v <= 1.0:
             raise ConfigError(f"config key {key!r} ({source}) must be a probability in [0, 1], got {v}")
+    w = flat.get("model.width")
+    if w is not None and not 0.125 <= w <= 1.0:
+        raise ConfigError(f"config key 'model.width' ({source}) must be in [0.125, 1], got {w}")
+    wf = flat.get("train.warmup_fraction")
+    if wf is not None and not 0.0 <= wf < 1.0:
+        raise ConfigError(f"config key 'train.warmup_fraction' ({source}) must be in [0, 1), got {wf}")
+    if flat.get("train.lr_schedule") == "onecycle" and flat.get("train.max_steps", 1) is None:
+        raise ConfigError(f"config key 'train.lr_schedule' ({source}): onecycle needs train.max_steps (the "
+                          f"schedule's length in optimiser steps)")
     for key in ("train.epochs", "train.batch_size", "train.val_every", "train.checkpoint_every", "train.log_every"):
         v = flat.get(key)
         if v is not None and v < 1:

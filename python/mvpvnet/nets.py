@@ -318,7 +318,8 @@ class PVNet(nn.Module):
         B, _, H, W = x.shape
         m = self.output_stride
         ph, pw = (-H) % m, (-W) % m
-        xp = F.pad(x, (0, pw, 0, ph)) if (ph or pw) else x
+        # replicate, not zeros: a zero (mean-grey) band at the border is an edge the network never saw in training
+        xp = F.pad(x, (0, pw, 0, ph), mode="replicate") if (ph or pw) else x
         x2s, x4s, x8s, x32 = self.backbone(xp)
         top = self.head8s(x32)
         if m == 16:

@@ -16,9 +16,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="output folder")
     p.add_argument("--objects", nargs="+", default=["mug_0"], choices=OBJECT_NAMES, metavar="NAME",
                    help=f"TOD objects ({', '.join(OBJECT_NAMES)}); default mug_0")
-    p.add_argument("--textures", nargs="+", type=int, default=list(range(10)), choices=range(10), metavar="T",
-                   help="table textures 0..9 (" + ", ".join(f"{i} {n}" for i, n in enumerate(TEXTURE_NAMES))
-                        + "); default all")
+    p.add_argument("--textures", nargs="+", type=int, default=list(range(10)), choices=range(len(TEXTURE_NAMES)),
+                   metavar="T", help="table textures (" + ", ".join(f"{i} {n}" for i, n in enumerate(TEXTURE_NAMES))
+                   + "); default TOD's ten, 0..9")
     p.add_argument("--poses", type=int, default=4, help="pose sequences per texture (default 4)")
     p.add_argument("--frames", type=int, default=80, help="frames per sequence (default 80)")
     p.add_argument("--scale", type=float, default=0.25,

@@ -25,7 +25,7 @@ from ..tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params
 from .io import atomic_write_bytes, encode_exr_depth, encode_png
 from .objects import OBJECT_NAMES, make_object, tod_obj_text
 from .render import GlassScene, add_sensor_noise, render_view
-from .scenes import camera_for_frame, rng_for, sequence_params, texture_pyramid
+from .scenes import NUM_TEXTURES, camera_for_frame, rng_for, sequence_params, texture_pyramid
 
 __all__ = ["TOD_CAMERA", "rig_camera", "texture_seed", "StereoFrame", "render_stereo_frame", "frame_files", "generate",
            "GenerateReport"]
@@ -98,8 +98,8 @@ def render_stereo_frame(obj_name: str, texture: int, pose: int, frame: int, scal
     """
     if obj_name not in OBJECT_NAMES:
         raise ValueError(f"obj_name: unknown object {obj_name!r}; expected one of {', '.join(OBJECT_NAMES)}")
-    if not 0 <= int(texture) <= 9:
-        raise ValueError(f"texture: expected 0..9, got {texture}")
+    if not 0 <= int(texture) < NUM_TEXTURES:
+        raise ValueError(f"texture: expected 0..{NUM_TEXTURES - 1}, got {texture}")
     if int(pose) < 0 or int(frame) < 0:
         raise ValueError(f"pose and frame must be >= 0, got {pose}, {frame}")
     cam = rig_camera(scale)
@@ -166,7 +166,7 @@ def generate(out, objects=("mug_0",), textures=tuple(range(10)), poses=4, frames
              workers: int = 1, texture_per_pose: bool = False) -> GenerateReport:
     """Write a synthetic TOD-layout dataset under ``out`` (see the module docstring); resumable.
 
-    objects: TOD object names. textures: texture ids 0..9. poses: number of pose sequences per
+    objects: TOD object names. textures: texture ids (0..9 as TOD, 10 a photograph). poses: number of pose sequences per
     texture (ids 0..poses-1) or an explicit list of ids. frames: frames per sequence. scale: image
     scale of TOD's 1280 x 720 rig. antialias: n x n samples per pixel on the object (1 = off).
     workers: processes rendering frames in parallel (the output does not depend on it).
@@ -180,8 +180,8 @@ def generate(out, objects=("mug_0",), textures=tuple(range(10)), poses=4, frames
             raise ValueError(f"objects: unknown object {name!r}; expected some of {', '.join(OBJECT_NAMES)}")
     textures = [int(t) for t in ([textures] if isinstance(textures, int) else textures)]
     for t in textures:
-        if not 0 <= t <= 9:
-            raise ValueError(f"textures: expected ids in 0..9, got {t}")
+        if not 0 <= t < NUM_TEXTURES:
+            raise ValueError(f"textures: expected ids in 0..{NUM_TEXTURES - 1}, got {t}")
     pose_ids = list(range(int(poses))) if isinstance(poses, (int, np.integer)) else [int(p) for p in poses]
     if any(p < 0 for p in pose_ids):
         raise ValueError(f"poses: expected ids >= 0, got {pose_ids}")

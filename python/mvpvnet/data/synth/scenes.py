@@ -15,10 +15,13 @@ import numpy as np
 
 from .objects import SynthObject
 
-__all__ = ["TEXTURE_NAMES", "TEXTURE_TILE_M", "rng_for", "make_texture", "texture_pyramid", "make_environment",
+__all__ = ["TEXTURE_NAMES", "NUM_TEXTURES", "TEXTURE_TILE_M", "rng_for", "make_texture", "texture_pyramid", "make_environment",
            "Lighting", "SequenceParams", "sequence_params", "camera_for_frame", "look_at"]
 
-TEXTURE_NAMES = ("wood", "fabric", "checker", "print", "noise", "stripes", "marble", "tiles", "blobs", "plain")
+# 0-9 mirror TOD's ten tables; 10 (a photograph as the table) exists for training variety only
+TEXTURE_NAMES = ("wood", "fabric", "checker", "print", "noise", "stripes", "marble", "tiles", "blobs", "plain",
+                 "photo")
+NUM_TEXTURES = len(TEXTURE_NAMES)
 TEXTURE_TILE_M = 1.0  # one texture image covers 1 m x 1 m of table and repeats
 _TEXTURE_PX = 1024
 _FRAMES_PER_TURN = 80  # the camera path's speed is set per frame index, independent of --frames
@@ -153,19 +156,44 @@ def _texture(texture_id: int, seed: int, size: int) -> np.ndarray:
     elif texture_id == 9:  # plain
         c = _palette(rng, 1, (0.0, 0.5), (0.3, 0.9))[0]
         img = c[None, None] * (0.96 + 0.04 * _fbm(rng, size, 4, 3)[..., None])
+    elif texture_id == 10:  # one of scikit-image's photographs, rescaled, hue-shifted and mirror-tiled
+        img = _photo_texture(rng, size)
     else:
-        raise ValueError(f"texture_id: expected 0..9, got {texture_id}")
+        raise ValueError(f"texture_id: expected 0..{NUM_TEXTURES - 1}, got {texture_id}")
     return np.clip(img, 0, 1).astype(np.float32)
+
+
+_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry", "retina", "colorwheel",
+           "hubble_deep_field", "cat", "camera", "brick", "grass", "gravel", "rough_wall")
+
+
+def _photo_texture(rng, size: int) -> np.ndarray:
+    import skimage.data as skd
+    name = _PHOTOS[int(rng.integers(len(_PHOTOS)))]
+    photo = np.asarray(getattr(skd, name)())
+    if photo.ndim == 2:
+        photo = np.repeat(photo[..., None], 3, axis=2)
+    photo = photo[..., :3].astype(np.float32) / (255.0 if photo.dtype == np.uint8 else max(float(photo.max()), 1e-6))
+    h, w = photo.shape[:2]
+    side = int(min(h, w) * rng.uniform(0.4, 1.0))
+    y0, x0 = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+    tile = cv2.resize(photo[y0:y0 + side, x0:x0 + side], (size // 2, size // 2), interpolation=cv2.INTER_AREA)
+    tile = np.concatenate([tile, tile[:, ::-1]], 1)
+    tile = np.concatenate([tile, tile[::-1]], 0)  # mirrored 2x2: the tile wraps without a seam
+    hsv = cv2.cvtColor(tile, cv2.COLOR_RGB2HSV)
+    hsv[..., 0] = (hsv[..., 0] + rng.uniform(0, 360)) % 360
+    hsv[..., 1] *= rng.uniform(0.5, 1.2)
+    return cv2.cvtColor(np.clip(hsv, [0, 0, 0], [360, 1, 1]).astype(np.float32), cv2.COLOR_HSV2RGB)
 
 
 @lru_cache(maxsize=12)
 def make_texture(texture_id: int, seed: int = 0, size: int = _TEXTURE_PX) -> np.ndarray:
-    """Procedural table texture ``texture_id`` (0..9, see TEXTURE_NAMES): (size, size, 3) float32 RGB in [0, 1].
+    """Procedural table texture ``texture_id`` (0..10, see TEXTURE_NAMES): (size, size, 3) float32 RGB in [0, 1].
 
     The image tiles (wraps) and covers TEXTURE_TILE_M x TEXTURE_TILE_M metres of table.
     """
-    if not 0 <= int(texture_id) <= 9:
-        raise ValueError(f"texture_id: expected 0..9, got {texture_id}")
+    if not 0 <= int(texture_id) < NUM_TEXTURES:
+        raise ValueError(f"texture_id: expected 0..{NUM_TEXTURES - 1}, got {texture_id}")
     return _texture(int(texture_id), int(seed), int(size))
 
 
