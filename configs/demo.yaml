@@ -40,7 +40,6 @@ augment:
   crop_px: [128, 160]   # crops (70% around the object): 11x fewer pixels per step than 640x360 images
 eval:
   priors: true
-  modes: [mono, parallel]
   overlays: 4
 synth:
   objects: [mug_0]

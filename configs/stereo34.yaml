@@ -37,4 +37,3 @@ augment:
   background_dir: null
 eval:
   priors: true
-  modes: [stereo]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-import mvpvnet.evaluate as E
+import mvpvnet.eval.run as E
 from mvpvnet.config import load_config
 from mvpvnet.train import train
 from mvpvnet.viz import accuracy_curve, box_corners
@@ -82,7 +82,7 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     root, res = trained
     from mvpvnet.data.tod import TODDataset
     ds = TODDataset(root, "mug_0")
-    monkeypatch.setattr(E, "_make_predictor",
+    monkeypatch.setattr(E, "make_predictor",
                         lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "o", overlays=0, progress=False,
                                 dataset=ds)
@@ -93,13 +93,13 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
         assert a["mask_ap70_left"] == 1.0 and a["n_failed"] == 0
     assert rep.summaries["parallel"]["average"]["mask_ap70_right"] == 1.0
     # a pose 2 m too far is a failed detection (MAE > 1 m): counted, excluded
-    monkeypatch.setattr(E, "_make_predictor",
+    monkeypatch.setattr(E, "make_predictor",
                         lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "f", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
     assert rep.summaries["mono"]["average"]["n_failed"] == 4
     # 3 cm too far: MAE is exactly 0.03 m for every frame
-    monkeypatch.setattr(E, "_make_predictor",
+    monkeypatch.setattr(E, "make_predictor",
                         lambda net, ck, K, mode, priors, device: _Oracle(ds, 1, 0.03))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "g", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])

@@ -126,7 +126,7 @@ def _ddp_entry(rank, world, port, root, out):
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
     seen = {}
-    orig_build = T.Trainer._build
+    orig_build = T.Trainer.build
 
     def build(self):
         net, opt, sched = orig_build(self)
@@ -141,7 +141,7 @@ def _ddp_entry(rank, world, port, root, out):
         opt.step = step
         return net, opt, sched
 
-    T.Trainer._build = build
+    T.Trainer.build = build
     res = train(tiny_cfg(root, out, "name=ddp", "train.max_steps=1", "data.val_fraction=0"))[0]
     torch.save({"steps": res.steps_done, "state": seen["state"]}, Path(out) / f"rank{rank}.pt")
 

@@ -26,9 +26,9 @@ _LAZY = {
     "iter_valid": "mvpvnet.data.tod",
     "leave_one_texture_out": "mvpvnet.data.tod",
     "read_tod_model": "mvpvnet.data.tod",
-    "evaluate_pose": "mvpvnet.metrics",
-    "summarize": "mvpvnet.metrics",
-    "write_report": "mvpvnet.report",
+    "evaluate_pose": "mvpvnet.eval.scoring",
+    "summarize": "mvpvnet.eval.scoring",
+    "write_report": "mvpvnet.eval.tables",
 }
 
 __all__ = sorted(_LAZY) + ["__version__"]

@@ -15,6 +15,8 @@ from typing import Any, Iterable, Mapping
 
 import yaml
 
+from .systems import SYSTEMS
+
 __all__ = ["ConfigError", "SCHEMA", "default_config", "load_config", "apply_overrides", "validate",
            "get", "flatten", "dump_config"]
 
@@ -30,7 +32,7 @@ _NONE = type(None)
 SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "name": ((str,), "run", "run name: output goes to <train.out_dir>/<name>/"),
     "seed": ((int,), 0, "seed of every random generator"),
-    "system": ((str,), "mono", "mono | parallel | stereo: which of the thesis's systems is trained"),
+    "system": ((str,), "mono", " | ".join(SYSTEMS) + ": which of the thesis's systems is trained"),
     # network
     "model.backbone": ((str,), "resnet18", "resnet18 | resnet34"),
     "model.num_keypoints": ((int,), 9, "keypoints voted for (8 FPS + centre)"),
@@ -84,9 +86,7 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
                                                "(null = whole images, the thesis's protocol)"),
     # evaluation
     "eval.priors": ((bool,), True, "single-object priors of thesis §3.4"),
-    "eval.modes": ((list,), [], "systems to evaluate the weights as; [] = the trained system"),
     "eval.overlays": ((int,), 4, "samples drawn as overlay PNGs"),
-    "eval.diameter": ((str,), "max_distance", "max_distance | bbox_diagonal (ADD(-S) threshold base)"),
     # synthetic data (demo / benchmark)
     "synth.objects": ((list,), ["mug_0"], "objects to synthesise"),
     "synth.textures": ((list,), [0, 1], "textures to synthesise"),
@@ -95,13 +95,11 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "synth.scale": (_NUM, 0.25, "image scale relative to TOD's 1280x720"),
 }
 
-_SYSTEMS = ("mono", "parallel", "stereo")
 _CHOICES = {
-    "system": _SYSTEMS,
+    "system": SYSTEMS,
     "model.backbone": ("resnet18", "resnet34"),
     "train.optimizer": ("adam", "adamw", "sgd"),
     "train.precision": ("auto", "fp32", "bf16", "fp16"),
-    "eval.diameter": ("max_distance", "bbox_diagonal"),
 }
 
 
@@ -195,9 +193,6 @@ def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
         v = flat.get(key)
         if v is not None and v < 1:
             raise ConfigError(f"config key {key!r} ({source}) must be >= 1, got {v}")
-    modes = flat.get("eval.modes")
-    if modes is not None and any(m not in _SYSTEMS for m in modes):
-        raise ConfigError(f"config key 'eval.modes' ({source}) entries must be among {list(_SYSTEMS)}, got {modes!r}")
     return _nest(flat)
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import ConfigError, load_config
+from .systems import system_name
 
 __all__ = ["DemoResult", "run_demo", "main", "DEFAULT_CONFIG"]
 
@@ -57,7 +58,7 @@ def synthesize(cfg: dict) -> Path:
 
 def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
     """Synthesise, train the mono net, evaluate it as Mono-18 and Parallel-18; returns the numbers."""
-    from .evaluate import evaluate_checkpoint
+    from .eval.run import evaluate_checkpoint
     from .train import train
     times = {}
     t0 = time.time()
@@ -94,8 +95,8 @@ def main(argv=None) -> int:
     print()
     print(res.table)
     ratio = res.mae_mono_m / res.mae_parallel_m if res.mae_parallel_m else float("nan")
-    print(f"MAE Mono-18 {1000 * res.mae_mono_m:.1f} mm -> Parallel-18 {1000 * res.mae_parallel_m:.1f} mm "
-          f"({ratio:.1f}x lower with both views)")
+    print(f"MAE {system_name('mono')} {1000 * res.mae_mono_m:.1f} mm -> {system_name('parallel')} "
+          f"{1000 * res.mae_parallel_m:.1f} mm ({ratio:.1f}x lower with both views)")
     print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, blue Mono, magenta Parallel; mask yellow) "
           f"and {res.eval_dir / 'accuracy_curve.png'}")
     print(f"numbers: {res.eval_dir / 'summary.json'}, {res.eval_dir / 'per_sample.csv'}")

@@ -14,14 +14,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from . import checkpoint as ckpt
 from .geometry import stereo_right_transform
 from .nets import PVNet, normalize_rgb
 from .priors import enforce_detection, unimodal_mask
+from .systems import SYSTEMS, default_system, image_views, network_views
 from .voting import ransac_voting
 
 __all__ = ["PosePrediction", "Predictor", "MODES", "PRIORS"]
 
-MODES = ("mono", "parallel", "stereo")
+MODES = SYSTEMS  # Predictor(mode=...) takes the systems of mvpvnet.systems (the config's `system`)
 PRIORS = ("detection", "unimodal")
 
 
@@ -110,7 +112,7 @@ class Predictor:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
         if not isinstance(net, torch.nn.Module) or not hasattr(net, "views") or not hasattr(net, "num_keypoints"):
             raise ValueError(f"net: expected a PVNet, got {type(net).__name__}")
-        need_views = 2 if mode == "stereo" else 1
+        need_views = network_views(mode)
         if net.views != need_views:
             raise ValueError(f"net: mode {mode!r} needs a views={need_views} PVNet, got views={net.views}")
         kp3 = np.asarray(keypoints_3d, np.float64)
@@ -120,7 +122,7 @@ class Predictor:
             raise ValueError(f"keypoints_3d: {kp3.shape[0]} keypoints but the net predicts {net.num_keypoints}")
         if kp3.shape[0] < 4:
             raise ValueError(f"keypoints_3d: PnP needs >= 4 keypoints, got {kp3.shape[0]}")
-        self.views = 1 if mode == "mono" else 2
+        self.views = image_views(mode)
         Ks = np.asarray(K, np.float64)
         if Ks.shape == (3, 3):
             Ks = np.stack([Ks] * self.views)
@@ -171,13 +173,12 @@ class Predictor:
         (it holds numpy arrays): load only checkpoints you trust.
         """
         try:
-            ck = torch.load(path, map_location=map_location, weights_only=False)
+            ck = ckpt.load(path, require=ckpt.PREDICTION_KEYS, map_location=map_location)
         except FileNotFoundError as e:
             raise ValueError(f"path: no such checkpoint {path!r}") from e
-        if not isinstance(ck, dict) or "model_config" not in ck or "model_state" not in ck:
-            raise ValueError(f"path: {path} is not a checkpoint with 'model_config' and 'model_state'")
-        net = PVNet(**ck["model_config"])
-        net.load_state_dict(ck["model_state"])
+        except ValueError as e:
+            raise ValueError(f"path: {path} is not a checkpoint with 'model_config' and 'model_state'") from e
+        net = ckpt.build_net(ck)
         keypoints_3d = ck.get("keypoints_3d") if keypoints_3d is None else keypoints_3d
         K = ck.get("K") if K is None else K
         baseline = ck.get("baseline") if baseline is None else baseline
@@ -185,9 +186,10 @@ class Predictor:
             if value is None:
                 raise ValueError(f"{name}: not in checkpoint {path}; pass it to from_checkpoint")
         if mode is None:
-            mode = "stereo" if net.views == 2 else "mono"
-        if "min_mask_pixels" not in kwargs and ck.get("min_mask_pixels"):
-            kwargs["min_mask_pixels"] = int(ck["min_mask_pixels"])
+            mode = default_system(net.views)
+        n_min = ckpt.min_mask_pixels(ck)
+        if "min_mask_pixels" not in kwargs and n_min is not None:
+            kwargs["min_mask_pixels"] = n_min
         return cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
 
     # -- input handling -------------------------------------------------------------------------

@@ -8,10 +8,13 @@ NCCL on CUDA); rank 0 alone logs, validates and writes checkpoints.
 Files in the run folder (``<train.out_dir>/<name>/``, or ``.../<name>/T<k>/`` for ``all``):
 ``config.yaml``, ``last.pt`` (every ``checkpoint_every`` epochs and at a stop), ``best.pt``,
 ``train_log.csv`` (loss per logged step), ``val_log.csv`` (metrics per validation), ``tb/``
-(TensorBoard, when the ``tensorboard`` package is installed). Checkpoints are written atomically and
-hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs (``model_config``, ``model_state``,
-``keypoints_3d``, ``K``, ``baseline``, ``min_mask_pixels``) plus the optimiser, scheduler, RNG states,
-epoch and step, so ``resume=True`` continues a killed run exactly.
+(TensorBoard, when the ``tensorboard`` package is installed). Checkpoints (:mod:`mvpvnet.checkpoint`)
+are written atomically and hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs (``model_config``,
+``model_state``, ``keypoints_3d``, ``K``, ``baseline``, ``min_mask_pixels``) plus the optimiser,
+scheduler, RNG states, epoch and step, so ``resume=True`` continues a killed run exactly.
+
+The training items (:class:`ViewSampleSet` and its helpers) live in :mod:`mvpvnet.data.views`; they are
+importable from here as before.
 """
 from __future__ import annotations
 
@@ -19,149 +22,24 @@ import contextlib
 import csv
 import math
 import os
-import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
-from .augment import Augmenter
+from . import checkpoint as ckpt
+from .checkpoint import save as save_checkpoint_atomic
 from .config import dump_config, validate
-from .geometry import scale_intrinsics
+from .data.views import ViewSampleSet, resize_views, sample_views, split_indices, view_layout
+from .systems import network_views
 
 __all__ = ["TrainResult", "ViewSampleSet", "Trainer", "train", "select_precision", "save_checkpoint_atomic",
-           "split_indices", "view_layout", "resize_views", "run_dir_for"]
-
-
-# ----------------------------------------------------------------------------------------------- data
-def view_layout(system: str) -> tuple[tuple[int, ...], ...]:
-    """Views fed to the network per training item: mono = left only; parallel = left and right as two
-    separate single-view items; stereo = the (left, right) pair in one item."""
-    if system == "mono":
-        return ((0,),)
-    if system == "parallel":
-        return ((0,), (1,))
-    if system == "stereo":
-        return ((0, 1),)
-    raise ValueError(f"system must be mono, parallel or stereo, got {system!r}")
-
-
-def resize_views(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, K: np.ndarray, scale: float):
-    """Resize V views by ``scale``: images (V,H,W,3), masks (V,H,W), keypoints (V,K,2) px, K (3,3).
-
-    Pixel centres map as u' = s (u + 0.5) - 0.5, so K's principal point moves the same way.
-    """
-    if scale == 1.0:
-        return images, masks, keypoints_px, K
-    import cv2
-    V, H, W = masks.shape
-    h, w = max(8, int(round(H * scale))), max(8, int(round(W * scale)))
-    sx, sy = w / W, h / H
-    imgs = np.stack([cv2.resize(images[v], (w, h), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
-                     for v in range(V)])
-    msk = np.stack([cv2.resize(masks[v].astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
-                    for v in range(V)])
-    kp = keypoints_px.copy()
-    kp[..., 0] = sx * (kp[..., 0] + 0.5) - 0.5
-    kp[..., 1] = sy * (kp[..., 1] + 0.5) - 0.5
-    return imgs, msk, kp, scale_intrinsics(K, sx, sy)
-
-
-def sample_views(sample, views: Sequence[int]):
-    """StereoSample -> (images (V,H,W,3) uint8, masks (V,H,W) bool, keypoints (V,K,2) px) for ``views``."""
-    imgs = [sample.left, sample.right]
-    masks = [sample.mask_left, sample.mask_right]
-    kps = [sample.keypoints_left, sample.keypoints_right]
-    for v in views:
-        if imgs[v] is None or masks[v] is None:
-            raise ValueError(f"{sample.path}: view {v} has no image or mask")
-    return (np.stack([np.asarray(imgs[v], np.uint8) for v in views]),
-            np.stack([np.asarray(masks[v], bool) for v in views]),
-            np.stack([np.asarray(kps[v], np.float64) for v in views]))
-
-
-class ViewSampleSet(Dataset):
-    """Training/validation items for a network: ``item -> dict(image (3V,H,W) float32 normalised,
-    mask (V,H,W) bool, keypoints (V,K,2) float32 px, mask_pixels (V,) int64 before augmentation)``.
-
-    The augmentation of item j in epoch e draws from ``default_rng((seed, e, j))``: identical across
-    worker counts, processes and resumes. Damaged frames (``SampleError``) are replaced by the next
-    frame and counted in ``skipped`` (per process).
-    """
-
-    def __init__(self, dataset, indices: Sequence[int], system: str, *, augment_cfg: dict | None = None,
-                 image_scale: float = 1.0, seed: int = 0, cache: bool = False):
-        self.dataset = dataset
-        self.indices = list(indices)
-        if not self.indices:
-            raise ValueError("indices: no samples to train on")
-        self.layout = view_layout(system)
-        self.views = len(self.layout[0])
-        self.items = [(i, lay) for i in self.indices for lay in self.layout]
-        self.image_scale = float(image_scale)
-        self.seed = int(seed)
-        self.epoch = 0
-        self.augmenter = None
-        if augment_cfg is not None and augment_cfg.get("enabled", True):
-            self.augmenter = Augmenter(augment_cfg, allow_rotation=(self.views == 1), seed=seed)
-        self._cache: dict[int, Any] | None = {} if cache else None
-        self.skipped = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def _load(self, i: int):
-        if self._cache is not None and i in self._cache:
-            return self._cache[i]
-        s = self.dataset[i]
-        if self._cache is not None:
-            self._cache[i] = s
-        return s
-
-    def load_views(self, j: int):
-        """Raw (scaled) views of item j: images, masks, keypoints, K, baseline."""
-        from .data.tod import SampleError
-        for attempt in range(len(self.items)):
-            i, lay = self.items[(j + attempt) % len(self.items)]
-            try:
-                s = self._load(i)
-            except SampleError:
-                self.skipped += 1
-                continue
-            imgs, masks, kps = sample_views(s, lay)
-            imgs, masks, kps, K = resize_views(imgs, masks, kps, np.asarray(s.K, np.float64), self.image_scale)
-            return imgs, masks, kps, K, float(s.baseline)
-        raise ValueError("every sample of the set is damaged")
-
-    def __getitem__(self, j: int) -> dict:
-        from .nets import normalize_rgb
-        imgs, masks, kps, K, baseline = self.load_views(j)
-        mask_pixels = masks.reshape(masks.shape[0], -1).sum(1)
-        if self.augmenter is not None:
-            rng = np.random.default_rng((self.seed, self.epoch, j))
-            fb = K[0, 0] * baseline
-            # the replaced background is a plane at least 1 m away: disparity up to f*b / 1 m
-            out = self.augmenter(imgs, masks, kps, rng, center_px=(K[0, 2], K[1, 2]),
-                                 max_background_shift_px=fb / 1.0 if self.views == 2 else 0.0)
-            imgs, masks, kps = out
-        image = normalize_rgb(imgs).reshape(-1, imgs.shape[1], imgs.shape[2])  # (V,3,H,W) -> (3V,H,W)
-        return {"image": image, "mask": torch.from_numpy(np.ascontiguousarray(masks)),
-                "keypoints": torch.from_numpy(kps.astype(np.float32)),
-                "mask_pixels": torch.from_numpy(mask_pixels.astype(np.int64))}
-
-
-def split_indices(dataset, test_texture: int, val_fraction: float, seed: int):
-    """(train, val, test) index lists: leave-one-texture-out with a seeded validation share."""
-    from .data.tod import leave_one_texture_out
-    return leave_one_texture_out(dataset, test_texture, val_fraction=val_fraction, seed=seed)
+           "split_indices", "view_layout", "resize_views", "sample_views", "run_dir_for"]
 
 
 # ------------------------------------------------------------------------------------------ precision
@@ -188,34 +66,6 @@ def select_precision(requested: str, device: torch.device) -> torch.dtype | None
             with contextlib.suppress(RuntimeError):
                 native = native or bool(fn())
     return torch.bfloat16 if native else None
-
-
-# ----------------------------------------------------------------------------------------- checkpoint
-def save_checkpoint_atomic(state: dict, path: str | Path) -> None:
-    """torch.save to a temporary file in the same folder, fsync, then os.replace: a kill mid-write
-    leaves the previous checkpoint intact."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _rng_state() -> dict:
-    st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-    if torch.cuda.is_available():
-        st["cuda"] = torch.cuda.get_rng_state_all()
-    return st
-
-
-def _set_rng_state(st: dict) -> None:
-    torch.set_rng_state(st["torch"])
-    np.random.set_state(st["numpy"])
-    random.setstate(st["python"])
-    if "cuda" in st and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(st["cuda"])
 
 
 def run_dir_for(cfg: dict, test_texture: int) -> Path:
@@ -270,6 +120,7 @@ class Trainer:
         if d["max_val_samples"] is not None:
             self.val_idx = list(self.val_idx)[: d["max_val_samples"]]
         self.run_dir = run_dir_for(self.cfg, self.test_texture)
+        self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
 
     def _device(self) -> torch.device:
         want = self.cfg["train"]["device"]
@@ -285,11 +136,12 @@ class Trainer:
         return dev
 
     # ------------------------------------------------------------------------------------- building
-    def _build(self):
+    def build(self):
+        """The seeded network, its optimiser and the learning-rate schedule of ``train.*``."""
         from .nets import PVNet
         cfg, m = self.cfg, self.cfg["model"]
         torch.manual_seed(cfg["seed"])
-        views = 2 if cfg["system"] == "stereo" else 1
+        views = network_views(cfg["system"])
         net = PVNet(num_keypoints=m["num_keypoints"], backbone=m["backbone"], views=views, pretrained=m["pretrained"])
         net.to(self.device)
         t = cfg["train"]
@@ -332,16 +184,40 @@ class Trainer:
             torch.use_deterministic_algorithms(before[0], warn_only=before[1])
 
     def _fit(self, resume: bool) -> TrainResult:
-        from tqdm.auto import tqdm
-        cfg, t = self.cfg, self.cfg["train"]
-        earlier = [p.name for p in (self.run_dir / "last.pt", self.run_dir / "best.pt") if p.is_file()]
+        t = self.cfg["train"]
+        earlier = [p.name for p in (self.last_path, self.best_path) if p.is_file()]
         if earlier and not resume and not t["overwrite"]:
             raise FileExistsError(
                 f"{self.run_dir} already holds a run ({', '.join(earlier)}): pass --resume to continue it, "
                 f"train.overwrite=true to replace it, or pick another name=")
         if t["threads"] is not None:
             torch.set_num_threads(t["threads"])
-        net, opt, sched = self._build()
+        run = self._start()
+        if self.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        if resume:
+            self._restore(run)
+        if self.is_main:
+            (self.run_dir / "config.yaml").write_text(dump_config(self.cfg))
+        logger = _Logger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and run.step > 0)
+        run.t0 = time.time()
+        run.epochs_done = run.start_epoch
+        try:
+            for epoch in range(run.start_epoch, t["epochs"]):
+                batch_in_epoch, stop = self._train_epoch(run, epoch, logger)
+                if self._end_epoch(run, epoch, batch_in_epoch, stop, logger):
+                    break
+        finally:
+            logger.close()
+        if not self.best_path.exists() and self.is_main:
+            raise RuntimeError(f"training of {self.run_dir} ended before any checkpoint was written")
+        return TrainResult(self.run_dir, self.test_texture, self.best_path, self.last_path, run.best_score,
+                           run.best_epoch, run.epochs_done, run.step, run.seconds(), run.history)
+
+    def _start(self) -> "_Run":
+        """A fresh run: the seeded network, optimiser, scheduler, loss scaler and training items."""
+        cfg = self.cfg
+        net, opt, sched = self.build()
         model = net
         if self.world > 1:
             model = torch.nn.parallel.DistributedDataParallel(
@@ -351,149 +227,121 @@ class Trainer:
         _, _, _, K0, baseline0 = train_set.load_views(0)
         # fp16 needs loss scaling; bf16 and fp32 do not (the scaler is then a no-op)
         scaler = torch.amp.GradScaler(self.device.type, enabled=self.autocast_dtype == torch.float16)
-        start_epoch, skip_batches, step = 0, 0, 0
-        best_score, best_epoch, history = -math.inf, -1, []
-        min_mask = None
-        elapsed_before = 0.0
-        last_path, best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
-        if self.is_main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-        if resume and last_path.is_file():
-            ck = torch.load(last_path, map_location="cpu", weights_only=False)
-            net.load_state_dict(ck["model_state"])
-            opt.load_state_dict(ck["optimizer_state"])
-            sched.load_state_dict(ck["scheduler_state"])
-            if ck.get("scaler_state"):
-                scaler.load_state_dict(ck["scaler_state"])
-            _set_rng_state(ck["rng_state"])
-            start_epoch, skip_batches, step = ck["epoch"], ck["batch_in_epoch"], ck["global_step"]
-            best_score, best_epoch, history = ck["best_score"], ck["best_epoch"], ck["history"]
-            min_mask = ck["min_mask_pixels"] or None
-            elapsed_before = ck.get("train_seconds", 0.0)
-        elif resume and self.is_main:
-            print(f"[mvpvnet-train] no {last_path} to resume from: starting fresh")
-        if self.is_main:
-            (self.run_dir / "config.yaml").write_text(dump_config(cfg))
-        logger = _Logger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and step > 0)
-        t0 = time.time()
-        stop = False
-        epochs_done = start_epoch
-        mask_min_seen = min_mask
-        try:
-            for epoch in range(start_epoch, t["epochs"]):
-                loader = self._loader(train_set, epoch, skip_batches)
-                batch_in_epoch = skip_batches
-                skip_batches = 0
-                model.train()
-                bar = tqdm(loader, desc=f"{self.run_dir.name} epoch {epoch + 1}/{t['epochs']}",
-                           disable=not self.is_main, leave=False, dynamic_ncols=True)
-                for batch in bar:
-                    image = batch["image"].to(self.device, non_blocking=True)
-                    mask = batch["mask"].to(self.device, non_blocking=True)
-                    kp = batch["keypoints"].to(self.device, non_blocking=True)
-                    mm = int(batch["mask_pixels"].min())
-                    mask_min_seen = mm if mask_min_seen is None else min(mask_min_seen, mm)
-                    with torch.autocast(self.device.type, dtype=self.autocast_dtype,
-                                        enabled=self.autocast_dtype is not None):
-                        out = model(image)
-                    from .losses import pvnet_loss
-                    loss = pvnet_loss(out, mask, kp)
-                    opt.zero_grad(set_to_none=True)
-                    scaler.scale(loss.total).backward()
-                    if t["grad_clip"] is not None:
-                        scaler.unscale_(opt)
-                        torch.nn.utils.clip_grad_norm_(net.parameters(), t["grad_clip"])
-                    scaler.step(opt)
-                    scaler.update()
-                    step += 1
-                    batch_in_epoch += 1
-                    lt, ls, lv = (float(x.detach()) for x in loss)
-                    if self.is_main and (step % t["log_every"] == 0 or step == 1):
-                        logger.step(step, epoch + 1, lt, ls, lv, opt.param_groups[0]["lr"])
-                    bar.set_postfix(loss=f"{lt:.4f}")
-                    if t["max_steps"] is not None and step >= t["max_steps"]:
-                        stop = True
-                        break
-                bar.close()
-                epoch_done = batch_in_epoch >= _n_batches(train_set, t, self.world)
-                if epoch_done:
-                    sched.step()
-                    epochs_done = epoch + 1
-                minutes = (time.time() - t0 + elapsed_before) / 60
-                if t["max_minutes"] is not None and minutes >= t["max_minutes"]:
-                    stop = True
-                last_epoch = epoch + 1 == t["epochs"]
-                mask_min_all = _all_reduce_min(mask_min_seen, self.device)
-                validate_now = stop or last_epoch or ((epoch + 1) % t["val_every"] == 0)
-                state_epoch, state_batch = (epoch + 1, 0) if epoch_done else (epoch, batch_in_epoch)
-                ck = None
-                if self.is_main:
-                    ck = self._checkpoint(net, opt, sched, scaler, K0, baseline0, mask_min_all, state_epoch, state_batch, step,
-                                          best_score, best_epoch, history, time.time() - t0 + elapsed_before)
-                    if validate_now and self.val_idx:
-                        metrics = self._validate(net, ck)
-                        score = metrics["add_s"] + metrics["mask_ap70"]
-                        history.append({"epoch": epoch + 1, "step": step, **metrics, "score": score})
-                        logger.val(epoch + 1, step, metrics, score)
-                        if score > best_score:
-                            best_score, best_epoch = score, epoch + 1
-                            ck.update(best_score=best_score, best_epoch=best_epoch, history=history)
-                            save_checkpoint_atomic(ck, best_path)
-                    elif validate_now and not best_path.exists():
-                        save_checkpoint_atomic(ck, best_path)  # nothing to validate on: the latest is the best
-                    ck.update(best_score=best_score, best_epoch=best_epoch, history=history)
-                    if stop or last_epoch or (epoch + 1) % t["checkpoint_every"] == 0:
-                        save_checkpoint_atomic(ck, last_path)
-                if self.world > 1:
-                    dist.barrier()
-                if stop:
-                    break
-        finally:
-            logger.close()
-        if not best_path.exists() and self.is_main:
-            raise RuntimeError(f"training of {self.run_dir} ended before any checkpoint was written")
-        return TrainResult(self.run_dir, self.test_texture, best_path, last_path, best_score, best_epoch,
-                           epochs_done, step, time.time() - t0 + elapsed_before, history)
+        return _Run(net, model, opt, sched, scaler, train_set, K0, baseline0)
 
-    def _checkpoint(self, net, opt, sched, scaler, K, baseline, min_mask, epoch, batch_in_epoch, step, best_score,
-                    best_epoch, history, seconds) -> dict:
-        return {
-            "model_config": dict(net.config),
-            "model_state": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
-            "keypoints_3d": np.asarray(self.dataset.keypoints_3d, np.float64),
-            "K": np.asarray(K, np.float64),
-            "baseline": float(baseline),
-            "min_mask_pixels": int(min_mask) if min_mask is not None else 0,
-            "image_scale": float(self.cfg["data"]["image_scale"]),
-            "system": self.cfg["system"],
-            "object_name": self.cfg["data"]["object"],
-            "test_texture": self.test_texture,
-            "symmetric": bool(getattr(self.dataset, "symmetric", False)),
-            "diameter_m": float(getattr(self.dataset, "diameter_m", float("nan"))),
-            "optimizer_state": opt.state_dict(),
-            "scheduler_state": sched.state_dict(),
-            "scaler_state": scaler.state_dict() if scaler.is_enabled() else None,
-            "rng_state": _rng_state(),
-            "epoch": int(epoch),
-            "batch_in_epoch": int(batch_in_epoch),
-            "global_step": int(step),
-            "config": self.cfg,
-            "best_score": best_score,
-            "best_epoch": best_epoch,
-            "history": list(history),
-            "train_seconds": float(seconds),
-        }
+    def _restore(self, run: "_Run") -> None:
+        """Continue from last.pt when there is one: weights, optimiser, scheduler, scaler, RNG, counters."""
+        if not self.last_path.is_file():
+            if self.is_main:
+                print(f"[mvpvnet-train] no {self.last_path} to resume from: starting fresh")
+            return
+        ck = ckpt.load(self.last_path, require=ckpt.TRAINING_KEYS)
+        point = ckpt.restore_training(ck, run.net, run.opt, run.sched, run.scaler)
+        run.start_epoch, run.skip_batches, run.step = point.epoch, point.batch_in_epoch, point.step
+        run.best_score, run.best_epoch, run.history = point.best_score, point.best_epoch, point.history
+        run.min_mask = point.min_mask
+        run.elapsed_before = point.train_seconds
+
+    def _train_epoch(self, run: "_Run", epoch: int, logger: "_Logger") -> tuple[int, bool]:
+        """The optimiser steps of one epoch (from the resumed batch on). Returns (batches done in this
+        epoch, whether train.max_steps was reached)."""
+        from tqdm.auto import tqdm
+        from .losses import pvnet_loss
+        t = self.cfg["train"]
+        loader = self._loader(run.train_set, epoch, run.skip_batches)
+        batch_in_epoch = run.skip_batches
+        run.skip_batches = 0
+        run.model.train()
+        bar = tqdm(loader, desc=f"{self.run_dir.name} epoch {epoch + 1}/{t['epochs']}",
+                   disable=not self.is_main, leave=False, dynamic_ncols=True)
+        stop = False
+        for batch in bar:
+            image = batch["image"].to(self.device, non_blocking=True)
+            mask = batch["mask"].to(self.device, non_blocking=True)
+            kp = batch["keypoints"].to(self.device, non_blocking=True)
+            mm = int(batch["mask_pixels"].min())
+            run.min_mask = mm if run.min_mask is None else min(run.min_mask, mm)
+            with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.autocast_dtype is not None):
+                out = run.model(image)
+            loss = pvnet_loss(out, mask, kp)
+            run.opt.zero_grad(set_to_none=True)
+            run.scaler.scale(loss.total).backward()
+            if t["grad_clip"] is not None:
+                run.scaler.unscale_(run.opt)
+                torch.nn.utils.clip_grad_norm_(run.net.parameters(), t["grad_clip"])
+            run.scaler.step(run.opt)
+            run.scaler.update()
+            run.step += 1
+            batch_in_epoch += 1
+            lt, ls, lv = (float(x.detach()) for x in loss)
+            if self.is_main and (run.step % t["log_every"] == 0 or run.step == 1):
+                logger.step(run.step, epoch + 1, lt, ls, lv, run.opt.param_groups[0]["lr"])
+            bar.set_postfix(loss=f"{lt:.4f}")
+            if t["max_steps"] is not None and run.step >= t["max_steps"]:
+                stop = True
+                break
+        bar.close()
+        return batch_in_epoch, stop
+
+    def _end_epoch(self, run: "_Run", epoch: int, batch_in_epoch: int, stop: bool, logger: "_Logger") -> bool:
+        """After the steps of an epoch: the scheduler step, the time limit, validation (best.pt) and
+        last.pt on rank 0. Returns whether training stops here."""
+        t = self.cfg["train"]
+        epoch_done = batch_in_epoch >= _n_batches(run.train_set, t, self.world)
+        if epoch_done:
+            run.sched.step()
+            run.epochs_done = epoch + 1
+        minutes = run.seconds() / 60
+        if t["max_minutes"] is not None and minutes >= t["max_minutes"]:
+            stop = True
+        last_epoch = epoch + 1 == t["epochs"]
+        mask_min_all = _all_reduce_min(run.min_mask, self.device)
+        validate_now = stop or last_epoch or ((epoch + 1) % t["val_every"] == 0)
+        state_epoch, state_batch = (epoch + 1, 0) if epoch_done else (epoch, batch_in_epoch)
+        if self.is_main:
+            ck = self._checkpoint(run, mask_min_all, state_epoch, state_batch)
+            if validate_now and self.val_idx:
+                self._validate_epoch(run, ck, epoch, logger)
+            elif validate_now and not self.best_path.exists():
+                save_checkpoint_atomic(ck, self.best_path)  # nothing to validate on: the latest is the best
+            ck.update(best_score=run.best_score, best_epoch=run.best_epoch, history=run.history)
+            if stop or last_epoch or (epoch + 1) % t["checkpoint_every"] == 0:
+                save_checkpoint_atomic(ck, self.last_path)
+        if self.world > 1:
+            dist.barrier()
+        return stop
+
+    def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "_Logger") -> None:
+        """Validate the weights of ``ck``, log the numbers, and write best.pt when the score improved."""
+        metrics = self._validate(run.net, ck)
+        score = metrics["add_s"] + metrics["mask_ap70"]
+        run.history.append({"epoch": epoch + 1, "step": run.step, **metrics, "score": score})
+        logger.val(epoch + 1, run.step, metrics, score)
+        if score > run.best_score:
+            run.best_score, run.best_epoch = score, epoch + 1
+            ck.update(best_score=run.best_score, best_epoch=run.best_epoch, history=run.history)
+            save_checkpoint_atomic(ck, self.best_path)
+
+    def _checkpoint(self, run: "_Run", min_mask, epoch: int, batch_in_epoch: int) -> dict:
+        cfg = self.cfg
+        return ckpt.training_checkpoint(
+            net=run.net, keypoints_3d=self.dataset.keypoints_3d, K=run.K0, baseline=run.baseline0, min_mask=min_mask,
+            image_scale=cfg["data"]["image_scale"], system=cfg["system"], object_name=cfg["data"]["object"],
+            test_texture=self.test_texture, symmetric=getattr(self.dataset, "symmetric", False),
+            diameter_m=getattr(self.dataset, "diameter_m", float("nan")), optimizer=run.opt, scheduler=run.sched,
+            scaler=run.scaler, epoch=epoch, batch_in_epoch=batch_in_epoch, step=run.step, config=cfg,
+            best_score=run.best_score, best_epoch=run.best_epoch, history=run.history, seconds=run.seconds())
 
     def _validate(self, net, ck: dict) -> dict:
-        from .evaluate import evaluate_indices
+        from .eval.run import evaluate_indices
         was_training = net.training
         net.eval()
+        from .eval.scoring import summarize
         try:
             mode = self.cfg["system"]
             records = evaluate_indices(net, ck, self.dataset, self.val_idx, mode=mode,
                                        priors=self.cfg["eval"]["priors"], image_scale=self.cfg["data"]["image_scale"],
                                        device=self.device, progress=False).records
-            from .metrics import summarize
             s = summarize(records)
         finally:
             net.train(was_training)
@@ -504,6 +352,34 @@ class Trainer:
         add_s = 0.0 if s.add_s is None or math.isnan(s.add_s) else float(s.add_s)  # NaN: every frame failed
         return {"add_s": add_s, "mask_ap70": float(np.mean(ap)) if ap else 0.0,
                 "mae_m": float(s.mae_m), "n_failed": int(s.n_failed)}
+
+
+@dataclass
+class _Run:
+    """What one fit carries from step to step: the model and its optimiser, and the counters that a
+    checkpoint records (``start_epoch`` / ``skip_batches``: where a resumed run goes on)."""
+    net: Any
+    model: Any
+    opt: Any
+    sched: Any
+    scaler: Any
+    train_set: ViewSampleSet
+    K0: Any
+    baseline0: float
+    start_epoch: int = 0
+    skip_batches: int = 0
+    step: int = 0
+    best_score: float = -math.inf
+    best_epoch: int = -1
+    history: list = field(default_factory=list)
+    min_mask: int | None = None  # smallest training mask seen so far (px)
+    elapsed_before: float = 0.0  # training seconds before a resume
+    epochs_done: int = 0
+    t0: float = 0.0
+
+    def seconds(self) -> float:
+        """Training wall time so far, earlier runs of a resumed split included."""
+        return time.time() - self.t0 + self.elapsed_before
 
 
 def _n_batches(train_set, t, world) -> int:

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from .geometry import project
+from .systems import MULTI_VIEW_SYSTEMS, overlay_label
 
 __all__ = ["GT_RGB", "MONO_RGB", "MULTI_RGB", "MASK_RGB", "box_corners", "draw_box", "draw_crosses", "overlay_mask",
            "pose_overlay", "write_overlays", "accuracy_curve", "accuracy_curve_png", "line_plot_png"]
@@ -119,13 +120,13 @@ def write_overlays(out_dir: str | Path, dataset, samples: Mapping[str, Sequence]
     written = []
     for i in indices:
         mono = by_mode.get("mono", {}).get(i)
-        multi_mode = next((m for m in ("parallel", "stereo") if i in by_mode.get(m, {})), None)
+        multi_mode = next((m for m in MULTI_VIEW_SYSTEMS if i in by_mode.get(m, {})), None)
         multi = by_mode[multi_mode][i] if multi_mode else None
         if mono is None and multi is None:
             continue
         s = dataset[i]
         src = multi if multi is not None and multi.masks is not None else mono
-        label = {"parallel": "Pr-18", "stereo": "Stereo"}.get(multi_mode, "multi-view")
+        label = overlay_label(multi_mode)
         pic = pose_overlay(s.left, s.right, s.K, s.baseline, corners, s.R, s.t, keypoints_3d=kp3d,
                            mono=None if mono is None or mono.R is None else (mono.R, mono.t),
                            multi=None if multi is None or multi.R is None else (multi.R, multi.t),

@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ..systems import SYSTEMS
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mvpvnet-eval", description=__doc__.split("\n\n")[0],
@@ -16,7 +18,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="dataset root (default: the one the checkpoint was trained on)")
     p.add_argument("--object", help="object name (default: the checkpoint's)")
     p.add_argument("--model-path", help="object .obj (default: <data>/objects/<object>.obj)")
-    p.add_argument("--mode", action="append", choices=["mono", "parallel", "stereo"],
+    p.add_argument("--mode", action="append", choices=list(SYSTEMS),
                    help="system(s) to evaluate the weights as (repeatable; default: all the network supports)")
     p.add_argument("--textures", nargs="+", default=None,
                    help="textures to test on, or 'all' (default: the checkpoint's held-out texture)")
@@ -30,11 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from ..evaluate import evaluate_checkpoint
+    from ..eval.run import evaluate_checkpoint
     textures = args.textures
     if textures is not None:
         if textures == ["all"]:
-            from ..evaluate import load_checkpoint
+            from ..eval.run import load_checkpoint
             from ..data.tod import TODDataset
             ck = load_checkpoint(args.checkpoint)
             root = args.data or ck.get("config", {}).get("data", {}).get("root")

@@ -1,0 +1,242 @@
+"""The checkpoint format: what a training run writes and what prediction, evaluation and resume read.
+
+A checkpoint is a dict saved with ``torch.save`` (unpickled on load: load only checkpoints you trust):
+
+- the network: ``model_config`` (PVNet keyword arguments), ``model_state``;
+- what prediction needs: ``keypoints_3d`` (K,3) m, ``K`` (3,3) of the network's images (the stored
+  images resized by ``image_scale``), ``baseline`` m, ``min_mask_pixels`` (the smallest training
+  mask, N_min of the detection prior; 0 = unknown);
+- the run: ``system``, ``object_name``, ``test_texture``, ``symmetric``, ``diameter_m``, ``config``;
+- the training state: ``optimizer_state``, ``scheduler_state``, ``scaler_state``, ``rng_state``,
+  ``epoch``, ``batch_in_epoch``, ``global_step``, ``best_score``, ``best_epoch``, ``history``,
+  ``train_seconds``.
+
+:func:`training_checkpoint` writes these keys, :func:`save` writes the file atomically, :func:`load`
+reads and checks it, :func:`build_net` rebuilds the network and :func:`restore_training` puts a run
+back where it stopped. The rules that tie a checkpoint to images live here too:
+:class:`ImageRescale` (stored image -> network image under ``image_scale``, and back) and
+:func:`min_mask_pixels`.
+"""
+from __future__ import annotations
+
+import os
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import numpy as np
+import torch
+
+from .geometry import scale_intrinsics
+
+__all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "save", "load", "build_net", "min_mask_pixels", "image_scale",
+           "ImageRescale", "training_checkpoint", "restore_training", "ResumePoint", "rng_state", "set_rng_state"]
+
+PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
+EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
+TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state", "epoch", "batch_in_epoch",
+                 "global_step", "best_score", "best_epoch", "history", "min_mask_pixels")
+
+
+# ------------------------------------------------------------------------------------------- files
+def save(state: dict, path: str | Path) -> None:
+    """torch.save to a temporary file in the same folder, fsync, then os.replace: a kill mid-write
+    leaves the previous checkpoint intact."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load(path, *, require: Sequence[str] = EVALUATION_KEYS, map_location="cpu") -> dict:
+    """Read a checkpoint and check it holds the keys ``require``.
+
+    FileNotFoundError for a missing file; ValueError naming the path for a file that is not a
+    checkpoint dict, or naming the first missing key.
+    """
+    if isinstance(path, (str, os.PathLike)):
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+    ck = torch.load(path, map_location=map_location, weights_only=False)
+    if not isinstance(ck, dict):
+        raise ValueError(f"{path}: not a checkpoint dict")
+    for key in require:
+        if key not in ck:
+            raise ValueError(f"{path}: checkpoint lacks {key!r}")
+    return ck
+
+
+def build_net(ck: dict, device=None):
+    """The checkpoint's PVNet with its weights, in eval mode (on ``device`` when given)."""
+    from .nets import PVNet
+    net = PVNet(**ck["model_config"])
+    net.load_state_dict(ck["model_state"])
+    if device is not None:
+        net = net.to(device)
+    return net.eval()
+
+
+# ------------------------------------------------------------------------------------------- rules
+def min_mask_pixels(ck: dict) -> int | None:
+    """N_min of the detection prior recorded in ``ck`` (the smallest training mask); None when the
+    checkpoint does not know it (absent, or 0), so the predictor's default applies."""
+    value = ck.get("min_mask_pixels")
+    return int(value) if value else None
+
+
+def image_scale(ck: dict, override: float | None = None) -> float:
+    """Resize factor from stored images to the network's: ``override`` when given, else the
+    checkpoint's ``image_scale`` (1 when absent)."""
+    return float(ck.get("image_scale", 1.0) if override is None else override)
+
+
+@dataclass(frozen=True)
+class ImageRescale:
+    """Stored (H, W) images resized by ``scale`` for the network: size ``max(8, round(H * scale))`` by
+    ``max(8, round(W * scale))`` (unchanged at scale 1), area interpolation when shrinking, linear when
+    enlarging, nearest for masks. Pixel centres map as u' = sx (u + 0.5) - 0.5, and K with them
+    (:func:`mvpvnet.geometry.scale_intrinsics`)."""
+    height: int
+    width: int
+    scale: float
+
+    @classmethod
+    def of(cls, shape, scale: float) -> "ImageRescale":
+        """For an image (or mask) of shape ``(H, W, ...)``."""
+        return cls(int(shape[0]), int(shape[1]), float(scale))
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(h, w) of the network's images."""
+        if self.scale == 1.0:
+            return self.height, self.width
+        return max(8, int(round(self.height * self.scale))), max(8, int(round(self.width * self.scale)))
+
+    @property
+    def factors(self) -> tuple[float, float]:
+        """(sx, sy): network pixels per stored pixel."""
+        h, w = self.size
+        return w / self.width, h / self.height
+
+    def image(self, img: np.ndarray) -> np.ndarray:
+        """Stored image -> network image (the same array at scale 1)."""
+        if self.scale == 1.0:
+            return img
+        import cv2
+        h, w = self.size
+        return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if self.scale < 1 else cv2.INTER_LINEAR)
+
+    def mask(self, mask: np.ndarray) -> np.ndarray:
+        """Stored mask -> network mask (bool, nearest)."""
+        import cv2
+        h, w = self.size
+        return cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+
+    def stored_mask(self, mask: np.ndarray) -> np.ndarray:
+        """Network mask -> stored size (nearest); returned as is when it already has that size."""
+        import cv2
+        if mask.shape == (self.height, self.width):
+            return mask
+        return cv2.resize(mask.astype(np.uint8), (self.width, self.height), interpolation=cv2.INTER_NEAREST) > 0
+
+    def intrinsics(self, K: np.ndarray) -> np.ndarray:
+        """K (3,3) of the stored image -> K of the network image."""
+        sx, sy = self.factors
+        return scale_intrinsics(K, sx, sy)
+
+    def network_px(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) stored pixel coordinates -> network pixel coordinates (a new array)."""
+        sx, sy = self.factors
+        out = np.array(uv, copy=True)
+        out[..., 0] = sx * (out[..., 0] + 0.5) - 0.5
+        out[..., 1] = sy * (out[..., 1] + 0.5) - 0.5
+        return out
+
+    def stored_px(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) network pixel coordinates -> stored pixel coordinates (a new float64 array)."""
+        sx, sy = self.factors
+        out = np.asarray(uv, np.float64).copy()
+        out[..., 0] = (out[..., 0] + 0.5) / sx - 0.5
+        out[..., 1] = (out[..., 1] + 0.5) / sy - 0.5
+        return out
+
+
+# ---------------------------------------------------------------------------------------- training
+def rng_state() -> dict:
+    """The torch, numpy and Python (and CUDA) generator states."""
+    st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        st["cuda"] = torch.cuda.get_rng_state_all()
+    return st
+
+
+def set_rng_state(st: dict) -> None:
+    """Restore what :func:`rng_state` returned."""
+    torch.set_rng_state(st["torch"])
+    np.random.set_state(st["numpy"])
+    random.setstate(st["python"])
+    if "cuda" in st and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(st["cuda"])
+
+
+def training_checkpoint(*, net, keypoints_3d, K, baseline: float, min_mask: int | None, image_scale: float,
+                        system: str, object_name: str, test_texture: int, symmetric: bool, diameter_m: float,
+                        optimizer, scheduler, scaler, epoch: int, batch_in_epoch: int, step: int, config: dict,
+                        best_score: float, best_epoch: int, history: Sequence, seconds: float) -> dict:
+    """The checkpoint dict of a training run at (epoch, batch_in_epoch); the RNG states are taken now."""
+    return {
+        "model_config": dict(net.config),
+        "model_state": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+        "keypoints_3d": np.asarray(keypoints_3d, np.float64),
+        "K": np.asarray(K, np.float64),
+        "baseline": float(baseline),
+        "min_mask_pixels": int(min_mask) if min_mask is not None else 0,
+        "image_scale": float(image_scale),
+        "system": system,
+        "object_name": object_name,
+        "test_texture": test_texture,
+        "symmetric": bool(symmetric),
+        "diameter_m": float(diameter_m),
+        "optimizer_state": optimizer.state_dict(),
+        "scheduler_state": scheduler.state_dict(),
+        "scaler_state": scaler.state_dict() if scaler.is_enabled() else None,
+        "rng_state": rng_state(),
+        "epoch": int(epoch),
+        "batch_in_epoch": int(batch_in_epoch),
+        "global_step": int(step),
+        "config": config,
+        "best_score": best_score,
+        "best_epoch": best_epoch,
+        "history": list(history),
+        "train_seconds": float(seconds),
+    }
+
+
+class ResumePoint(NamedTuple):
+    """Where a restored run goes on: the counters and validation history of its checkpoint."""
+    epoch: int
+    batch_in_epoch: int
+    step: int
+    best_score: float
+    best_epoch: int
+    history: list
+    min_mask: int | None
+    train_seconds: float
+
+
+def restore_training(ck: dict, net, optimizer, scheduler, scaler) -> ResumePoint:
+    """Load the weights, optimiser, scheduler, scaler and RNG states of ``ck``; returns its counters."""
+    net.load_state_dict(ck["model_state"])
+    optimizer.load_state_dict(ck["optimizer_state"])
+    scheduler.load_state_dict(ck["scheduler_state"])
+    if ck.get("scaler_state"):
+        scaler.load_state_dict(ck["scaler_state"])
+    set_rng_state(ck["rng_state"])
+    return ResumePoint(ck["epoch"], ck["batch_in_epoch"], ck["global_step"], ck["best_score"], ck["best_epoch"],
+                       ck["history"], min_mask_pixels(ck), ck.get("train_seconds", 0.0))
+

@@ -1,0 +1,259 @@
+"""Evaluation of a trained checkpoint with every metric of thesis §4.2, per held-out texture and averaged.
+
+``evaluate_checkpoint(checkpoint, data_root, ...)`` runs the checkpoint's network as one or more of the
+systems (``mono``: left view + uncertainty PnP; ``parallel``: the same mono weights on each view + the
+joint stereo PnP; ``stereo``: a two-view network + the joint PnP) over the test frames and writes, into
+``out_dir``:
+
+- ``summary.json``: per system, per texture and averaged :class:`mvpvnet.eval.scoring.Summary` numbers,
+  failed-detection counts, timings;
+- ``per_sample.csv``: one row per (system, frame) with every per-sample error;
+- ``bop/<system>_tod-test.csv`` (system = mono | parallel | stereo): estimated poses in the BOP challenge CSV layout (obj_id: 1-based
+  index in the thesis's object order; scene_id = 100 * texture + pose; im_id = frame);
+- ``summary.md``: the thesis-layout tables (a row per texture T0..T9 + average) and the AUC / <2 cm /
+  MAE summary beside the published rows, as printed on the console;
+- ``report.md``, ``results.csv``, ``summary.csv``, ``report.json``: the same through
+  :func:`mvpvnet.eval.tables.write_report` (the layout shared with the benchmark);
+- ``overlays/*.png``: left | right with 3D boxes (ground truth green, Mono blue, multi-view magenta),
+  keypoint crosses and the predicted mask in yellow; ``accuracy_curve.png``: ADD(-S) accuracy vs
+  threshold for each system.
+
+The files are written by :mod:`mvpvnet.eval.outputs`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from .. import checkpoint as ckpt
+from ..checkpoint import ImageRescale
+from ..systems import SYSTEM_LABELS, require_system, system_label, systems_for
+from .scoring import evaluate_pose, summarize, summary_values
+from .tables import average_row
+
+__all__ = ["SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
+           "load_checkpoint", "build_net", "make_predictor", "systems_for", "SYSTEM_LABELS", "system_label"]
+
+
+@dataclass
+class SampleOutcome:
+    """One evaluated frame: where it came from, the record of every metric, and what was predicted."""
+    index: int
+    texture: int
+    pose: int
+    frame: int
+    record: Any                      # mvpvnet.eval.scoring.PoseRecord
+    R: np.ndarray | None             # (3,3) estimate, None = failed detection
+    t: np.ndarray | None             # (3,) m
+    keypoints_px: np.ndarray | None  # (V,K,2) voted keypoints in the ORIGINAL image pixels
+    masks: np.ndarray | None         # (V,H,W) predicted masks at the original size
+    time_ms: float
+
+
+@dataclass
+class IndexEvaluation:
+    records: list
+    samples: list
+    skipped: int = 0
+
+
+@dataclass
+class EvaluationReport:
+    """Numbers per system: ``summaries[system][texture or "average"]`` -> Summary values (a dict);
+    ``summary_objects[(object, system label, texture)]`` -> Summary; files written."""
+    summaries: dict
+    samples: dict
+    out_dir: Path | None
+    files: dict = field(default_factory=dict)
+    checkpoint: str = ""
+    summary_objects: dict = field(default_factory=dict)  # (object, system label, texture) -> Summary
+    labels: dict = field(default_factory=dict)  # system -> thesis name (depends on the backbone)
+
+    def by_system(self) -> dict:
+        """{system: {texture: Summary}} in the order evaluated."""
+        out = {}
+        for system, label in self.labels.items():
+            out[system] = {t: s for (_, lab, t), s in self.summary_objects.items() if lab == label}
+        return out
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a training checkpoint and check the keys the evaluation needs; ValueError names the missing one."""
+    return ckpt.load(path, require=ckpt.EVALUATION_KEYS)
+
+
+def build_net(ck: dict, device):
+    """The checkpoint's network on ``device``, in eval mode."""
+    return ckpt.build_net(ck, device)
+
+
+def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device):
+    """Predictor of ``net`` as system ``mode`` for images of intrinsics ``K_scaled`` (the checkpoint's
+    keypoints, baseline and detection-prior N_min)."""
+    from ..predictor import Predictor
+    kwargs = dict(mode=mode, priors=priors, device=device)
+    n_min = ckpt.min_mask_pixels(ck)
+    if n_min is not None:
+        kwargs["min_mask_pixels"] = n_min
+    return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
+
+
+def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
+                     image_scale: float | None = None, device=None, progress: bool = True,
+                     keep_predictions: Sequence[int] = (), desc: str | None = None) -> IndexEvaluation:
+    """Run ``net`` (weights of checkpoint dict ``ck``) as system ``mode`` over dataset frames ``indices``.
+
+    Images are resized by ``image_scale`` (default: the checkpoint's) before the network; metrics use the
+    stored image's intrinsics, so P2D is in the dataset's pixels whatever the network's resolution.
+    ``keep_predictions``: dataset indices whose masks and keypoints are kept in the outcomes (overlays).
+    Damaged frames (SampleError) are skipped and counted.
+    """
+    from tqdm.auto import tqdm
+    from ..data.tod import SampleError
+    require_system(mode, "mode")
+    if device is None:
+        device = next(net.parameters()).device
+    scale = ckpt.image_scale(ck, image_scale)
+    keep = set(int(i) for i in keep_predictions)
+    predictors: dict[bytes, Any] = {}
+    records, samples, skipped = [], [], 0
+    points = np.asarray(ck["keypoints_3d"], np.float64)
+    model_points = getattr(getattr(dataset, "model", None), "vertices", None)
+    lab_points = getattr(getattr(dataset, "model", None), "keypoints", None)
+    perms = getattr(dataset, "labelled_keypoint_permutations", None)
+    diameter = float(getattr(dataset, "diameter_m", ck.get("diameter_m")))
+    symmetric = bool(getattr(dataset, "symmetric", ck.get("symmetric", False)))
+    bar = tqdm(list(indices), desc=desc or f"eval {SYSTEM_LABELS[mode]}", disable=not progress, leave=False,
+               dynamic_ncols=True)
+    with torch.no_grad():
+        for i in bar:
+            try:
+                s = dataset[i]
+            except SampleError:
+                skipped += 1
+                continue
+            K = np.asarray(s.K, np.float64)
+            rescale = ImageRescale.of(s.left.shape, scale)
+            Ks = rescale.intrinsics(K)
+            key = Ks.tobytes() + np.float64(s.baseline).tobytes()
+            if key not in predictors:
+                ck_view = dict(ck, baseline=float(s.baseline))
+                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device)
+            pred = predictors[key]
+            left = rescale.image(s.left)
+            right = rescale.image(s.right) if mode != "mono" else None
+            t0 = time.perf_counter()
+            p = pred.predict(left, right) if right is not None else pred.predict(left)
+            ms = (time.perf_counter() - t0) * 1e3
+            ok = bool(p.valid) and p.R is not None and np.all(np.isfinite(p.R)) and np.all(np.isfinite(p.t))
+            R_est, t_est = (np.asarray(p.R, np.float64), np.asarray(p.t, np.float64).reshape(3)) if ok else (None, None)
+            masks = np.asarray(p.masks) if p.masks is not None else None
+            m_left = rescale.stored_mask(masks[0]) if masks is not None else None
+            m_right = rescale.stored_mask(masks[1]) if masks is not None and len(masks) > 1 else None
+            rec = evaluate_pose(
+                R_est, t_est, s.R, s.t, points=points, K=K, diameter_m=diameter, symmetric=symmetric,
+                labelled_points=lab_points if lab_points is not None and len(lab_points) else None,
+                labelled_points_cam=s.labelled_keypoints_cam if lab_points is not None and len(lab_points) else None,
+                labelled_permutations=perms, model_points=model_points,
+                mask_pred_left=m_left, mask_gt_left=s.mask_left if m_left is not None else None,
+                mask_pred_right=m_right, mask_gt_right=s.mask_right if m_right is not None else None)
+            records.append(rec)
+            kp = None
+            if i in keep and p.keypoints_px is not None:
+                kp = rescale.stored_px(p.keypoints_px)
+            kept_masks = None
+            if i in keep and masks is not None:
+                kept_masks = np.stack([rescale.stored_mask(m) for m in masks])
+            samples.append(SampleOutcome(int(i), int(s.texture), int(s.pose), int(s.frame), rec, R_est, t_est,
+                                         kp, kept_masks, ms))
+    bar.close()
+    return IndexEvaluation(records, samples, skipped)
+
+
+def _spaced(idx: list, count: int) -> list:
+    """``count`` evenly spaced entries of ``idx`` (first and last included)."""
+    return [idx[int(j)] for j in np.linspace(0, len(idx) - 1, count).round().astype(int)]
+
+
+def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = None, *, object_name: str | None = None,
+                        textures: Sequence[int] | None = None, modes: Sequence[str] | None = None,
+                        out_dir: str | Path | None = None, priors: bool = True, max_samples: int | None = None,
+                        overlays: int = 4, device=None, model_path=None, progress: bool = True,
+                        dataset=None) -> EvaluationReport:
+    """Evaluate ``checkpoint`` on ``textures`` (default: the checkpoint's held-out texture) of
+    ``object_name`` (default: the checkpoint's) under ``data_root`` (default: the training root).
+
+    modes: systems to run (default: all the network supports: mono+parallel for a mono net, stereo for
+    a stereo net). max_samples: cap per texture (evenly spaced frames). Returns the numbers and writes
+    the files listed in the module docstring into ``out_dir`` (default ``<checkpoint dir>/eval``).
+    """
+    ck = load_checkpoint(checkpoint)
+    cfg = ck.get("config", {})
+    object_name = object_name or ck.get("object_name") or cfg.get("data", {}).get("object")
+    data_root = data_root or cfg.get("data", {}).get("root")
+    if object_name is None or data_root is None:
+        raise ValueError("object_name and data_root: not given and not recorded in the checkpoint")
+    views = int(ck["model_config"].get("views", 1))
+    allowed = systems_for(views)
+    modes = list(modes) if modes else list(allowed)
+    for m in modes:
+        if m not in allowed:
+            raise ValueError(f"modes: a {views}-view network runs as {list(allowed)}, not {m!r}")
+    if device is None:
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if dataset is None:
+        from ..data.tod import TODDataset
+        mp = model_path or cfg.get("data", {}).get("model_path")
+        dataset = TODDataset(data_root, object_name, model_path=mp, keypoints=np.asarray(ck["keypoints_3d"]))
+    if textures is None:
+        tt = ck.get("test_texture")
+        textures = [int(tt)] if tt is not None else list(dataset.textures)
+    textures = [int(t) for t in textures]
+    missing = [t for t in textures if t not in dataset.textures]
+    if missing:
+        raise ValueError(f"textures: {missing} not in {data_root}/{object_name} (has {dataset.textures})")
+    net = build_net(ck, device)
+    per_tex_idx = {}
+    for t in textures:
+        idx = [i for i, e in enumerate(dataset.entries) if int(e[0]) == t]
+        if max_samples is not None and len(idx) > max_samples:
+            idx = _spaced(idx, max_samples)
+        per_tex_idx[t] = idx
+    overlay_idx = []
+    if overlays > 0:
+        for t in textures:
+            idx = per_tex_idx[t]
+            take = max(1, overlays // len(textures))
+            overlay_idx += _spaced(idx, min(take, len(idx)))
+        overlay_idx = overlay_idx[:max(overlays, len(textures))]
+    summaries: dict = {}
+    summary_objs: dict = {}
+    samples: dict = {}
+    skipped = 0
+    labels = {m: system_label(m, ck["model_config"].get("backbone", "resnet18")) for m in modes}
+    for mode in modes:
+        per_texture = {}
+        samples[mode] = []
+        for t in textures:
+            res = evaluate_indices(net, ck, dataset, per_tex_idx[t], mode=mode, priors=priors, device=device,
+                                   progress=progress, keep_predictions=overlay_idx,
+                                   desc=f"{labels[mode]} T{t}")
+            per_texture[t] = summary_objs[(object_name, labels[mode], t)] = summarize(res.records)
+            samples[mode] += res.samples
+            skipped += res.skipped
+        summaries[mode] = {t: summary_values(s) for t, s in per_texture.items()}
+        summaries[mode]["average"] = average_row(per_texture)
+    report = EvaluationReport(summaries, samples, None, checkpoint=str(checkpoint), summary_objects=summary_objs,
+                              labels=labels)
+    if out_dir is None:
+        out_dir = Path(checkpoint).resolve().parent / "eval"
+    from .outputs import write_outputs
+    write_outputs(report, Path(out_dir), dataset=dataset, ck=ck, object_name=object_name,
+                  overlay_indices=overlay_idx, skipped=skipped)
+    return report
