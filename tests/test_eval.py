@@ -1,7 +1,6 @@
 """Evaluation: every output file and metric from a real (2-step) checkpoint; exact numbers with an oracle."""
 import csv
 import json
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -13,18 +12,15 @@ from mvpvnet.config import load_config
 from mvpvnet.train import train
 from mvpvnet.viz import accuracy_curve, box_corners
 
-DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 METRICS = ("p2d", "add_s", "lt_2cm", "cm5_deg5", "mae_m", "auc", "mask_ap70_left", "mask_ap70_right", "n",
            "n_failed", "model_add_s", "kp_mae_m", "kp_lt_2cm", "kp_auc")
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    from mvpvnet.data.synth import generate
-    root = tmp_path_factory.mktemp("synth_eval")
-    generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=4, scale=0.1, seed=0)
+def trained(tiny_root, demo_config, tmp_path_factory):
+    root = tiny_root
     out = tmp_path_factory.mktemp("runs")
-    cfg = load_config(DEMO, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
+    cfg = load_config(demo_config, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
                              "train.max_steps=2", "data.val_fraction=0", "train.threads=1", "name=e",
                              "augment.crop_px=null"])
     return root, train(cfg)[0]

@@ -9,11 +9,6 @@ from mvpvnet.nets import PVNet, PVNetOutput, normalize_rgb
 from mvpvnet.voting import ransac_voting
 
 
-def _ellipse(H, W, cu, cv, au, av):
-    vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
-    return ((uu - cu) / au) ** 2 + ((vv - cv) / av) ** 2 < 1
-
-
 def test_vector_field_target_points_at_keypoints():
     mask = torch.zeros(1, 1, 8, 10, dtype=torch.bool)
     mask[0, 0, 2:5, 3:7] = True
@@ -61,14 +56,14 @@ def test_pvnet_loss_shape_errors():
         pvnet_loss(PVNetOutput(out.seg, out.vector_field[:, :, :2]), mask, kp)
 
 
-def test_small_stereo_net_overfits_one_sample():
+def test_small_stereo_net_overfits_one_sample(ellipse):
     """A stereo PVNet learns one hand-made stereo sample on CPU: loss falls > 10x, keypoints within 3 px."""
     torch.manual_seed(0)
     H, W, K = 64, 96, 5
     g = torch.Generator().manual_seed(0)
     texture = (torch.rand(2, H, W, 3, generator=g) * 255).to(torch.uint8)
     # object: a bright ellipse, shifted 10 px left in the right view (disparity)
-    masks = torch.stack([_ellipse(H, W, 50, 32, 18, 12), _ellipse(H, W, 40, 32, 18, 12)])
+    masks = torch.stack([ellipse(H, W, 50, 32, 18, 12), ellipse(H, W, 40, 32, 18, 12)])
     imgs = texture.clone()
     imgs[masks] = torch.tensor([230, 200, 120], dtype=torch.uint8)
     kp_left = torch.tensor([[50.0, 32.0], [62.0, 28.0], [38.0, 38.0], [55.0, 41.0], [70.0, 20.0]])

@@ -5,11 +5,6 @@ from mvpvnet.losses import vector_field_target
 from mvpvnet.priors import enforce_detection, unimodal_mask
 
 
-def _ellipse(H, W, cu, cv, au, av):
-    vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
-    return ((uu - cu) / au) ** 2 + ((vv - cv) / av) ** 2 < 1
-
-
 def _enforce_loop(seg_logits, min_pixels, step):
     """Obvious reference: raise the object probability step by step until enough pixels pass."""
     out = []
@@ -50,24 +45,23 @@ def test_enforce_detection_bad_input():
         enforce_detection(torch.zeros(1, 2, 4, 4), 5, 0.0)
 
 
-def _two_blobs(noise_rad, seed):
-    H, W = 90, 160
-    big = _ellipse(H, W, 50, 45, 25, 18)
-    small = _ellipse(H, W, 130, 30, 6, 6)
-    # the small blob is a false detection whose votes point at its own centre
-    field = vector_field_target(big[None, None], torch.tensor([[[[60.0, 40.0], [50.0, 45.0]]]]))
-    field = field + vector_field_target(small[None, None], torch.tensor([[[[128.0, 35.0], [130.0, 30.0]]]]))
-    g = torch.Generator().manual_seed(seed)
-    a = torch.randn(1, 2, H, W, generator=g) * noise_rad
-    c, s = torch.cos(a), torch.sin(a)
-    f = field[:, 0]
-    f = torch.stack([c * f[:, :, 0] - s * f[:, :, 1], s * f[:, :, 0] + c * f[:, :, 1]], 2)
-    return big, small, f
+@pytest.fixture
+def two_blobs(ellipse, rotate_votes):
+    """``two_blobs(noise_rad, seed)`` -> (big mask, small mask, noisy field (1,2,2,H,W)): an object and a
+    small false detection whose votes point at its own centre."""
+    def make(noise_rad, seed):
+        H, W = 90, 160
+        big = ellipse(H, W, 50, 45, 25, 18)
+        small = ellipse(H, W, 130, 30, 6, 6)
+        field = vector_field_target(big[None, None], torch.tensor([[[[60.0, 40.0], [50.0, 45.0]]]]))
+        field = field + vector_field_target(small[None, None], torch.tensor([[[[128.0, 35.0], [130.0, 30.0]]]]))
+        return big, small, rotate_votes(field[:, 0], noise_rad, seed)
+    return make
 
 
 @pytest.mark.parametrize("noise_rad", [0.0, 0.05])
-def test_unimodal_mask_drops_the_small_blob(noise_rad):
-    big, small, field = _two_blobs(noise_rad, seed=1)
+def test_unimodal_mask_drops_the_small_blob(noise_rad, two_blobs):
+    big, small, field = two_blobs(noise_rad, seed=1)
     for seed in range(3):
         out = unimodal_mask((big | small)[None], field, seed=seed)[0]
         assert not bool((out & small).any())
@@ -75,14 +69,14 @@ def test_unimodal_mask_drops_the_small_blob(noise_rad):
 
 
 @pytest.mark.parametrize("noise_rad", [0.0, 0.05, 0.1])
-def test_unimodal_mask_keeps_a_single_object(noise_rad):
-    big, _, field = _two_blobs(noise_rad, seed=2)
+def test_unimodal_mask_keeps_a_single_object(noise_rad, two_blobs):
+    big, _, field = two_blobs(noise_rad, seed=2)
     for seed in range(3):
         assert torch.equal(unimodal_mask(big[None], field, seed=seed)[0], big)
 
 
-def test_unimodal_mask_bad_input():
-    big, small, field = _two_blobs(0.0, 0)
+def test_unimodal_mask_bad_input(two_blobs):
+    big, small, field = two_blobs(0.0, 0)
     with pytest.raises(ValueError, match="mask"):
         unimodal_mask(big, field)
     with pytest.raises(ValueError, match="vector_field"):

@@ -21,14 +21,6 @@ REQUIRED = ("model_config", "model_state", "keypoints_3d", "K", "baseline", "min
             "scheduler_state", "rng_state", "epoch", "global_step", "config")
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    from mvpvnet.data.synth import generate
-    root = tmp_path_factory.mktemp("synth")
-    generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=4, scale=0.1, seed=0)
-    return root
-
-
 def tiny_overrides(root, out):
     return [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
             "data.max_val_samples=2", "train.max_minutes=null", "train.threads=1", "train.log_every=1",

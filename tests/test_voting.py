@@ -6,33 +6,23 @@ from mvpvnet.losses import vector_field_target
 from mvpvnet.voting import ransac_voting, ransac_voting_naive
 
 
-def _ellipse(H, W, cu, cv, au, av):
-    vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
-    return ((uu - cu) / au) ** 2 + ((vv - cv) / av) ** 2 < 1
-
-
-def _rotate(field, noise_rad, seed):
-    """Rotate every vote of a (B,K,2,H,W) field by an independent N(0, noise_rad) angle."""
-    g = torch.Generator().manual_seed(seed)
-    B, K, _, H, W = field.shape
-    a = torch.randn(B, K, H, W, generator=g) * noise_rad
-    c, s = torch.cos(a), torch.sin(a)
-    return torch.stack([c * field[:, :, 0] - s * field[:, :, 1], s * field[:, :, 0] + c * field[:, :, 1]], 2)
-
-
 H, W = 90, 160
 KP = torch.tensor([[80.3, 45.6], [101.2, 30.9], [-25.5, 20.25], [230.0, 140.0], [70.0, 50.0]])
 
 
-def _scene():
-    masks = torch.stack([_ellipse(H, W, 80, 45, 35, 20), _ellipse(H, W, 60, 50, 20, 25)])
-    kps = torch.stack([KP, KP + torch.tensor([-7.0, 3.0])])
-    field = vector_field_target(masks[:, None], kps[:, None])[:, 0]
-    return masks, kps, field
+@pytest.fixture
+def scene(ellipse):
+    """``scene()`` -> (masks (2,H,W), keypoints (2,5,2), ideal field (2,5,2,H,W)) of two objects."""
+    def make():
+        masks = torch.stack([ellipse(H, W, 80, 45, 35, 20), ellipse(H, W, 60, 50, 20, 25)])
+        kps = torch.stack([KP, KP + torch.tensor([-7.0, 3.0])])
+        field = vector_field_target(masks[:, None], kps[:, None])[:, 0]
+        return masks, kps, field
+    return make
 
 
-def test_ideal_field_recovers_keypoints_inside_and_outside_image():
-    masks, kps, field = _scene()
+def test_ideal_field_recovers_keypoints_inside_and_outside_image(scene):
+    masks, kps, field = scene()
     # raw network outputs are not unit length: scale them, voting must not care
     res = ransac_voting(masks, field * 3.7, seed=0)
     assert res.mean.shape == (2, 5, 2) and res.cov.shape == (2, 5, 2, 2)
@@ -43,11 +33,11 @@ def test_ideal_field_recovers_keypoints_inside_and_outside_image():
     assert torch.all(res.cov.diagonal(dim1=-2, dim2=-1) < 1e-2)
 
 
-def test_covariance_grows_with_angular_noise():
-    masks, kps, field = _scene()
+def test_covariance_grows_with_angular_noise(scene, rotate_votes):
+    masks, kps, field = scene()
     traces, errors = [], []
     for noise in (0.005, 0.04, 0.15):
-        res = ransac_voting(masks, _rotate(field, noise, seed=1), seed=0)
+        res = ransac_voting(masks, rotate_votes(field, noise, seed=1), seed=0)
         assert bool(res.valid.all())
         traces.append(res.cov.diagonal(dim1=-2, dim2=-1).sum(-1))
         errors.append((res.mean - kps).norm(dim=-1))
@@ -59,25 +49,25 @@ def test_covariance_grows_with_angular_noise():
     assert errors[2][:, [0, 1, 4]].max().item() < 1.0
 
 
-def test_refinement_is_unbiased_for_far_keypoints():
+def test_refinement_is_unbiased_for_far_keypoints(ellipse, rotate_votes):
     """Angular least squares: a keypoint ~110 px from a small object under 1.1 deg vote noise is found
     within 1.5 px on average (fitting perpendicular distances instead pulls it ~6.7 px towards the object)."""
-    mask = _ellipse(60, 107, 53, 30, 20, 13)[None]
+    mask = ellipse(60, 107, 53, 30, 20, 13)[None]
     kp = torch.tensor([[[133.3, 100.0], [53.0, 30.0]]])
     field = vector_field_target(mask[:, None], kp[:, None])[:, 0]
     errs = []
     for seed in range(4):
-        res = ransac_voting(mask, _rotate(field, 0.02, seed), seed=seed, max_pixels=4096)
+        res = ransac_voting(mask, rotate_votes(field, 0.02, seed), seed=seed, max_pixels=4096)
         errs.append((res.mean[0, 0] - kp[0, 0]))
     mean_err = torch.stack(errs).mean(0).norm().item()
     assert mean_err < 1.5, mean_err
 
 
-def test_matches_naive_reference_statistically():
+def test_matches_naive_reference_statistically(ellipse, rotate_votes):
     h, w = 40, 64
-    mask = _ellipse(h, w, 30, 20, 14, 9)[None]
+    mask = ellipse(h, w, 30, 20, 14, 9)[None]
     kp = torch.tensor([[[31.0, 19.5], [40.0, 12.0], [-8.0, 30.0], [70.0, 45.0]]])
-    field = _rotate(vector_field_target(mask[:, None], kp[:, None])[:, 0], 0.03, seed=3)
+    field = rotate_votes(vector_field_target(mask[:, None], kp[:, None])[:, 0], 0.03, seed=3)
     fast = [ransac_voting(mask, field, seed=s, n_hypotheses=256, topk=64) for s in range(4)]
     slow = [ransac_voting_naive(mask, field, seed=s, n_hypotheses=256, topk=64) for s in range(2)]
     assert all(bool(r.valid.all()) for r in fast + slow)
@@ -93,17 +83,17 @@ def test_matches_naive_reference_statistically():
     assert (f_tr - s_tr).abs().max().item() < np.log(2.0), (f_tr.exp(), s_tr.exp())
 
 
-def test_naive_reference_recovers_ideal_keypoints():
+def test_naive_reference_recovers_ideal_keypoints(ellipse):
     h, w = 30, 40
-    mask = _ellipse(h, w, 20, 15, 9, 6)[None]
+    mask = ellipse(h, w, 20, 15, 9, 6)[None]
     kp = torch.tensor([[[21.3, 14.2], [-5.0, 3.0]]])
     res = ransac_voting_naive(mask, vector_field_target(mask[:, None], kp[:, None])[:, 0], seed=0, n_hypotheses=64)
     assert bool(res.valid.all())
     assert (res.mean - kp).norm(dim=-1).max().item() < 0.5
 
 
-def test_too_few_pixels_is_invalid_never_nan():
-    masks, kps, field = _scene()
+def test_too_few_pixels_is_invalid_never_nan(scene):
+    masks, kps, field = scene()
     masks = masks.clone()
     masks[0] = False
     masks[1] = False
@@ -113,14 +103,14 @@ def test_too_few_pixels_is_invalid_never_nan():
     for t in res:
         assert bool(torch.isfinite(t.float()).all())
     # zero vectors (e.g. an untrained net) likewise
-    masks2, _, _ = _scene()
+    masks2, _, _ = scene()
     res = ransac_voting(masks2, torch.zeros(2, 5, 2, H, W), seed=0)
     assert not bool(res.valid.any()) and bool(torch.isfinite(res.mean).all())
 
 
-def test_seeded_and_batched():
-    masks, kps, field = _scene()
-    noisy = _rotate(field, 0.05, seed=2)
+def test_seeded_and_batched(scene, rotate_votes):
+    masks, kps, field = scene()
+    noisy = rotate_votes(field, 0.05, seed=2)
     a = ransac_voting(masks, noisy, seed=7)
     b = ransac_voting(masks, noisy, seed=7)
     for x, y in zip(a, b):
@@ -130,8 +120,8 @@ def test_seeded_and_batched():
     assert (single.mean[0] - a.mean[1])[[0, 1, 4]].norm(dim=-1).max().item() < 0.2
 
 
-def test_wrong_shapes_raise():
-    masks, kps, field = _scene()
+def test_wrong_shapes_raise(scene):
+    masks, kps, field = scene()
     with pytest.raises(ValueError, match="mask"):
         ransac_voting(masks[0], field)
     with pytest.raises(ValueError, match="vector_field"):
