@@ -9,12 +9,9 @@ Files in the run folder (``<train.out_dir>/<name>/``, or ``.../<name>/T<k>/`` fo
 ``config.yaml``, ``last.pt`` (every ``checkpoint_every`` epochs and at a stop), ``best.pt``,
 ``train_log.csv`` (loss per logged step), ``val_log.csv`` (metrics per validation), ``tb/``
 (TensorBoard, when the ``tensorboard`` package is installed). Checkpoints (:mod:`mvpvnet.checkpoint`)
-are written atomically and hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs (``model_config``,
-``model_state``, ``keypoints_3d``, ``K``, ``baseline``, ``min_mask_pixels``) plus the optimiser,
-scheduler, RNG states, epoch and step, so ``resume=True`` continues a killed run exactly.
-
-The training items (:class:`ViewSampleSet` and its helpers) live in :mod:`mvpvnet.data.views`; they are
-importable from here as before.
+are written atomically and hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs plus the optimiser,
+scheduler, RNG states, epoch and step, so ``resume=True`` continues a killed run exactly. The training
+items (:class:`ViewSampleSet`, from :mod:`mvpvnet.data.views`) are importable from here as before.
 """
 from __future__ import annotations
 
@@ -27,7 +24,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
@@ -146,10 +142,9 @@ class Trainer:
         net.to(self.device)
         t = cfg["train"]
         params = net.parameters()
-        if t["optimizer"] == "adam":
-            opt = torch.optim.Adam(params, lr=t["lr"], weight_decay=t["weight_decay"])
-        elif t["optimizer"] == "adamw":
-            opt = torch.optim.AdamW(params, lr=t["lr"], weight_decay=t["weight_decay"])
+        if t["optimizer"] in ("adam", "adamw"):
+            opt_class = torch.optim.Adam if t["optimizer"] == "adam" else torch.optim.AdamW
+            opt = opt_class(params, lr=t["lr"], weight_decay=t["weight_decay"])
         else:
             opt = torch.optim.SGD(params, lr=t["lr"], momentum=0.9, weight_decay=t["weight_decay"])
         sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[int(x) for x in t["lr_milestones"]],
@@ -333,25 +328,11 @@ class Trainer:
             best_score=run.best_score, best_epoch=run.best_epoch, history=run.history, seconds=run.seconds())
 
     def _validate(self, net, ck: dict) -> dict:
-        from .eval.run import evaluate_indices
-        was_training = net.training
-        net.eval()
-        from .eval.scoring import summarize
-        try:
-            mode = self.cfg["system"]
-            records = evaluate_indices(net, ck, self.dataset, self.val_idx, mode=mode,
-                                       priors=self.cfg["eval"]["priors"], image_scale=self.cfg["data"]["image_scale"],
-                                       device=self.device, progress=False).records
-            s = summarize(records)
-        finally:
-            net.train(was_training)
-        ap = [x for x in (getattr(s, "mask_ap70_left", None), getattr(s, "mask_ap70_right", None))
-              if x is not None and not (isinstance(x, float) and math.isnan(x))]
-        if mode == "mono":
-            ap = ap[:1]
-        add_s = 0.0 if s.add_s is None or math.isnan(s.add_s) else float(s.add_s)  # NaN: every frame failed
-        return {"add_s": add_s, "mask_ap70": float(np.mean(ap)) if ap else 0.0,
-                "mae_m": float(s.mae_m), "n_failed": int(s.n_failed)}
+        """Validation numbers of the weights of ``ck`` (the system trained, on the validation frames)."""
+        from .eval.run import validation_metrics
+        return validation_metrics(net, ck, self.dataset, self.val_idx, mode=self.cfg["system"],
+                                  priors=self.cfg["eval"]["priors"], image_scale=self.cfg["data"]["image_scale"],
+                                  device=self.device)
 
 
 @dataclass
@@ -415,11 +396,8 @@ class _Logger:
             self.vw.writerow(["epoch", "step", "add_s", "mask_ap70", "mae_m", "n_failed", "score"])
         self.t0 = time.time()
         if tensorboard:
-            try:
+            with contextlib.suppress(ImportError):  # the tensorboard package is optional
                 from torch.utils.tensorboard import SummaryWriter
-            except ImportError:
-                SummaryWriter = None
-            if SummaryWriter is not None:
                 self.tb = SummaryWriter(str(run_dir / "tb"))
 
     def step(self, step, epoch, loss, seg, vf, lr):

@@ -22,6 +22,7 @@ The files are written by :mod:`mvpvnet.eval.outputs`.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,12 +33,13 @@ import torch
 
 from .. import checkpoint as ckpt
 from ..checkpoint import ImageRescale
-from ..systems import SYSTEM_LABELS, require_system, system_label, systems_for
+from ..systems import SYSTEM_LABELS, image_views, require_system, system_label, systems_for
 from .scoring import evaluate_pose, summarize, summary_values
 from .tables import average_row
 
 __all__ = ["SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
-           "load_checkpoint", "build_net", "make_predictor", "systems_for", "SYSTEM_LABELS", "system_label"]
+           "validation_metrics", "load_checkpoint", "build_net", "make_predictor", "systems_for", "SYSTEM_LABELS",
+           "system_label"]
 
 
 @dataclass
@@ -173,6 +175,28 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                                          kp, kept_masks, ms))
     bar.close()
     return IndexEvaluation(records, samples, skipped)
+
+
+def validation_metrics(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool,
+                       image_scale: float | None, device) -> dict:
+    """What training selects its best checkpoint by: ``add_s`` (ADD(-S) share, 0 when every frame
+    failed), ``mask_ap70`` (mean of the mask AP70 of the views the system uses), ``mae_m``, ``n_failed``
+    of ``net`` run as ``mode`` over dataset frames ``indices``. The net is left in the mode it was in."""
+    was_training = net.training
+    net.eval()
+    try:
+        records = evaluate_indices(net, ck, dataset, indices, mode=mode, priors=priors, image_scale=image_scale,
+                                   device=device, progress=False).records
+        s = summarize(records)
+    finally:
+        net.train(was_training)
+    ap = [x for x in (getattr(s, "mask_ap70_left", None), getattr(s, "mask_ap70_right", None))
+          if x is not None and not (isinstance(x, float) and math.isnan(x))]
+    if image_views(mode) == 1:
+        ap = ap[:1]
+    add_s = 0.0 if s.add_s is None or math.isnan(s.add_s) else float(s.add_s)  # NaN: every frame failed
+    return {"add_s": add_s, "mask_ap70": float(np.mean(ap)) if ap else 0.0,
+            "mae_m": float(s.mae_m), "n_failed": int(s.n_failed)}
 
 
 def _spaced(idx: list, count: int) -> list:
