@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mvpvnet.metrics import (
+from mvpvnet.eval import (
     PoseRecord,
     add_error_m,
     adds_error_m,

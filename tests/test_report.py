@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from mvpvnet.metrics import Summary
-from mvpvnet.published import METHODS, OBJECTS, PUBLISHED, published_value
-from mvpvnet.report import object_table, summary_rows, write_report
+from mvpvnet.eval.published import METHODS, OBJECTS, PUBLISHED, published_value
+from mvpvnet.eval.scoring import Summary
+from mvpvnet.eval.tables import object_table, summary_rows, write_report
 
 
 def summary(auc=0.8, lt=0.7, mae=0.02, n_failed=0, right=True, kp=False):

@@ -13,8 +13,9 @@ import torch
 
 from mvpvnet.config import load_config
 from mvpvnet.nets import PVNet
-from mvpvnet.train import (ViewSampleSet, resize_views, save_checkpoint_atomic, select_precision, train,
-                           view_layout)
+from mvpvnet.checkpoint import save as save_checkpoint_atomic
+from mvpvnet.data.views import ViewSampleSet, resize_views, view_layout
+from mvpvnet.train import select_precision, train
 
 DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 REQUIRED = ("model_config", "model_state", "keypoints_3d", "K", "baseline", "min_mask_pixels", "optimizer_state",
