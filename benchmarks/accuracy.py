@@ -88,8 +88,8 @@ def main(argv=None) -> int:
     import torch
     from mvpvnet.config import load_config
     from mvpvnet.data.synth import generate
-    from mvpvnet.evaluate import evaluate_checkpoint
-    from mvpvnet.report import summary_table, write_report
+    from mvpvnet.eval.run import evaluate_checkpoint
+    from mvpvnet.eval.tables import summary_table, write_report
     torch.set_num_threads(max(1, torch.get_num_threads()))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
