@@ -308,7 +308,10 @@ class Trainer:
 
     def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "_Logger") -> None:
         """Validate the weights of ``ck``, log the numbers, and write best.pt when the score improved."""
-        metrics = self._validate(run.net, ck)
+        from .eval.run import validation_metrics
+        metrics = validation_metrics(run.net, ck, self.dataset, self.val_idx, mode=self.cfg["system"],
+                                     priors=self.cfg["eval"]["priors"], image_scale=self.cfg["data"]["image_scale"],
+                                     device=self.device)
         score = metrics["add_s"] + metrics["mask_ap70"]
         run.history.append({"epoch": epoch + 1, "step": run.step, **metrics, "score": score})
         logger.val(epoch + 1, run.step, metrics, score)
@@ -326,13 +329,6 @@ class Trainer:
             diameter_m=getattr(self.dataset, "diameter_m", float("nan")), optimizer=run.opt, scheduler=run.sched,
             scaler=run.scaler, epoch=epoch, batch_in_epoch=batch_in_epoch, step=run.step, config=cfg,
             best_score=run.best_score, best_epoch=run.best_epoch, history=run.history, seconds=run.seconds())
-
-    def _validate(self, net, ck: dict) -> dict:
-        """Validation numbers of the weights of ``ck`` (the system trained, on the validation frames)."""
-        from .eval.run import validation_metrics
-        return validation_metrics(net, ck, self.dataset, self.val_idx, mode=self.cfg["system"],
-                                  priors=self.cfg["eval"]["priors"], image_scale=self.cfg["data"]["image_scale"],
-                                  device=self.device)
 
 
 @dataclass

@@ -14,17 +14,18 @@ from torch.utils.data import Dataset
 
 from ..augment import Augmenter
 from ..checkpoint import ImageRescale
-from ..systems import require_system
+from ..systems import image_views, network_views, require_system
 
 __all__ = ["ViewSampleSet", "view_layout", "resize_views", "sample_views", "split_indices"]
-
-_LAYOUTS = {"mono": ((0,),), "parallel": ((0,), (1,)), "stereo": ((0, 1),)}
 
 
 def view_layout(system: str) -> tuple[tuple[int, ...], ...]:
     """Views fed to the network per training item: mono = left only; parallel = left and right as two
     separate single-view items; stereo = the (left, right) pair in one item."""
-    return _LAYOUTS[require_system(system, "system")]
+    views = tuple(range(image_views(require_system(system, "system"))))
+    if network_views(system) == len(views):
+        return (views,)  # every view in one item
+    return tuple((v,) for v in views)  # each view an item of its own
 
 
 def resize_views(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, K: np.ndarray, scale: float):

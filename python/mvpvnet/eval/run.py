@@ -148,7 +148,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                 predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device)
             pred = predictors[key]
             left = rescale.image(s.left)
-            right = rescale.image(s.right) if mode != "mono" else None
+            right = rescale.image(s.right) if image_views(mode) == 2 else None
             t0 = time.perf_counter()
             p = pred.predict(left, right) if right is not None else pred.predict(left)
             ms = (time.perf_counter() - t0) * 1e3
