@@ -1,30 +1,26 @@
 """Evaluation: every output file and metric from a real (2-step) checkpoint; exact numbers with an oracle."""
 import csv
 import json
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
-import mvpvnet.evaluate as E
+import mvpvnet.eval.run as E
 from mvpvnet.config import load_config
 from mvpvnet.train import train
 from mvpvnet.viz import accuracy_curve, box_corners
 
-DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 METRICS = ("p2d", "add_s", "lt_2cm", "cm5_deg5", "mae_m", "auc", "mask_ap70_left", "mask_ap70_right", "n",
            "n_failed", "model_add_s", "kp_mae_m", "kp_lt_2cm", "kp_auc")
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    from mvpvnet.data.synth import generate
-    root = tmp_path_factory.mktemp("synth_eval")
-    generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=4, scale=0.1, seed=0)
+def trained(tiny_root, demo_config, tmp_path_factory):
+    root = tiny_root
     out = tmp_path_factory.mktemp("runs")
-    cfg = load_config(DEMO, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
+    cfg = load_config(demo_config, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
                              "train.max_steps=2", "data.val_fraction=0", "train.threads=1", "name=e",
                              "augment.crop_px=null"])
     return root, train(cfg)[0]
@@ -82,7 +78,7 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     root, res = trained
     from mvpvnet.data.tod import TODDataset
     ds = TODDataset(root, "mug_0")
-    monkeypatch.setattr(E, "_make_predictor",
+    monkeypatch.setattr(E, "make_predictor",
                         lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "o", overlays=0, progress=False,
                                 dataset=ds)
@@ -93,13 +89,13 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
         assert a["mask_ap70_left"] == 1.0 and a["n_failed"] == 0
     assert rep.summaries["parallel"]["average"]["mask_ap70_right"] == 1.0
     # a pose 2 m too far is a failed detection (MAE > 1 m): counted, excluded
-    monkeypatch.setattr(E, "_make_predictor",
+    monkeypatch.setattr(E, "make_predictor",
                         lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "f", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
     assert rep.summaries["mono"]["average"]["n_failed"] == 4
     # 3 cm too far: MAE is exactly 0.03 m for every frame
-    monkeypatch.setattr(E, "_make_predictor",
+    monkeypatch.setattr(E, "make_predictor",
                         lambda net, ck, K, mode, priors, device: _Oracle(ds, 1, 0.03))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "g", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])

@@ -13,20 +13,13 @@ import torch
 
 from mvpvnet.config import load_config
 from mvpvnet.nets import PVNet
-from mvpvnet.train import (ViewSampleSet, resize_views, save_checkpoint_atomic, select_precision, train,
-                           view_layout)
+from mvpvnet.checkpoint import save as save_checkpoint_atomic
+from mvpvnet.data.views import ViewSampleSet, resize_views, view_layout
+from mvpvnet.train import select_precision, train
 
 DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 REQUIRED = ("model_config", "model_state", "keypoints_3d", "K", "baseline", "min_mask_pixels", "optimizer_state",
             "scheduler_state", "rng_state", "epoch", "global_step", "config")
-
-
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
-    from mvpvnet.data.synth import generate
-    root = tmp_path_factory.mktemp("synth")
-    generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=4, scale=0.1, seed=0)
-    return root
 
 
 def tiny_overrides(root, out):
@@ -126,7 +119,7 @@ def _ddp_entry(rank, world, port, root, out):
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)
     seen = {}
-    orig_build = T.Trainer._build
+    orig_build = T.Trainer.build
 
     def build(self):
         net, opt, sched = orig_build(self)
@@ -141,7 +134,7 @@ def _ddp_entry(rank, world, port, root, out):
         opt.step = step
         return net, opt, sched
 
-    T.Trainer._build = build
+    T.Trainer.build = build
     res = train(tiny_cfg(root, out, "name=ddp", "train.max_steps=1", "data.val_fraction=0"))[0]
     torch.save({"steps": res.steps_done, "state": seen["state"]}, Path(out) / f"rank{rank}.pt")
 
