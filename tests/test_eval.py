@@ -58,18 +58,19 @@ def test_evaluation_writes_every_file_and_metric(trained, tmp_path):
 class _Oracle:
     """Predictor stand-in that returns the ground truth of the frame it is shown (found by its pixels)."""
 
-    def __init__(self, dataset, views, scale_shift_m=0.0):
+    def __init__(self, dataset, views, scale_shift_m=0.0, keypoint_shift_px=(0.0, 0.0)):
         self.truth = {}
         for i in range(len(dataset)):
             s = dataset[i]
             self.truth[s.left.tobytes()] = s
         self.views = views
         self.shift = scale_shift_m
+        self.kp_shift = np.asarray(keypoint_shift_px, np.float64)
 
     def predict(self, left, right=None):
         s = self.truth[left.tobytes()]
         masks = np.stack([s.mask_left, s.mask_right][: self.views])
-        kp = np.stack([s.keypoints_left, s.keypoints_right][: self.views])
+        kp = np.stack([s.keypoints_left, s.keypoints_right][: self.views]) + self.kp_shift
         t = s.t + np.array([0.0, 0.0, self.shift])
         return SimpleNamespace(R=s.R, t=t, valid=True, keypoints_px=kp, masks=masks)
 
@@ -88,6 +89,20 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
         assert a["mae_m"] == pytest.approx(0.0, abs=1e-9) and a["auc"] == pytest.approx(1.0)
         assert a["mask_ap70_left"] == 1.0 and a["n_failed"] == 0
     assert rep.summaries["parallel"]["average"]["mask_ap70_right"] == 1.0
+    for key in ("kp_px_median_left", "kp_px_p90_left"):  # the voting stage's error: the labels' rounding only
+        assert rep.summaries["mono"]["average"][key] == pytest.approx(0.0, abs=1e-3)
+    assert rep.summaries["mono"]["average"]["kp_px_median_right"] is None
+    assert rep.summaries["parallel"]["average"]["kp_px_p90_right"] == pytest.approx(0.0, abs=1e-3)
+    # keypoints 5 px off (3, 4) in both views, pose exact: the stage error is 5 px, the pose metrics unchanged
+    monkeypatch.setattr(E, "make_predictor",
+                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
+    rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "k", overlays=0, progress=False,
+                                dataset=ds, modes=["parallel"])
+    a = rep.summaries["parallel"]["average"]
+    assert a["kp_px_median_left"] == pytest.approx(5.0, abs=1e-3) and a["kp_px_p90_right"] == pytest.approx(5.0, abs=1e-3)
+    assert a["mae_m"] == pytest.approx(0.0, abs=1e-9)
+    rows = list(csv.DictReader(open(tmp_path / "k" / "per_sample.csv")))
+    assert rows and all(float(r["kp_px_median_left"]) == pytest.approx(5.0, abs=1e-3) for r in rows)
     # a pose 2 m too far is a failed detection (MAE > 1 m): counted, excluded
     monkeypatch.setattr(E, "make_predictor",
                         lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))

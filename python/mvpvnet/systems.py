@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 __all__ = ["System", "SYSTEMS", "MULTI_VIEW_SYSTEMS", "SYSTEM_LABELS", "THESIS_MODELS", "THESIS_LABELS",
-           "system", "require_system", "system_label", "system_name", "overlay_label", "network_views",
+           "system", "require_system", "system_label", "system_name", "network_variant", "overlay_label", "network_views",
            "image_views", "systems_for", "default_system"]
 
 
@@ -64,6 +64,13 @@ def system_label(mode: str, backbone: str = "resnet18") -> str:
         return "Mono" if depth == "18" else f"Mono-{depth}"
     row = _BY_NAME.get(mode)
     return (row.prefix if row is not None else mode) + f"-{depth}"
+
+
+def network_variant(model_config: dict | None) -> str:
+    """Suffix naming a network that is not the thesis's: ``"/cpu"`` for the CPU-sized variant (width < 1 or
+    output stride 16), ``""`` otherwise. Every table names the variant, e.g. ``Pr-18/cpu``."""
+    cfg = model_config or {}
+    return "/cpu" if float(cfg.get("width", 1.0)) != 1.0 or int(cfg.get("output_stride", 8)) != 8 else ""
 
 
 def system_name(mode: str, backbone: str = "resnet18") -> str:

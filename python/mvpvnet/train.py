@@ -138,7 +138,8 @@ class Trainer:
         cfg, m = self.cfg, self.cfg["model"]
         torch.manual_seed(cfg["seed"])
         views = network_views(cfg["system"])
-        net = PVNet(num_keypoints=m["num_keypoints"], backbone=m["backbone"], views=views, pretrained=m["pretrained"])
+        net = PVNet(num_keypoints=m["num_keypoints"], backbone=m["backbone"], views=views, pretrained=m["pretrained"],
+                    width=m["width"], output_stride=m["output_stride"])
         net.to(self.device)
         t = cfg["train"]
         params = net.parameters()
@@ -147,8 +148,13 @@ class Trainer:
             opt = opt_class(params, lr=t["lr"], weight_decay=t["weight_decay"])
         else:
             opt = torch.optim.SGD(params, lr=t["lr"], momentum=0.9, weight_decay=t["weight_decay"])
-        sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[int(x) for x in t["lr_milestones"]],
-                                                     gamma=t["lr_gamma"])
+        if t["lr_schedule"] == "onecycle":
+            # warm-up then cosine decay, sized in optimiser steps so a budget means the same on any machine
+            sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=t["lr"], total_steps=int(t["max_steps"]),
+                                                        pct_start=t["warmup_fraction"], anneal_strategy="cos")
+        else:
+            sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=[int(x) for x in t["lr_milestones"]],
+                                                         gamma=t["lr_gamma"])
         return net, opt, sched
 
     def _loader(self, train_set: ViewSampleSet, epoch: int, skip_batches: int) -> DataLoader:
@@ -266,6 +272,8 @@ class Trainer:
                 torch.nn.utils.clip_grad_norm_(run.net.parameters(), t["grad_clip"])
             run.scaler.step(run.opt)
             run.scaler.update()
+            if t["lr_schedule"] == "onecycle":
+                run.sched.step()
             run.step += 1
             batch_in_epoch += 1
             lt, ls, lv = (float(x.detach()) for x in loss)
@@ -284,7 +292,8 @@ class Trainer:
         t = self.cfg["train"]
         epoch_done = batch_in_epoch >= _n_batches(run.train_set, t, self.world)
         if epoch_done:
-            run.sched.step()
+            if t["lr_schedule"] == "step":
+                run.sched.step()
             run.epochs_done = epoch + 1
         minutes = run.seconds() / 60
         if t["max_minutes"] is not None and minutes >= t["max_minutes"]:

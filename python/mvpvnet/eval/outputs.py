@@ -73,14 +73,17 @@ def _write_per_sample(report, path: Path) -> Path:
         w = csv.writer(f)
         w.writerow(["system", "texture", "pose", "frame", "detected", "failed", "p2d_px", "mae_m", "add_s_m",
                     "rotation_deg", "translation_m", "model_add_s_m", "labelled_mae_m", "mask_iou_left",
-                    "mask_iou_right", "time_ms"])
+                    "mask_iou_right", "time_ms", "kp_px_median_left", "kp_px_median_right"])
         for m, ss in report.samples.items():
             for s in ss:
                 r = s.record
                 lab = None if r.labelled_errors_m is None else float(np.nanmean(r.labelled_errors_m))
+                kp_px = [None if e is None else float(np.median(np.nan_to_num(e, nan=np.inf)))
+                         for e in (r.keypoint_px_left, r.keypoint_px_right)]
                 w.writerow([m, s.texture, s.pose, s.frame, int(r.detected), int(is_failed(r)),
                             *(_fmt(x) for x in (r.p2d_px, r.mae_m, r.add_s_m, r.rotation_deg, r.translation_m,
-                                                r.model_add_s_m, lab, r.mask_iou_left, r.mask_iou_right, s.time_ms))])
+                                                r.model_add_s_m, lab, r.mask_iou_left, r.mask_iou_right, s.time_ms,
+                                                *kp_px))])
     return path
 
 

@@ -33,7 +33,8 @@ import torch
 
 from .. import checkpoint as ckpt
 from ..checkpoint import ImageRescale
-from ..systems import SYSTEM_LABELS, image_views, require_system, system_label, systems_for
+from ..geometry import project
+from ..systems import SYSTEM_LABELS, image_views, network_variant, require_system, system_label, systems_for
 from .scoring import evaluate_pose, summarize, summary_values
 from .tables import average_row
 
@@ -157,8 +158,19 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             masks = np.asarray(p.masks) if p.masks is not None else None
             m_left = rescale.stored_mask(masks[0]) if masks is not None else None
             m_right = rescale.stored_mask(masks[1]) if masks is not None and len(masks) > 1 else None
+            kp_pred = [None, None]
+            if p.keypoints_px is not None:
+                kp_all = np.array(rescale.stored_px(p.keypoints_px), np.float64)
+                voted = getattr(p, "keypoint_valid", None)
+                if voted is not None:
+                    kp_all[~np.asarray(voted, bool)] = np.nan
+                kp_pred[:len(kp_all)] = list(kp_all[:2])
+            # true projections of the network's keypoints: left camera, and the right one b to its right
+            kp_true = (project(points, K, s.R, s.t), project(points, K, s.R, np.asarray(s.t) - [s.baseline, 0, 0]))
             rec = evaluate_pose(
                 R_est, t_est, s.R, s.t, points=points, K=K, diameter_m=diameter, symmetric=symmetric,
+                keypoints_pred_left=kp_pred[0], keypoints_gt_left=kp_true[0] if kp_pred[0] is not None else None,
+                keypoints_pred_right=kp_pred[1], keypoints_gt_right=kp_true[1] if kp_pred[1] is not None else None,
                 labelled_points=lab_points if lab_points is not None and len(lab_points) else None,
                 labelled_points_cam=s.labelled_keypoints_cam if lab_points is not None and len(lab_points) else None,
                 labelled_permutations=perms, model_points=model_points,
@@ -260,7 +272,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     summary_objs: dict = {}
     samples: dict = {}
     skipped = 0
-    labels = {m: system_label(m, ck["model_config"].get("backbone", "resnet18")) for m in modes}
+    variant = network_variant(ck["model_config"])
+    labels = {m: system_label(m, ck["model_config"].get("backbone", "resnet18")) + variant for m in modes}
     for mode in modes:
         per_texture = {}
         samples[mode] = []

@@ -53,6 +53,8 @@ class PoseRecord:
     3D distance, the thesis's per-sample MAE). add_s_m: ADD-S of ``points`` if ``symmetric`` else
     ADD. model_add_s_m: ADD(-S) of the model vertices. labelled_errors_m: (M,) per labelled keypoint
     (NaN where unlabelled). mask_iou_*: IoU of predicted and true masks (None when not given).
+    keypoint_px_*: (K,) image distance of each voted keypoint from the true projection, px of the
+    dataset's image (NaN where voting placed none; None when not given) -- the voting stage's own error.
     """
     detected: bool
     p2d_px: float
@@ -66,6 +68,8 @@ class PoseRecord:
     labelled_errors_m: np.ndarray | None = None
     mask_iou_left: float | None = None
     mask_iou_right: float | None = None
+    keypoint_px_left: np.ndarray | None = None
+    keypoint_px_right: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,9 @@ class Summary:
     0–10 cm. mask_ap70_*: share of masks with IoU >= 0.7. model_add_s: ADD(-S) of the model vertices
     < 10% diameter. kp_*: KeyPose's metrics on TOD's labelled keypoints: MAE over all keypoints,
     per-image share of keypoints < 2 cm averaged over images, AUC over all keypoint errors.
+    kp_px_median_* / kp_px_p90_*: median and 90th percentile of the voted keypoints' pixel errors per view,
+    pooled over every sample, failed ones included (a stage diagnostic; a keypoint voting could not place
+    counts as infinitely far).
     """
     n: int
     n_failed: int
@@ -93,6 +100,10 @@ class Summary:
     kp_mae_m: float | None = None
     kp_lt_2cm: float | None = None
     kp_auc: float | None = None
+    kp_px_median_left: float | None = None
+    kp_px_p90_left: float | None = None
+    kp_px_median_right: float | None = None
+    kp_px_p90_right: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -112,7 +123,8 @@ def evaluate_pose(R_est, t_est, R_gt, t_gt, *, points, K, diameter_m: float, sym
                   labelled_points=None, labelled_points_cam=None,
                   labelled_permutations: Sequence[Sequence[int]] | None = None, model_points=None,
                   mask_pred_left=None, mask_gt_left=None, mask_pred_right=None,
-                  mask_gt_right=None) -> PoseRecord:
+                  mask_gt_right=None, keypoints_pred_left=None, keypoints_gt_left=None,
+                  keypoints_pred_right=None, keypoints_gt_right=None) -> PoseRecord:
     """Numbers of one sample. ``R_est = t_est = None`` marks a failed detection.
 
     points: (K,3) network keypoints, model frame. K: (3,3) left intrinsics. diameter_m: object
@@ -120,6 +132,7 @@ def evaluate_pose(R_est, t_est, R_gt, t_gt, *, points, K, diameter_m: float, sym
     ``labelled_points_cam`` (M,3, NaN rows = unlabelled) when given, else R_gt·X + t_gt.
     labelled_permutations: orders of the labelled keypoints that are equivalent (e.g. tree_0's
     keypoints 2 and 3); the best one is used. model_points: (N,3) vertices for standard ADD(-S).
+    keypoints_pred_* / keypoints_gt_*: (K,2) voted and true keypoints of a view, px (NaN rows = not voted).
     """
     if float(diameter_m) <= 0:
         raise ValueError(f"diameter_m: must be > 0, got {diameter_m}")
@@ -183,7 +196,19 @@ def evaluate_pose(R_est, t_est, R_gt, t_gt, *, points, K, diameter_m: float, sym
         labelled_errors_m=lab_err,
         mask_iou_left=iou_l,
         mask_iou_right=iou_r,
+        keypoint_px_left=keypoint_px_errors(keypoints_pred_left, keypoints_gt_left, "keypoints_pred_left"),
+        keypoint_px_right=keypoint_px_errors(keypoints_pred_right, keypoints_gt_right, "keypoints_pred_right"),
     )
+
+
+def keypoint_px_errors(pred, gt, name: str = "keypoints") -> np.ndarray | None:
+    """(K,) distances between predicted and true keypoints (K,2) px; NaN where pred is NaN; None if either is None."""
+    if pred is None or gt is None:
+        return None
+    p, g = np.asarray(pred, np.float64), np.asarray(gt, np.float64)
+    if p.ndim != 2 or p.shape[1] != 2 or p.shape != g.shape:
+        raise ValueError(f"{name}: expected (K, 2) matching the true keypoints {g.shape}, got {p.shape}")
+    return np.linalg.norm(p - g, axis=1)
 
 
 def _share(flags):
@@ -238,6 +263,12 @@ def summarize(records: Iterable[PoseRecord], *, failure_mae_m: float = FAILURE_M
     model = optional(lambda r: r.model_add_s_m)
     out["model_add_s"] = None if model is None else _share(
         [v < add_fraction * r.diameter_m for v, r in zip(model, kept)])
+    for side in ("left", "right"):
+        per = [getattr(r, f"keypoint_px_{side}") for r in recs]
+        if recs and all(e is not None for e in per):
+            pooled = np.nan_to_num(np.concatenate(per), nan=np.inf)
+            out[f"kp_px_median_{side}"] = float(np.median(pooled)) if pooled.size else float("nan")
+            out[f"kp_px_p90_{side}"] = float(np.percentile(pooled, 90)) if pooled.size else float("nan")
     lab = optional(lambda r: r.labelled_errors_m)
     if lab is not None:
         per_image = [e[np.isfinite(e)] for e in lab]

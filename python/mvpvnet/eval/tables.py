@@ -41,7 +41,8 @@ __all__ = ["COLUMNS", "ReportPaths", "ThesisTable", "thesis_table", "average_row
 
 # (column title, Summary field) of the per-texture tables (thesis §4.4)
 COLUMNS = (("P2D", "p2d"), ("ADD(-S)", "add_s"), ("<2cm", "lt_2cm"), ("MAE", "mae_m"), ("5c5d", "cm5_deg5"),
-           ("AUC", "auc"), ("APL", "mask_ap70_left"), ("APR", "mask_ap70_right"))
+           ("AUC", "auc"), ("APL", "mask_ap70_left"), ("APR", "mask_ap70_right"),
+           ("px", "kp_px_median_left"))  # px: median voted-keypoint error, left view (a diagnostic beyond §4.4)
 
 
 class ReportPaths(NamedTuple):
@@ -125,6 +126,8 @@ def thesis_table(object_name: str, by_texture: Mapping[int, Summary], *, single_
     if not by_texture:
         raise ValueError("by_texture: no texture rows")
     cols = list(COLUMNS)
+    if all(s.kp_px_median_left is None for s in by_texture.values()):
+        cols = [c for c in cols if c[1] != "kp_px_median_left"]
     if single_view or (single_view is None and all(s.mask_ap70_right is None for s in by_texture.values())):
         cols = [c for c in cols if c[1] != "mask_ap70_right"]
     if single_view:
