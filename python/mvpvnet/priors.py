@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from . import voting as _voting
+from .voting import check_mask_and_field, count_inliers, draw_hypotheses, inlier_mask, sample_pixels
 
 __all__ = ["enforce_detection", "unimodal_mask"]
 
@@ -79,7 +79,7 @@ def unimodal_mask(
 
     Returns the (B, H, W) bool mask (unchanged where no noisy centre was found).
     """
-    _voting.check_mask_and_field(mask, vector_field)
+    check_mask_and_field(mask, vector_field)
     B, H, W = mask.shape
     K = vector_field.shape[1]
     if not -K <= int(centre_index) < K:
@@ -94,12 +94,16 @@ def unimodal_mask(
         raise ValueError(f"top_cos, inlier_cos: expected 0 < top_cos <= inlier_cos < 1, got {top_cos}, {inlier_cos}")
     dev = vector_field.device
     mask = mask.to(device=dev, dtype=torch.bool)
-    gen = _voting._generator(dev, seed)
+    gen = torch.Generator(device=dev)
+    if seed is None:
+        gen.seed()
+    else:
+        gen.manual_seed(int(seed))
     cf = vector_field[:, int(centre_index)][:, None]  # (B,1,2,H,W)
     with torch.no_grad():
-        px = _voting._gather_pixels(mask, cf, int(max_pixels), gen)
-        h, ok = _voting._draw_hypotheses(px, int(n_hypotheses), gen)  # centred px
-        w = _voting._count(px, h, ok, float(inlier_cos) ** 2, 128)[:, 0].float()  # (B,N)
+        px = sample_pixels(mask, cf, int(max_pixels), gen)
+        h, ok = draw_hypotheses(px, int(n_hypotheses), gen)  # centred px
+        w = count_inliers(px, h, float(inlier_cos), ok)[:, 0].float()  # (B,N)
         h = h[:, 0]
         hi = h + px.centre[:, None]  # image px
         bin_px = float(bin_px)
@@ -122,10 +126,10 @@ def unimodal_mask(
             return torch.gather(h, 1, i[:, None, None].expand(B, 1, 2))[:, 0]
 
         c_top, c_noisy = best_in(top), best_in(second)
-        in_top = _voting._inliers(px, c_top[:, None, None], float(top_cos) ** 2)[:, 0, 0]  # (B,P)
-        in_noisy = _voting._inliers(px, c_noisy[:, None, None], float(inlier_cos) ** 2)[:, 0, 0]
-        exclusive = (in_noisy * (1 - in_top)).sum(-1)
-        top_support = _voting._inliers(px, c_top[:, None, None], float(inlier_cos) ** 2)[:, 0, 0].sum(-1)
+        in_top = inlier_mask(px, c_top[:, None, None], float(top_cos))[:, 0, 0]  # (B,P)
+        in_noisy = inlier_mask(px, c_noisy[:, None, None], float(inlier_cos))[:, 0, 0]
+        exclusive = (in_noisy & ~in_top).sum(-1)
+        top_support = count_inliers(px, c_top[:, None, None], float(inlier_cos))[:, 0, 0]
         noisy = (top_v > 0) & (second_v > 0) & (exclusive > float(ratio) * top_support)
 
         c_top, c_noisy = c_top + px.centre, c_noisy + px.centre

@@ -29,13 +29,27 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-__all__ = ["VotingResult", "ransac_voting", "ransac_voting_naive"]
+__all__ = [
+    "VotePixels",
+    "VotingResult",
+    "check_mask_and_field",
+    "count_inliers",
+    "draw_hypotheses",
+    "hypothesis_distribution",
+    "inlier_mask",
+    "ransac_voting",
+    "ransac_voting_naive",
+    "refine_keypoints",
+    "sample_pixels",
+]
 
 # |sin| between two unit directions below this: the lines are treated as parallel (no hypothesis).
 _PARALLEL_SIN = 1e-3
 # Hypotheses farther than this from the object pixels (px) are treated as points at infinity.
 _FAR_PX = 1e5
 _GN_ITERS = 3
+# pixel-hypothesis pairs per chunk of the inlier counting on CPU (2 floats each: 1 MiB)
+_CHUNK_PAIRS = 1 << 17
 
 
 class VotingResult(NamedTuple):
@@ -93,126 +107,241 @@ def _generator(device, seed):
     return gen
 
 
-class _Pixels(NamedTuple):
-    uv: torch.Tensor  # (B, P, 2) centred pixel coordinates
-    direction: torch.Tensor  # (B, K, P, 2) unit vectors (zero where unusable)
-    usable: torch.Tensor  # (B, K, P) bool: real object pixel with a non-zero vector
-    count: torch.Tensor  # (B,) number of object pixels kept (<= P)
-    centre: torch.Tensor  # (B, 2) offset removed from uv (px)
+class VotePixels(NamedTuple):
+    """The object pixels of B images with their votes for K keypoints (``sample_pixels``).
+
+    uv: (B, P, 2) pixel centres (u, v) minus ``centre`` (all stages work in these centred coordinates).
+    direction: (B, K, P, 2) unit vote directions, zero where ``usable`` is False.
+    usable: (B, K, P) bool: an object pixel with a finite, non-zero vote.
+    count: (B,) object pixels kept; they are the first ``count`` of the P entries (the rest is padding).
+    centre: (B, 2) px, the mean of the kept object pixels.
+    """
+
+    uv: torch.Tensor
+    direction: torch.Tensor
+    usable: torch.Tensor
+    count: torch.Tensor
+    centre: torch.Tensor
 
 
-def _gather_pixels(mask, vector_field, max_pixels, gen) -> _Pixels:
+def sample_pixels(
+    mask: torch.Tensor, vector_field: torch.Tensor, max_pixels: int = 1024, generator: torch.Generator | None = None
+) -> VotePixels:
+    """Object pixels of each image (a random subset of ``max_pixels`` where there are more) and their votes.
+
+    Args:
+        mask: (B, H, W) bool object mask.
+        vector_field: (B, K, 2, H, W) votes (dx, dy) of every pixel for K keypoints, any length.
+        max_pixels: most pixels kept per image.
+        generator: random source of the subset (on ``vector_field``'s device).
+
+    Returns ``VotePixels`` with P = min(max object pixels over the batch, ``max_pixels``) (at least 1).
+    """
     B, K, _, H, W = vector_field.shape
     dev = vector_field.device
-    flat = mask.reshape(B, H * W)
+    flat = mask.to(device=dev, dtype=torch.bool).reshape(B, H * W)
     n_fg = flat.sum(dim=1)
-    P = max(int(min(int(n_fg.max()), max_pixels)), 1)
+    P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
     # random keys: object pixels in [0, 1), background 2 -> the P smallest are a random object subset
-    keys = torch.rand((B, H * W), generator=gen, device=dev)
-    keys = torch.where(flat, keys, torch.full_like(keys, 2.0))
+    keys = torch.rand((B, H * W), generator=generator, device=dev)
+    keys = keys.masked_fill_(~flat, 2.0)
     idx = torch.topk(keys, P, dim=1, largest=False, sorted=False).indices  # (B, P)
     count = n_fg.clamp(max=P)
     is_obj = torch.arange(P, device=dev)[None] < count[:, None]
-    # topk does not order ties; make the first `count` entries the object ones
-    is_obj_sel = torch.gather(flat, 1, idx)
-    order = torch.argsort((~is_obj_sel).to(torch.int8), dim=1, stable=True)
-    idx = torch.gather(idx, 1, order)
+    if bool((count < P).any()):
+        # background pixels were drawn too; topk does not order ties: make the first `count` the object ones
+        order = torch.argsort((~torch.gather(flat, 1, idx)).to(torch.int8), dim=1, stable=True)
+        idx = torch.gather(idx, 1, order)
     uv = torch.stack([(idx % W).float(), (idx // W).float()], dim=-1)  # (B,P,2)
     w_obj = is_obj.float()
     centre = (uv * w_obj[..., None]).sum(1) / w_obj.sum(1).clamp_min(1)[:, None]
     uv = uv - centre[:, None]
-    vf = vector_field.reshape(B, K, 2, H * W).float()
-    vec = torch.gather(vf, 3, idx[:, None, None, :].expand(B, K, 2, P)).permute(0, 1, 3, 2)  # (B,K,P,2)
-    norm = vec.norm(dim=-1)
-    ok = torch.isfinite(norm) & (norm > 1e-6)
-    usable = ok & is_obj[:, None, :]
-    direction = torch.where(usable[..., None], vec / norm.clamp_min(1e-6)[..., None], torch.zeros_like(vec))
-    return _Pixels(uv, direction, usable, count, centre)
+    vf = vector_field.reshape(B, K, 2, H * W)
+    vec = torch.gather(vf, 3, idx[:, None, None, :].expand(B, K, 2, P)).float().transpose(2, 3)  # (B,K,P,2)
+    norm = torch.linalg.vector_norm(vec, dim=-1)
+    usable = torch.isfinite(norm) & (norm > 1e-6) & is_obj[:, None, :]
+    direction = torch.where(usable[..., None], vec / norm.clamp_min(1e-6)[..., None], 0.0)
+    return VotePixels(uv, direction, usable, count, centre)
 
 
-def _draw_hypotheses(px: _Pixels, n: int, gen):
-    """n hypotheses per (b, k): (B, K, n, 2) centred px and (B, K, n) bool ok."""
-    B, K, P, _ = px.direction.shape
-    dev = px.uv.device
-    c = px.count.clamp_min(1).float()[:, None, None]
-    r = torch.rand((B, K, n, 2), generator=gen, device=dev)
-    i = torch.minimum((r[..., 0] * c).long(), (c - 1).long())
-    j = torch.minimum((r[..., 1] * c).long(), (c - 1).long())
-    uv = px.uv[:, None].expand(B, K, P, 2)
-    p1 = torch.gather(uv, 2, i[..., None].expand(B, K, n, 2))
-    p2 = torch.gather(uv, 2, j[..., None].expand(B, K, n, 2))
-    d1 = torch.gather(px.direction, 2, i[..., None].expand(B, K, n, 2))
-    d2 = torch.gather(px.direction, 2, j[..., None].expand(B, K, n, 2))
-    ok = torch.gather(px.usable, 2, i) & torch.gather(px.usable, 2, j) & (i != j)
+def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | None = None):
+    """``n`` keypoint hypotheses per image and keypoint: intersections of the vote lines of random pixel pairs.
+
+    Returns (points, ok): points (B, K, n, 2) in ``pixels``' centred coordinates, zero where ok (B, K, n)
+    is False (a pixel paired with itself, an unusable vote, nearly parallel lines or a point farther
+    than 1e5 px).
+    """
+    B, K, P, _ = pixels.direction.shape
+    dev = pixels.uv.device
+    c = pixels.count.clamp_min(1).float()[:, None, None]
+    r = torch.rand((B, K, n, 2), generator=generator, device=dev)
+    ij = torch.minimum((r * c[..., None]).long(), (c[..., None] - 1).long())  # (B,K,n,2)
+    i, j = ij[..., 0], ij[..., 1]
+    table = torch.cat([pixels.uv[:, None].expand(B, K, P, 2), pixels.direction], -1)  # (B,K,P,4)
+    picked = torch.gather(table, 2, ij.reshape(B, K, 2 * n, 1).expand(B, K, 2 * n, 4)).reshape(B, K, n, 2, 4)
+    p1, d1 = picked[..., 0, :2], picked[..., 0, 2:]
+    p2, d2 = picked[..., 1, :2], picked[..., 1, 2:]
+    usable = torch.gather(pixels.usable, 2, ij.reshape(B, K, 2 * n)).reshape(B, K, n, 2).all(-1)
     cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
     q = p2 - p1
-    s = (q[..., 0] * d2[..., 1] - q[..., 1] * d2[..., 0]) / torch.where(cross.abs() > 0, cross, torch.ones_like(cross))
+    s = (q[..., 0] * d2[..., 1] - q[..., 1] * d2[..., 0]) / torch.where(cross.abs() > 0, cross, 1.0)
     h = p1 + s[..., None] * d1
-    ok = ok & (cross.abs() > _PARALLEL_SIN) & torch.isfinite(h).all(-1) & (h.abs().amax(-1) < _FAR_PX)
-    h = torch.where(ok[..., None], h, torch.zeros_like(h))
+    ok = usable & (i != j) & (cross.abs() > _PARALLEL_SIN) & (h.abs().amax(-1) < _FAR_PX)  # NaN fails the test
+    h = torch.where(ok[..., None], h, 0.0)
     return h, ok
 
 
-def _inliers(px: _Pixels, h: torch.Tensor, cos2: float) -> torch.Tensor:
-    """(B, K, N, P) float 0/1: pixel p's vector has cosine > inlier_cos with the direction p -> h."""
-    d = px.direction  # (B,K,P,2), zero for unusable pixels -> never inliers
-    p = px.uv[:, None]  # (B,1,P,2)
-    # dot = d . (h - p) and cos^2 |h - p|^2 as small matmuls, then in-place float ops: several times
-    # faster on CPU than broadcasting the differences and combining bool tensors.
-    one_n = torch.ones_like(h[..., :1])
-    H3 = torch.cat([h, one_n], -1)  # (B,K,N,3)
-    D3 = torch.cat([d, -(d * p).sum(-1, keepdim=True)], -1)  # (B,K,P,3)
-    dot2 = (H3 @ D3.transpose(-1, -2)).clamp_min_(0).square_()
-    H4 = torch.cat([(h * h).sum(-1, keepdim=True), h, one_n], -1) * cos2  # (B,K,N,4)
-    P4 = torch.cat([torch.ones_like(p[..., :1]), -2 * p, (p * p).sum(-1, keepdim=True)], -1)  # (B,1,P,4)
-    return dot2.sub_(H4 @ P4.transpose(-1, -2)).clamp_(min=0).sign_()
+def _cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
+    """(B*K, 3, 2P): the two half-planes whose intersection is pixel p's inlier cone.
 
-
-def _count(px, h, ok, cos2, chunk):
-    counts = [_inliers(px, h[:, :, s : s + chunk], cos2).sum(-1) for s in range(0, h.shape[2], chunk)]
-    return torch.cat(counts, 2).round_().long() * ok
-
-
-def _solve2(A, g, fallback):
-    """x = A^-1 g for batched 2x2 A (..., 2, 2); ``fallback`` where A is (near) singular."""
-    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
-    tr = A[..., 0, 0] + A[..., 1, 1]
-    good = (tr > 0) & (det > 1e-9 * tr * tr)
-    sdet = torch.where(good, det, torch.ones_like(det))
-    x = (A[..., 1, 1] * g[..., 0] - A[..., 0, 1] * g[..., 1]) / sdet
-    y = (A[..., 0, 0] * g[..., 1] - A[..., 1, 0] * g[..., 0]) / sdet
-    return torch.where(good[..., None], torch.stack([x, y], -1), fallback)
-
-
-def _refine(px: _Pixels, h0: torch.Tensor, cos2: float):
-    """Refine the winner h0 (B, K, 2) over its inlier lines (float64), inliers re-selected every step.
-
-    One linear step (point nearest the lines, each weighted by 1 / distance^2), then Gauss-Newton on the
-    angular residuals sin(angle(vote, p -> x)). Minimising plain perpendicular distances, as the original
-    PVNet does, pulls keypoints far from the object towards it by a bias that grows with the vote noise.
+    cos(vote v, h - p) > c  <=>  |v x (h - p)| < t v . (h - p) with t = tan(arccos c)  <=>
+    a1 = (t v - w) . (h - p) > 0 and a2 = (t v + w) . (h - p) > 0, w = v rotated by +90 degrees. Column
+    p (p + P) holds (n, -n . p) of a1 (a2), so [h, 1] @ planes gives both. Unusable pixels get a1 = -1.
     """
-    h = h0.double()
-    d = px.direction.double()
-    p = px.uv[:, None].double()
+    B, K, P, _ = pixels.direction.shape
+    c = float(inlier_cos)
+    t = math.sqrt(max(1.0 - c * c, 0.0)) / c
+    v = pixels.direction
+    w = torch.stack([-v[..., 1], v[..., 0]], -1)
+    n = torch.cat([t * v - w, t * v + w], 2)  # (B,K,2P,2)
+    uv = pixels.uv[:, None].expand(B, K, P, 2).repeat(1, 1, 2, 1)
+    off = -(n * uv).sum(-1)
+    off[..., :P] = torch.where(pixels.usable, off[..., :P], -1.0)
+    return torch.cat([n, off[..., None]], -1).reshape(B * K, 2 * P, 3).transpose(1, 2).contiguous()
+
+
+def _chunk_size(pixels: VotePixels, n: int) -> int:
+    B, K, P, _ = pixels.direction.shape
+    # CPU: keep a chunk's (hypotheses x 2P) floats in the cache; other devices: large chunks
+    pairs = _CHUNK_PAIRS if pixels.uv.device.type == "cpu" else 64 * _CHUNK_PAIRS
+    return max(1, min(n, pairs // max(B * K * P, 1)))
+
+
+def _count_with_planes(planes: torch.Tensor, points: torch.Tensor, chunk: int) -> torch.Tensor:
+    """(B, K, N) int32 inlier counts of points (B, K, N, 2) against planes from ``_cone_planes``."""
+    B, K, N, _ = points.shape
+    P = planes.shape[-1] // 2
+    hom = torch.cat([points, torch.ones_like(points[..., :1])], -1).reshape(B * K, N, 3)
+    counts = torch.empty(B * K, N, dtype=torch.int32, device=points.device)
+    c = min(chunk, N)
+    buf = torch.empty(B * K * c * 2 * P, dtype=planes.dtype, device=points.device)
+    sbuf = torch.empty(B * K * c * P, dtype=torch.int32, device=points.device)
+    for s in range(0, N, c):
+        m = min(c, N - s)
+        a = buf[: B * K * m * 2 * P].view(B * K, m, 2 * P)
+        torch.bmm(hom[:, s : s + m], planes, out=a)
+        ai = a.view(torch.int32)
+        # sign bit of a1 | a2 (as int32) is set unless both a1 and a2 are >= +0; >> 31 makes that -1
+        o = sbuf[: B * K * m * P].view(B * K, m, P)
+        torch.bitwise_or(ai[..., :P], ai[..., P:], out=o)
+        o.bitwise_right_shift_(31)
+        torch.sum(o, -1, dtype=torch.int32, out=counts[:, s : s + m])
+    return counts.add_(P).reshape(B, K, N)
+
+
+def count_inliers(
+    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, ok: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 2.2 support of each point: the number of pixels whose vote has cosine > ``inlier_cos`` with
+    the direction from the pixel to the point.
+
+    Args:
+        pixels: ``VotePixels`` of B images, K keypoints and P pixels.
+        points: (B, K, N, 2) finite points in ``pixels``' centred coordinates.
+        inlier_cos: cosine threshold in (0, 1).
+        ok: optional (B, K, N) bool; points where it is False get 0.
+
+    Returns (B, K, N) int64. No square roots and no (N, P, 2) differences: the test is one small matrix
+    product per keypoint (see ``_cone_planes``), evaluated in chunks of hypotheses.
+    """
+    N = points.shape[2]
+    counts = _count_with_planes(_cone_planes(pixels, inlier_cos), points.float(), _chunk_size(pixels, N)).long()
+    return counts if ok is None else counts * ok
+
+
+def inlier_mask(pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99) -> torch.Tensor:
+    """(B, K, N, P) bool: pixel p supports point n (the test of ``count_inliers``); points (B, K, N, 2)."""
+    return _inliers_with_planes(_cone_planes(pixels, inlier_cos), points)
+
+
+def _inliers_with_planes(planes: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    B, K, N, _ = points.shape
+    P = planes.shape[-1] // 2
+    hom = torch.cat([points.float(), torch.ones_like(points[..., :1], dtype=torch.float32)], -1)
+    a = torch.bmm(hom.reshape(B * K, N, 3), planes).view(B, K, N, 2 * P).view(torch.int32)
+    return torch.bitwise_or(a[..., :P], a[..., P:]) >= 0  # both >= +0, as in _count_with_planes
+
+
+def _solve2(S: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+    """x = A^-1 g for S (..., 5) = (A00, A01, A11, g0, g1) of a symmetric 2x2 A; ``fallback`` where A is
+    (near) singular."""
+    a, b, c, g0, g1 = S.unbind(-1)
+    det = a * c - b * b
+    tr = a + c
+    good = (tr > 0) & (det > 1e-9 * tr * tr)
+    sdet = torch.where(good, det, 1.0)
+    x = torch.stack([c * g0 - b * g1, a * g1 - b * g0], -1) / sdet[..., None]
+    return torch.where(good[..., None], x, fallback)
+
+
+def refine_keypoints(
+    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, iterations: int = _GN_ITERS
+) -> torch.Tensor:
+    """Least-squares refinement of one point per image and keypoint over its inlier votes.
+
+    points: (B, K, 2) starting points (the RANSAC winners) in ``pixels``' centred coordinates. One linear
+    step (the point nearest the inlier lines, each weighted by 1 / distance^2), then ``iterations``
+    Gauss-Newton steps on the angular residuals sin(angle(vote, p -> x)); the inliers (cosine >
+    ``inlier_cos``) are re-selected before every step. Minimising plain perpendicular distances, as the
+    original PVNet does, pulls keypoints far from the object towards it by a bias that grows with the
+    vote noise. Computed in float64; returns (B, K, 2) in ``points``' dtype.
+    """
+    return _refine(pixels, _cone_planes(pixels, inlier_cos), points.double(), int(iterations)).to(points.dtype)
+
+
+def _refine(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:
+    x = x.double()
+    d = pixels.direction.double()
+    p = pixels.uv[:, None].double()  # (B,1,P,2)
     nrm = torch.stack([-d[..., 1], d[..., 0]], -1)  # (B,K,P,2) line normals
-    for it in range(1 + _GN_ITERS):
-        inl = _inliers(px, h[:, :, None].float(), cos2)[:, :, 0].double()  # (B,K,P)
-        r = h[:, :, None] - p  # (B,K,P,2)
-        dist2 = (r * r).sum(-1).clamp_min(1.0)
-        nr = (nrm * r).sum(-1)  # perpendicular distance (signed)
+    n_p = (nrm * p).sum(-1)  # (B,K,P)
+    outer = torch.stack([nrm[..., 0] * nrm[..., 0], nrm[..., 0] * nrm[..., 1], nrm[..., 1] * nrm[..., 1]], -1)
+    lin = torch.cat([outer, nrm * n_p[..., None]], -1)  # (B,K,P,5): n n^T and n (n . p)
+    for it in range(1 + iterations):
+        inl = _inliers_with_planes(planes, x[:, :, None])[:, :, 0].double()  # (B,K,P)
+        r = x[:, :, None] - p  # (B,K,P,2)
+        dist2 = (r * r).sum(-1).clamp_min_(1.0)
         if it == 0:
-            wgt = inl / dist2
-            A = torch.einsum("bkp,bkpi,bkpj->bkij", wgt, nrm, nrm)
-            g = torch.einsum("bkp,bkpi,bkp->bki", wgt, nrm, (nrm * p.expand_as(nrm)).sum(-1))
-            h = _solve2(A, g, h)
+            S = ((inl / dist2)[:, :, None] @ lin)[:, :, 0]  # (B,K,5)
+            x = _solve2(S, x)
         else:
-            dist = dist2.sqrt()
-            res = nr / dist
-            J = nrm / dist[..., None] - (nr / (dist2 * dist))[..., None] * r  # d res / d x
-            A = torch.einsum("bkp,bkpi,bkpj->bkij", inl, J, J)
-            g = torch.einsum("bkp,bkpi,bkp->bki", inl, J, res)
-            h = h - _solve2(A, g, torch.zeros_like(h))
-    return h
+            inv = dist2.rsqrt()
+            nr = (nrm * r).sum(-1) * inv  # residual: sin of the angle
+            J = (nrm - (nr * inv)[..., None] * r) * inv[..., None]  # d residual / d x
+            F = torch.stack([J[..., 0] * J[..., 0], J[..., 0] * J[..., 1], J[..., 1] * J[..., 1]], -1)
+            F = torch.cat([F, J * nr[..., None]], -1)
+            S = (inl[:, :, None] @ F)[:, :, 0]
+            x = x - _solve2(S, torch.zeros_like(x))
+    return x
+
+
+def hypothesis_distribution(points: torch.Tensor, weights: torch.Tensor, topk: int | None = None):
+    """Eq. 2.3 weighted mean and Eq. 2.4 covariance of weighted hypotheses.
+
+    points: (B, K, N, 2); weights: (B, K, N) (e.g. ``count_inliers``); ``topk``: use only the ``topk``
+    largest weights (None: all). Returns (mean (B, K, 2), cov (B, K, 2, 2), weight sum (B, K)), float64.
+    """
+    if topk is not None and int(topk) < weights.shape[2]:
+        weights, top = torch.topk(weights, int(topk), dim=2)
+        points = torch.gather(points, 2, top[..., None].expand(*top.shape, 2))
+    wd = weights.double()
+    wsum = wd.sum(2)
+    hd = points.double()
+    scale = 1.0 / wsum.clamp_min(1e-12)
+    mu = (wd[:, :, None] @ hd)[:, :, 0] * scale[..., None]
+    diff = hd - mu[:, :, None]
+    cov = (diff * wd[..., None]).transpose(-1, -2) @ diff * scale[..., None, None]
+    return mu, cov, wsum
 
 
 def ransac_voting(
@@ -238,7 +367,7 @@ def ransac_voting(
         inlier_cos: cosine threshold theta of Eq. 2.2.
         max_rounds: most rounds of ``round_hypotheses`` in all (the distribution's rounds included).
         confidence: RANSAC early-stop confidence.
-        round_hypotheses: hypotheses per RANSAC round (also the chunk size of the inlier counting).
+        round_hypotheses: hypotheses per RANSAC round.
         topk: the distribution uses the ``topk`` best-supported of the ``n_hypotheses`` (None: all).
         max_pixels: object pixels kept per image (a random subset when there are more).
         min_pixels: fewer object pixels than this gives ``valid=False``.
@@ -253,15 +382,20 @@ def ransac_voting(
         raise ValueError(f"topk: expected >= 1 or None, got {topk}")
     B, K = vector_field.shape[:2]
     dev = vector_field.device
-    mask = mask.to(device=dev, dtype=torch.bool)
     gen = _generator(dev, seed)
-    cos2 = float(inlier_cos) ** 2
+    cos = float(inlier_cos)
     chunk = int(round_hypotheses)
 
     with torch.no_grad():
-        px = _gather_pixels(mask, vector_field, int(max_pixels), gen)
-        h, ok = _draw_hypotheses(px, int(n_hypotheses), gen)
-        w = _count(px, h, ok, cos2, chunk)  # (B,K,N) Eq. 2.2 weights
+        px = sample_pixels(mask, vector_field, int(max_pixels), gen)
+        planes = _cone_planes(px, cos)
+        count_chunk = _chunk_size(px, max(int(n_hypotheses), chunk))
+
+        def draw_and_count(n):
+            h, ok = draw_hypotheses(px, n, gen)
+            return h, _count_with_planes(planes, h, count_chunk).long() * ok
+
+        h, w = draw_and_count(int(n_hypotheses))  # (B,K,N) Eq. 2.2 weights
         best_w, best_i = w.max(dim=2)
         best_h = torch.gather(h, 2, best_i[..., None, None].expand(B, K, 1, 2))[:, :, 0]
 
@@ -278,8 +412,7 @@ def ransac_voting(
 
         done = done_mask()
         while rounds < int(max_rounds) and not bool(done.all()):
-            h_r, ok_r = _draw_hypotheses(px, chunk, gen)
-            w_r = _count(px, h_r, ok_r, cos2, chunk)
+            h_r, w_r = draw_and_count(chunk)
             bw, bi = w_r.max(dim=2)
             bh = torch.gather(h_r, 2, bi[..., None, None].expand(B, K, 1, 2))[:, :, 0]
             better = (bw > best_w) & ~done
@@ -289,22 +422,14 @@ def ransac_voting(
             rounds += 1
             done = done_mask()
 
-        mean = _refine(px, best_h, cos2)
-        if topk is not None and int(topk) < w.shape[2]:
-            w, top = torch.topk(w, int(topk), dim=2)
-            h = torch.gather(h, 2, top[..., None].expand(*top.shape, 2))
-        wd = w.double()
-        wsum = wd.sum(2)
-        hd = h.double()
-        mu = (wd[..., None] * hd).sum(2) / wsum.clamp_min(1e-12)[..., None]
-        diff = hd - mu[:, :, None]
-        cov = torch.einsum("bkn,bkni,bknj->bkij", wd, diff, diff) / wsum.clamp_min(1e-12)[..., None, None]
+        mean = _refine(px, planes, best_h.double(), _GN_ITERS)
+        _, cov, wsum = hypothesis_distribution(h, w, topk)
 
         valid = enough & (best_w >= 2) & (wsum > 0) & torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(2).all(-1)
         mean = mean + px.centre.double()[:, None]
-        mean = torch.where(valid[..., None], mean, torch.zeros_like(mean)).float()
-        cov = torch.where(valid[..., None, None], cov, torch.zeros_like(cov)).float()
-        ratio = torch.where(valid, best_w.float() / n_pix.clamp_min(1), torch.zeros_like(n_pix))
+        mean = torch.where(valid[..., None], mean, 0.0).float()
+        cov = torch.where(valid[..., None, None], cov, 0.0).float()
+        ratio = torch.where(valid, best_w.float() / n_pix.clamp_min(1), 0.0)
     return VotingResult(mean, cov, ratio, valid)
 
 
