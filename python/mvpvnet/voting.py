@@ -115,6 +115,9 @@ class VotePixels(NamedTuple):
     usable: (B, K, P) bool: an object pixel with a finite, non-zero vote.
     count: (B,) object pixels kept; they are the first ``count`` of the P entries (the rest is padding).
     centre: (B, 2) px, the mean of the kept object pixels.
+
+    ``uv`` and ``direction`` are stored component-major (their last dimension has the largest stride):
+    ``uv[..., 0]`` and ``direction[..., 0]`` are contiguous, which the stages rely on for speed.
     """
 
     uv: torch.Tensor
@@ -122,6 +125,11 @@ class VotePixels(NamedTuple):
     usable: torch.Tensor
     count: torch.Tensor
     centre: torch.Tensor
+
+
+def _component_major(x: torch.Tensor) -> torch.Tensor:
+    """(..., M, 2) -> (..., 2, M) contiguous: the layout in which the stages compute."""
+    return x.transpose(-1, -2).contiguous()
 
 
 def sample_pixels(
@@ -143,8 +151,7 @@ def sample_pixels(
     n_fg = flat.sum(dim=1)
     P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
     # random keys: object pixels in [0, 1), background 2 -> the P smallest are a random object subset
-    keys = torch.rand((B, H * W), generator=generator, device=dev)
-    keys = keys.masked_fill_(~flat, 2.0)
+    keys = torch.rand((B, H * W), generator=generator, device=dev).masked_fill_(~flat, 2.0)
     idx = torch.topk(keys, P, dim=1, largest=False, sorted=False).indices  # (B, P)
     count = n_fg.clamp(max=P)
     is_obj = torch.arange(P, device=dev)[None] < count[:, None]
@@ -152,43 +159,41 @@ def sample_pixels(
         # background pixels were drawn too; topk does not order ties: make the first `count` the object ones
         order = torch.argsort((~torch.gather(flat, 1, idx)).to(torch.int8), dim=1, stable=True)
         idx = torch.gather(idx, 1, order)
-    uv = torch.stack([(idx % W).float(), (idx // W).float()], dim=-1)  # (B,P,2)
+    uv = torch.stack([idx % W, idx // W], dim=1).float()  # (B,2,P)
     w_obj = is_obj.float()
-    centre = (uv * w_obj[..., None]).sum(1) / w_obj.sum(1).clamp_min(1)[:, None]
-    uv = uv - centre[:, None]
-    vf = vector_field.reshape(B, K, 2, H * W)
-    vec = torch.gather(vf, 3, idx[:, None, None, :].expand(B, K, 2, P)).float().transpose(2, 3)  # (B,K,P,2)
-    norm = torch.linalg.vector_norm(vec, dim=-1)
+    centre = (uv * w_obj[:, None]).sum(-1) / w_obj.sum(1).clamp_min(1)[:, None]  # integer sums: exact
+    uv = uv - centre[..., None]
+    vec = torch.gather(vector_field.reshape(B, K, 2, H * W), 3, idx[:, None, None, :].expand(B, K, 2, P)).float()
+    norm = (vec[:, :, 0] * vec[:, :, 0] + vec[:, :, 1] * vec[:, :, 1]).sqrt_()  # (B,K,P)
     usable = torch.isfinite(norm) & (norm > 1e-6) & is_obj[:, None, :]
-    direction = torch.where(usable[..., None], vec / norm.clamp_min(1e-6)[..., None], 0.0)
-    return VotePixels(uv, direction, usable, count, centre)
+    direction = torch.where(usable[:, :, None], vec / norm.clamp_min(1e-6)[:, :, None], 0.0)  # (B,K,2,P)
+    return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), usable, count, centre)
 
 
 def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | None = None):
     """``n`` keypoint hypotheses per image and keypoint: intersections of the vote lines of random pixel pairs.
 
-    Returns (points, ok): points (B, K, n, 2) in ``pixels``' centred coordinates, zero where ok (B, K, n)
-    is False (a pixel paired with itself, an unusable vote, nearly parallel lines or a point farther
-    than 1e5 px).
+    Returns (points, ok): points (B, K, n, 2) in ``pixels``' centred coordinates (component-major like
+    ``VotePixels.uv``), zero where ok (B, K, n) is False (a pixel paired with itself, an unusable vote,
+    nearly parallel lines or a point farther than 1e5 px).
     """
     B, K, P, _ = pixels.direction.shape
     dev = pixels.uv.device
-    c = pixels.count.clamp_min(1).float()[:, None, None]
+    c = pixels.count.clamp_min(1).float()[:, None, None, None]
     r = torch.rand((B, K, n, 2), generator=generator, device=dev)
-    ij = torch.minimum((r * c[..., None]).long(), (c[..., None] - 1).long())  # (B,K,n,2)
-    i, j = ij[..., 0], ij[..., 1]
-    table = torch.cat([pixels.uv[:, None].expand(B, K, P, 2), pixels.direction], -1)  # (B,K,P,4)
-    picked = torch.gather(table, 2, ij.reshape(B, K, 2 * n, 1).expand(B, K, 2 * n, 4)).reshape(B, K, n, 2, 4)
-    p1, d1 = picked[..., 0, :2], picked[..., 0, 2:]
-    p2, d2 = picked[..., 1, :2], picked[..., 1, 2:]
-    usable = torch.gather(pixels.usable, 2, ij.reshape(B, K, 2 * n)).reshape(B, K, n, 2).all(-1)
-    cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
-    q = p2 - p1
-    s = (q[..., 0] * d2[..., 1] - q[..., 1] * d2[..., 0]) / torch.where(cross.abs() > 0, cross, 1.0)
-    h = p1 + s[..., None] * d1
-    ok = usable & (i != j) & (cross.abs() > _PARALLEL_SIN) & (h.abs().amax(-1) < _FAR_PX)  # NaN fails the test
-    h = torch.where(ok[..., None], h, 0.0)
-    return h, ok
+    ij = torch.minimum((r * c).long(), (c - 1).long()).transpose(2, 3).reshape(B, K, 1, 2 * n)  # i's, then j's
+    uv = pixels.uv.transpose(1, 2)[:, None].expand(B, K, 2, P)
+    table = torch.cat([uv, pixels.direction.transpose(2, 3), pixels.usable[:, :, None].to(uv.dtype)], 2)  # (B,K,5,P)
+    t = torch.gather(table, 3, ij.expand(B, K, 5, 2 * n))  # (B,K,5,2n)
+    p1x, p1y, d1x, d1y, u1 = t[..., :n].unbind(2)
+    p2x, p2y, d2x, d2y, u2 = t[..., n:].unbind(2)
+    cross = d1x * d2y - d1y * d2x
+    s = ((p2x - p1x) * d2y - (p2y - p1y) * d2x) / torch.where(cross.abs() > 0, cross, 1.0)
+    h = torch.stack([p1x + s * d1x, p1y + s * d1y], 2)  # (B,K,2,n)
+    ok = (u1 * u2 > 0) & (ij[:, :, 0, :n] != ij[:, :, 0, n:]) & (cross.abs() > _PARALLEL_SIN)
+    ok &= h.abs().amax(2) < _FAR_PX  # NaN fails the test
+    h = torch.where(ok[:, :, None], h, 0.0)
+    return h.transpose(2, 3), ok
 
 
 def _cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
@@ -201,13 +206,14 @@ def _cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
     B, K, P, _ = pixels.direction.shape
     c = float(inlier_cos)
     t = math.sqrt(max(1.0 - c * c, 0.0)) / c
-    v = pixels.direction
-    w = torch.stack([-v[..., 1], v[..., 0]], -1)
-    n = torch.cat([t * v - w, t * v + w], 2)  # (B,K,2P,2)
-    uv = pixels.uv[:, None].expand(B, K, P, 2).repeat(1, 1, 2, 1)
-    off = -(n * uv).sum(-1)
-    off[..., :P] = torch.where(pixels.usable, off[..., :P], -1.0)
-    return torch.cat([n, off[..., None]], -1).reshape(B * K, 2 * P, 3).transpose(1, 2).contiguous()
+    v = pixels.direction.transpose(2, 3)  # (B,K,2,P)
+    tv = t * v
+    w = torch.stack([-v[:, :, 1], v[:, :, 0]], 2)
+    n = torch.cat([tv - w, tv + w], 3)  # (B,K,2,2P)
+    uv = pixels.uv.transpose(1, 2).repeat(1, 1, 2)[:, None]  # (B,1,2,2P)
+    off = -(n[:, :, 0] * uv[:, :, 0] + n[:, :, 1] * uv[:, :, 1])  # (B,K,2P)
+    off[..., :P].masked_fill_(~pixels.usable, -1.0)
+    return torch.cat([n, off[:, :, None]], 2).reshape(B * K, 3, 2 * P)
 
 
 def _chunk_size(pixels: VotePixels, n: int) -> int:
@@ -217,24 +223,28 @@ def _chunk_size(pixels: VotePixels, n: int) -> int:
     return max(1, min(n, pairs // max(B * K * P, 1)))
 
 
+def _homogeneous(points: torch.Tensor) -> torch.Tensor:
+    """(B, K, N, 2) -> (B*K, N, 3) rows [x, y, 1] (float32; a transposed view of a (B*K, 3, N) tensor)."""
+    B, K, N, _ = points.shape
+    xy = points.transpose(2, 3).float()
+    return torch.cat([xy, torch.ones_like(xy[:, :, :1])], 2).reshape(B * K, 3, N).transpose(1, 2)
+
+
 def _count_with_planes(planes: torch.Tensor, points: torch.Tensor, chunk: int) -> torch.Tensor:
     """(B, K, N) int32 inlier counts of points (B, K, N, 2) against planes from ``_cone_planes``."""
     B, K, N, _ = points.shape
     P = planes.shape[-1] // 2
-    hom = torch.cat([points, torch.ones_like(points[..., :1])], -1).reshape(B * K, N, 3)
+    hom = _homogeneous(points)
     counts = torch.empty(B * K, N, dtype=torch.int32, device=points.device)
     c = min(chunk, N)
     buf = torch.empty(B * K * c * 2 * P, dtype=planes.dtype, device=points.device)
-    sbuf = torch.empty(B * K * c * P, dtype=torch.int32, device=points.device)
     for s in range(0, N, c):
         m = min(c, N - s)
         a = buf[: B * K * m * 2 * P].view(B * K, m, 2 * P)
         torch.bmm(hom[:, s : s + m], planes, out=a)
         ai = a.view(torch.int32)
-        # sign bit of a1 | a2 (as int32) is set unless both a1 and a2 are >= +0; >> 31 makes that -1
-        o = sbuf[: B * K * m * P].view(B * K, m, P)
-        torch.bitwise_or(ai[..., :P], ai[..., P:], out=o)
-        o.bitwise_right_shift_(31)
+        # the sign bit of a1 | a2 (as int32) is clear iff a1 >= +0 and a2 >= +0; >> 31 turns a set one into -1
+        o = ai[..., :P].bitwise_or_(ai[..., P:]).bitwise_right_shift_(31)
         torch.sum(o, -1, dtype=torch.int32, out=counts[:, s : s + m])
     return counts.add_(P).reshape(B, K, N)
 
@@ -252,10 +262,11 @@ def count_inliers(
         ok: optional (B, K, N) bool; points where it is False get 0.
 
     Returns (B, K, N) int64. No square roots and no (N, P, 2) differences: the test is one small matrix
-    product per keypoint (see ``_cone_planes``), evaluated in chunks of hypotheses.
+    product per keypoint (see ``_cone_planes``), evaluated in chunks of hypotheses. A point exactly on
+    a cone's edge may count either way (float32 rounding).
     """
     N = points.shape[2]
-    counts = _count_with_planes(_cone_planes(pixels, inlier_cos), points.float(), _chunk_size(pixels, N)).long()
+    counts = _count_with_planes(_cone_planes(pixels, inlier_cos), points, _chunk_size(pixels, N)).long()
     return counts if ok is None else counts * ok
 
 
@@ -267,15 +278,14 @@ def inlier_mask(pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.
 def _inliers_with_planes(planes: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     B, K, N, _ = points.shape
     P = planes.shape[-1] // 2
-    hom = torch.cat([points.float(), torch.ones_like(points[..., :1], dtype=torch.float32)], -1)
-    a = torch.bmm(hom.reshape(B * K, N, 3), planes).view(B, K, N, 2 * P).view(torch.int32)
+    a = torch.bmm(_homogeneous(points), planes).view(B, K, N, 2 * P).view(torch.int32)
     return torch.bitwise_or(a[..., :P], a[..., P:]) >= 0  # both >= +0, as in _count_with_planes
 
 
 def _solve2(S: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
-    """x = A^-1 g for S (..., 5) = (A00, A01, A11, g0, g1) of a symmetric 2x2 A; ``fallback`` where A is
+    """x = A^-1 g for S (..., 5) = (A00, A11, A01, g0, g1) of a symmetric 2x2 A; ``fallback`` where A is
     (near) singular."""
-    a, b, c, g0, g1 = S.unbind(-1)
+    a, c, b, g0, g1 = S.unbind(-1)
     det = a * c - b * b
     tr = a + c
     good = (tr > 0) & (det > 1e-9 * tr * tr)
@@ -294,34 +304,36 @@ def refine_keypoints(
     Gauss-Newton steps on the angular residuals sin(angle(vote, p -> x)); the inliers (cosine >
     ``inlier_cos``) are re-selected before every step. Minimising plain perpendicular distances, as the
     original PVNet does, pulls keypoints far from the object towards it by a bias that grows with the
-    vote noise. Computed in float64; returns (B, K, 2) in ``points``' dtype.
+    vote noise. Per-pixel sums in float32, the point and the 2x2 solves in float64; returns (B, K, 2) in
+    ``points``' dtype.
     """
-    return _refine(pixels, _cone_planes(pixels, inlier_cos), points.double(), int(iterations)).to(points.dtype)
+    return _refine(pixels, _cone_planes(pixels, inlier_cos), points, int(iterations)).to(points.dtype)
 
 
 def _refine(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:
+    # per-pixel terms and their sums in float32 (Gauss-Newton corrects their rounding), x and solves in float64
     x = x.double()
-    d = pixels.direction.double()
-    p = pixels.uv[:, None].double()  # (B,1,P,2)
-    nrm = torch.stack([-d[..., 1], d[..., 0]], -1)  # (B,K,P,2) line normals
-    n_p = (nrm * p).sum(-1)  # (B,K,P)
-    outer = torch.stack([nrm[..., 0] * nrm[..., 0], nrm[..., 0] * nrm[..., 1], nrm[..., 1] * nrm[..., 1]], -1)
-    lin = torch.cat([outer, nrm * n_p[..., None]], -1)  # (B,K,P,5): n n^T and n (n . p)
+    v = pixels.direction.transpose(2, 3)  # (B,K,2,P) unit votes
+    nrm = torch.stack([-v[:, :, 1], v[:, :, 0]], 2)  # line normals
+    p = pixels.uv.transpose(1, 2)[:, None]  # (B,1,2,P)
+    n_p = (nrm * p).sum(2, keepdim=True)  # (B,K,1,P)
+    lin = torch.cat([nrm * nrm, nrm[:, :, :1] * nrm[:, :, 1:], nrm * n_p], 2)  # (B,K,5,P): n n^T, n (n . p)
     for it in range(1 + iterations):
-        inl = _inliers_with_planes(planes, x[:, :, None])[:, :, 0].double()  # (B,K,P)
-        r = x[:, :, None] - p  # (B,K,P,2)
-        dist2 = (r * r).sum(-1).clamp_min_(1.0)
+        inl = _inliers_with_planes(planes, x[:, :, None])[:, :, 0, None].float()  # (B,K,1,P)
+        r = (x[..., None] - p).float()  # (B,K,2,P)
+        rr = r * r
+        dist2 = (rr[:, :, :1] + rr[:, :, 1:]).clamp_min_(1.0)  # (B,K,1,P)
         if it == 0:
-            S = ((inl / dist2)[:, :, None] @ lin)[:, :, 0]  # (B,K,5)
-            x = _solve2(S, x)
+            S = (lin @ (inl / dist2).transpose(2, 3))[..., 0]  # (B,K,5) = (A00, A11, A01, g0, g1)
+            x = _solve2(S.double(), x)
         else:
-            inv = dist2.rsqrt()
-            nr = (nrm * r).sum(-1) * inv  # residual: sin of the angle
-            J = (nrm - (nr * inv)[..., None] * r) * inv[..., None]  # d residual / d x
-            F = torch.stack([J[..., 0] * J[..., 0], J[..., 0] * J[..., 1], J[..., 1] * J[..., 1]], -1)
-            F = torch.cat([F, J * nr[..., None]], -1)
-            S = (inl[:, :, None] @ F)[:, :, 0]
-            x = x - _solve2(S, torch.zeros_like(x))
+            dist = dist2.sqrt()
+            s = (nrm * r).sum(2, keepdim=True)  # signed distance to the vote's line
+            res = s / dist  # sin of the angle between the vote and p -> x
+            J = nrm / dist - (s / (dist2 * dist)) * r  # (B,K,2,P) d res / d x
+            F = torch.cat([J * J, J[:, :, :1] * J[:, :, 1:], J * res], 2)  # (B,K,5,P)
+            S = (F @ inl.transpose(2, 3))[..., 0]
+            x = x - _solve2(S.double(), torch.zeros_like(x))
     return x
 
 
@@ -331,16 +343,17 @@ def hypothesis_distribution(points: torch.Tensor, weights: torch.Tensor, topk: i
     points: (B, K, N, 2); weights: (B, K, N) (e.g. ``count_inliers``); ``topk``: use only the ``topk``
     largest weights (None: all). Returns (mean (B, K, 2), cov (B, K, 2, 2), weight sum (B, K)), float64.
     """
+    hc = points.transpose(2, 3)  # (B,K,2,N)
     if topk is not None and int(topk) < weights.shape[2]:
         weights, top = torch.topk(weights, int(topk), dim=2)
-        points = torch.gather(points, 2, top[..., None].expand(*top.shape, 2))
-    wd = weights.double()
-    wsum = wd.sum(2)
-    hd = points.double()
+        hc = torch.gather(hc, 3, top[:, :, None].expand(*top.shape[:2], 2, top.shape[2]))
+    wd = weights.double()[..., None]  # (B,K,n,1)
+    wsum = wd.sum((2, 3))
     scale = 1.0 / wsum.clamp_min(1e-12)
-    mu = (wd[:, :, None] @ hd)[:, :, 0] * scale[..., None]
-    diff = hd - mu[:, :, None]
-    cov = (diff * wd[..., None]).transpose(-1, -2) @ diff * scale[..., None, None]
+    hd = hc.double()
+    mu = (hd @ wd)[..., 0] * scale[..., None]  # (B,K,2)
+    diff = hd - mu[..., None]
+    cov = (diff * wd.transpose(2, 3)) @ diff.transpose(2, 3) * scale[..., None, None]
     return mu, cov, wsum
 
 
