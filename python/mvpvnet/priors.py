@@ -36,14 +36,17 @@ def enforce_detection(seg_logits: torch.Tensor, min_pixels: int, step: float = 0
     mask = prob > 0.5
     empty = ~mask.any(dim=1)
     if bool(empty.any()):
+        rows = empty.nonzero()[:, 0]  # only the empty images are lifted
+        p = prob[rows]
         n = min(int(min_pixels), H * W)
-        q = torch.topk(prob, n, dim=1).values[:, -1:]  # (B,1) the n-th largest probability
+        q = torch.topk(p, n, dim=1, sorted=False).values.amin(1, keepdim=True)  # the n-th largest probability
         steps = torch.floor((0.5 - q) / float(step)) + 1
-        lifted = prob + steps * float(step) > 0.5
+        lifted = p + steps * float(step) > 0.5
         # rounding can leave the n-th pixel exactly at the threshold: one more step then
         short = lifted.sum(1, keepdim=True) < n
-        lifted = torch.where(short, prob + (steps + 1) * float(step) > 0.5, lifted)
-        mask = torch.where(empty[:, None], lifted, mask)
+        if bool(short.any()):
+            lifted = torch.where(short, p + (steps + 1) * float(step) > 0.5, lifted)
+        mask[rows] = lifted
     return mask.reshape(B, H, W)
 
 
@@ -132,10 +135,14 @@ def unimodal_mask(
         top_support = count_inliers(px, c_top[:, None, None], float(inlier_cos))[:, 0, 0]
         noisy = (top_v > 0) & (second_v > 0) & (exclusive > float(ratio) * top_support)
 
+        if not bool(noisy.any()):
+            return mask.clone()
         c_top, c_noisy = c_top + px.centre, c_noisy + px.centre
-        vv, uu = torch.meshgrid(torch.arange(H, device=dev), torch.arange(W, device=dev), indexing="ij")
-        uv = torch.stack([uu, vv], -1).float()[None]  # (1,H,W,2)
-        d_top = ((uv - c_top[:, None, None]) ** 2).sum(-1)
-        d_noisy = ((uv - c_noisy[:, None, None]) ** 2).sum(-1)
-        silence = noisy[:, None, None] & (d_noisy < d_top)
+        u = torch.arange(W, device=dev, dtype=torch.float32)[None, None, :]  # (1,1,W)
+        v = torch.arange(H, device=dev, dtype=torch.float32)[None, :, None]  # (1,H,1)
+
+        def dist2(c):  # (B,H,W) squared distances of the pixel centres to c (B,2), separably
+            return (u - c[:, 0, None, None]) ** 2 + (v - c[:, 1, None, None]) ** 2
+
+        silence = noisy[:, None, None] & (dist2(c_noisy) < dist2(c_top))
     return mask & ~silence

@@ -48,7 +48,7 @@ _PARALLEL_SIN = 1e-3
 # Hypotheses farther than this from the object pixels (px) are treated as points at infinity.
 _FAR_PX = 1e5
 _GN_ITERS = 3
-# pixel-hypothesis pairs per chunk of the inlier counting on CPU (2 floats each: 1 MiB)
+# pixel-hypothesis pairs per chunk and CPU thread of the inlier counting (2 floats each: 1 MiB)
 _CHUNK_PAIRS = 1 << 17
 
 
@@ -218,8 +218,9 @@ def _cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
 
 def _chunk_size(pixels: VotePixels, n: int) -> int:
     B, K, P, _ = pixels.direction.shape
-    # CPU: keep a chunk's (hypotheses x 2P) floats in the cache; other devices: large chunks
-    pairs = _CHUNK_PAIRS if pixels.uv.device.type == "cpu" else 64 * _CHUNK_PAIRS
+    # CPU: keep each thread's share of a chunk's (hypotheses x 2P) floats in its cache; other devices: large chunks
+    cpu = pixels.uv.device.type == "cpu"
+    pairs = _CHUNK_PAIRS * min(max(torch.get_num_threads(), 1), 8) if cpu else 64 * _CHUNK_PAIRS
     return max(1, min(n, pairs // max(B * K * P, 1)))
 
 
