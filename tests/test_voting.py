@@ -3,7 +3,16 @@ import pytest
 import torch
 
 from mvpvnet.losses import vector_field_target
-from mvpvnet.voting import ransac_voting, ransac_voting_naive
+from mvpvnet.voting import (
+    count_inliers,
+    draw_hypotheses,
+    hypothesis_distribution,
+    inlier_mask,
+    ransac_voting,
+    ransac_voting_naive,
+    refine_keypoints,
+    sample_pixels,
+)
 
 
 def _ellipse(H, W, cu, cv, au, av):
@@ -142,3 +151,93 @@ def test_wrong_shapes_raise():
         ransac_voting(masks, field, inlier_cos=1.5)
     with pytest.raises(ValueError, match="n_hypotheses"):
         ransac_voting(masks, field, n_hypotheses=0)
+
+
+def _stage_inputs(seed=0):
+    masks, kps, field = _scene()
+    noisy = _rotate(field, 0.05, seed=2)
+    noisy[0, 1, :, 40, 80] = 0.0  # one pixel with a zero vote
+    gen = torch.Generator().manual_seed(seed)
+    px = sample_pixels(masks, noisy, max_pixels=300, generator=gen)
+    return masks, kps, noisy, px, gen
+
+
+def test_sample_pixels_keeps_a_random_subset_of_object_pixels():
+    masks, kps, noisy, px, _ = _stage_inputs()
+    B, K, P = 2, 5, 300
+    assert px.uv.shape == (B, P, 2) and px.direction.shape == (B, K, P, 2) and px.usable.shape == (B, K, P)
+    assert torch.equal(px.count, torch.tensor([300, 300]))
+    uv = px.uv + px.centre[:, None]
+    cols, rows = uv[..., 0].round().long(), uv[..., 1].round().long()
+    for b in range(B):
+        assert bool(masks[b, rows[b], cols[b]].all())  # object pixels only
+        assert len(set((rows[b] * W + cols[b]).tolist())) == P  # no pixel twice
+        assert torch.allclose(uv[b].mean(0), px.centre[b])
+    norm = px.direction.norm(dim=-1)
+    assert torch.allclose(norm[px.usable], torch.ones(()), atol=1e-6) and bool((norm[~px.usable] == 0).all())
+    small = sample_pixels(masks[:1] & (torch.arange(W) < 50), noisy[:1], max_pixels=10**6)
+    assert int(small.count) == int((masks[0] & (torch.arange(W) < 50)).sum()) == small.uv.shape[1]
+
+
+def _brute_force_counts(px, points, cos):
+    """float64 cosines of every pixel-point pair, the definition of Eq. 2.2."""
+    r = points.double()[:, :, :, None] - px.uv.double()[:, None, None]  # (B,K,N,P,2)
+    c = (px.direction.double()[:, :, None] * r).sum(-1) / r.norm(dim=-1)
+    return ((c > cos) & px.usable[:, :, None]).sum(-1)
+
+
+def test_count_inliers_matches_the_cosine_definition():
+    masks, kps, noisy, px, gen = _stage_inputs()
+    h, ok = draw_hypotheses(px, 200, gen)
+    assert h.shape == (2, 5, 200, 2) and ok.shape == (2, 5, 200) and bool(ok.float().mean() > 0.9)
+    assert bool((h[~ok] == 0).all())
+    for cos in (0.99, 0.9):
+        n = count_inliers(px, h, cos, ok)
+        ref = _brute_force_counts(px, h, cos) * ok
+        assert n.dtype == torch.int64 and n.shape == (2, 5, 200)
+        # float32 against float64: a pair on a cone's edge may flip
+        assert (n - ref).abs().max().item() <= 1 and (n != ref).float().mean().item() < 0.01
+        m = inlier_mask(px, h, cos)
+        assert m.shape == (2, 5, 200, 300) and torch.equal(m.sum(-1) * ok, n)
+    # points far away and at pixels, and unusable (zero) votes never count
+    far = torch.tensor([1e4, -3e4]).expand(2, 5, 1, 2)
+    assert torch.equal(count_inliers(px, far), _brute_force_counts(px, far, 0.99))
+    assert not bool(inlier_mask(px, px.uv[:, None, :1].expand(2, 5, 1, 2))[:, :, 0, 0].any())
+    assert not bool((inlier_mask(px, h) & ~px.usable[:, :, None]).any())
+
+
+def test_refine_and_distribution_stages():
+    masks, kps, noisy, px, gen = _stage_inputs()
+    h, ok = draw_hypotheses(px, 256, gen)
+    w = count_inliers(px, h, 0.99, ok)
+    best = torch.gather(h, 2, w.argmax(2)[..., None, None].expand(2, 5, 1, 2))[:, :, 0]
+    x = refine_keypoints(px, best)
+    assert x.shape == (2, 5, 2) and x.dtype == best.dtype
+    err = (x + px.centre[:, None] - kps).norm(dim=-1)
+    assert err[:, [0, 1, 4]].max().item() < 0.5
+    assert torch.all(err <= (best + px.centre[:, None] - kps).norm(dim=-1) + 0.05)
+    mu, cov, wsum = hypothesis_distribution(h, w, topk=64)
+    assert mu.shape == (2, 5, 2) and cov.shape == (2, 5, 2, 2) and wsum.shape == (2, 5)
+    top = torch.topk(w, 64, dim=2)
+    hs = torch.gather(h, 2, top.indices[..., None].expand(2, 5, 64, 2)).double()
+    wt = top.values.double()
+    ref_mu = (wt[..., None] * hs).sum(2) / wt.sum(2)[..., None]
+    d = hs - ref_mu[:, :, None]
+    ref_cov = torch.einsum("bkn,bkni,bknj->bkij", wt, d, d) / wt.sum(2)[..., None, None]
+    assert torch.allclose(mu, ref_mu) and torch.allclose(cov, ref_cov) and torch.equal(wsum, wt.sum(2))
+
+
+def test_ransac_voting_is_built_from_the_stages():
+    """Same seed, same draws: the stages chained by hand give ransac_voting's answer (no extra rounds
+    are needed at this noise)."""
+    masks, kps, noisy, _, _ = _stage_inputs()
+    res = ransac_voting(masks, noisy, seed=3, max_pixels=300, max_rounds=4)
+    gen = torch.Generator().manual_seed(3)
+    px = sample_pixels(masks, noisy, 300, gen)
+    h, ok = draw_hypotheses(px, 512, gen)
+    w = count_inliers(px, h, 0.99, ok)
+    assert torch.allclose(res.inlier_ratio, w.amax(2).float() / 300)
+    best = torch.gather(h, 2, w.argmax(2)[..., None, None].expand(2, 5, 1, 2))[:, :, 0]
+    mean = (refine_keypoints(px, best.double()) + px.centre.double()[:, None]).float()
+    assert torch.equal(res.mean, mean)
+    assert torch.equal(res.cov, hypothesis_distribution(h, w, 128)[1].float())

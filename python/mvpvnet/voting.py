@@ -200,8 +200,10 @@ def _cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
     """(B*K, 3, 2P): the two half-planes whose intersection is pixel p's inlier cone.
 
     cos(vote v, h - p) > c  <=>  |v x (h - p)| < t v . (h - p) with t = tan(arccos c)  <=>
-    a1 = (t v - w) . (h - p) > 0 and a2 = (t v + w) . (h - p) > 0, w = v rotated by +90 degrees. Column
-    p (p + P) holds (n, -n . p) of a1 (a2), so [h, 1] @ planes gives both. Unusable pixels get a1 = -1.
+    b1 = (w - t v) . (h - p) < 0 and b2 = (-w - t v) . (h - p) < 0, w = v rotated by +90 degrees. Column
+    p (p + P) holds (m, -m . p) of b1 (b2), so [h, 1] @ planes gives both. Negative, not positive: an
+    exact zero (h on the cone's edge or at p) sums to +0 in IEEE arithmetic, whose sign bit is clear,
+    so "both sign bits set" is the strict test. Unusable pixels get b1 = 1.
     """
     B, K, P, _ = pixels.direction.shape
     c = float(inlier_cos)
@@ -209,10 +211,10 @@ def _cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
     v = pixels.direction.transpose(2, 3)  # (B,K,2,P)
     tv = t * v
     w = torch.stack([-v[:, :, 1], v[:, :, 0]], 2)
-    n = torch.cat([tv - w, tv + w], 3)  # (B,K,2,2P)
+    n = torch.cat([w - tv, -w - tv], 3)  # (B,K,2,2P)
     uv = pixels.uv.transpose(1, 2).repeat(1, 1, 2)[:, None]  # (B,1,2,2P)
     off = -(n[:, :, 0] * uv[:, :, 0] + n[:, :, 1] * uv[:, :, 1])  # (B,K,2P)
-    off[..., :P].masked_fill_(~pixels.usable, -1.0)
+    off[..., :P].masked_fill_(~pixels.usable, 1.0)
     return torch.cat([n, off[:, :, None]], 2).reshape(B * K, 3, 2 * P)
 
 
@@ -244,10 +246,10 @@ def _count_with_planes(planes: torch.Tensor, points: torch.Tensor, chunk: int) -
         a = buf[: B * K * m * 2 * P].view(B * K, m, 2 * P)
         torch.bmm(hom[:, s : s + m], planes, out=a)
         ai = a.view(torch.int32)
-        # the sign bit of a1 | a2 (as int32) is clear iff a1 >= +0 and a2 >= +0; >> 31 turns a set one into -1
-        o = ai[..., :P].bitwise_or_(ai[..., P:]).bitwise_right_shift_(31)
+        # the sign bit of b1 & b2 (as int32) is set iff b1 < 0 and b2 < 0; >> 31 turns it into -1
+        o = ai[..., :P].bitwise_and_(ai[..., P:]).bitwise_right_shift_(31)
         torch.sum(o, -1, dtype=torch.int32, out=counts[:, s : s + m])
-    return counts.add_(P).reshape(B, K, N)
+    return counts.neg_().reshape(B, K, N)
 
 
 def count_inliers(
@@ -263,8 +265,8 @@ def count_inliers(
         ok: optional (B, K, N) bool; points where it is False get 0.
 
     Returns (B, K, N) int64. No square roots and no (N, P, 2) differences: the test is one small matrix
-    product per keypoint (see ``_cone_planes``), evaluated in chunks of hypotheses. A point exactly on
-    a cone's edge may count either way (float32 rounding).
+    product per keypoint (see ``_cone_planes``), evaluated in chunks of hypotheses (float32: a point
+    within rounding of a cone's edge may count either way).
     """
     N = points.shape[2]
     counts = _count_with_planes(_cone_planes(pixels, inlier_cos), points, _chunk_size(pixels, N)).long()
@@ -280,7 +282,7 @@ def _inliers_with_planes(planes: torch.Tensor, points: torch.Tensor) -> torch.Te
     B, K, N, _ = points.shape
     P = planes.shape[-1] // 2
     a = torch.bmm(_homogeneous(points), planes).view(B, K, N, 2 * P).view(torch.int32)
-    return torch.bitwise_or(a[..., :P], a[..., P:]) >= 0  # both >= +0, as in _count_with_planes
+    return torch.bitwise_and(a[..., :P], a[..., P:]) < 0  # both < 0, as in _count_with_planes
 
 
 def _solve2(S: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
