@@ -241,14 +241,13 @@ def _count_with_planes(planes: torch.Tensor, points: torch.Tensor, chunk: int) -
     counts = torch.empty(B * K, N, dtype=torch.int32, device=points.device)
     c = min(chunk, N)
     buf = torch.empty(B * K * c * 2 * P, dtype=planes.dtype, device=points.device)
-    for s in range(0, N, c):
-        m = min(c, N - s)
-        a = buf[: B * K * m * 2 * P].view(B * K, m, 2 * P)
-        torch.bmm(hom[:, s : s + m], planes, out=a)
+    full = buf.view(B * K, c, 2 * P)
+    for h, out in zip(hom.split(c, 1), counts.split(c, 1)):
+        a = full if h.shape[1] == c else buf[: B * K * h.shape[1] * 2 * P].view(B * K, -1, 2 * P)
+        torch.bmm(h, planes, out=a)
         ai = a.view(torch.int32)
         # the sign bit of b1 & b2 (as int32) is set iff b1 < 0 and b2 < 0; >> 31 turns it into -1
-        o = ai[..., :P].bitwise_and_(ai[..., P:]).bitwise_right_shift_(31)
-        torch.sum(o, -1, dtype=torch.int32, out=counts[:, s : s + m])
+        torch.sum(ai[..., :P].bitwise_and_(ai[..., P:]).bitwise_right_shift_(31), -1, dtype=torch.int32, out=out)
     return counts.neg_().reshape(B, K, N)
 
 
