@@ -2,24 +2,29 @@
 
 Pixel convention (shared with ``mvpvnet.losses``): pixel (row i, column j) has its centre at (u, v) = (j, i).
 
-Algorithm, per image b and keypoint k (all of them at once):
-1. keep the object pixels of ``mask`` (a random subset of ``max_pixels`` when there are more) and their
-   unit vectors; a hypothesis is the intersection of the lines of two random object pixels (pairs whose
-   directions are nearly parallel, or a pixel with itself, give no hypothesis);
-2. weight w_i of hypothesis h_i (Eq. 2.2) = the number of pixels whose vector has cosine >= ``inlier_cos``
-   with the direction from the pixel to h_i;
-3. of ``n_hypotheses`` hypotheses, the ``topk`` with most inliers (as in PVNet's uncertainty code; a few
+Algorithm, per image b and keypoint k (all of them at once), each step a public stage:
+1. ``sample_pixels``: keep the object pixels of ``mask`` (a random subset of ``max_pixels`` when there are
+   more) and their unit vectors; ``draw_hypotheses``: a hypothesis is the intersection of the lines of two
+   random object pixels (pairs whose directions are nearly parallel, or a pixel with itself, give none);
+2. ``count_inliers``: weight w_i of hypothesis h_i (Eq. 2.2) = the number of pixels whose vector has
+   cosine > ``inlier_cos`` with the direction from the pixel to h_i (``inlier_mask``: which pixels);
+3. ``hypothesis_distribution``: of ``n_hypotheses`` hypotheses, the ``topk`` with most inliers (as in PVNet's uncertainty code; a few
    ill-conditioned intersections with fair support otherwise dominate the spread) form the distribution:
    Eq. 2.3 weighted mean mu and Eq. 2.4 covariance ``cov`` = sum_i w_i (h_i - mu)(h_i - mu)^T / sum_i w_i;
 4. RANSAC: the hypothesis with most inliers wins; further rounds of ``round_hypotheses`` run (up to
    ``max_rounds`` rounds in all) only while 1 - (1 - r^2)^n < ``confidence`` (r the winner's inlier ratio,
    n the hypotheses drawn so far), as in the original PVNet;
-5. least-squares refinement over the winner's inlier pixels: ``mean`` minimises the squared sines of
+5. ``refine_keypoints``: least-squares refinement over the winner's inlier pixels: ``mean`` minimises the squared sines of
    the angles between the votes and the directions to it (one linear step, then Gauss-Newton; inliers
    re-selected each step). This is unbiased under angular vote noise, unlike perpendicular distances.
 
 Keypoints may lie outside the image. Fewer than ``min_pixels`` object pixels, or no usable hypothesis,
 gives ``valid=False`` with zero mean and covariance, never NaN.
+
+The stages work in the centred coordinates of ``VotePixels`` (pixel minus the object's mean), float32
+except where noted, on whatever device the inputs are on. The inlier test needs no square root: each
+pixel's inlier cone is the intersection of two half-planes, so the tests of a chunk of hypotheses
+against all pixels are one small matrix product per keypoint and a sign-bit AND (``_cone_planes``).
 """
 from __future__ import annotations
 
@@ -125,11 +130,6 @@ class VotePixels(NamedTuple):
     usable: torch.Tensor
     count: torch.Tensor
     centre: torch.Tensor
-
-
-def _component_major(x: torch.Tensor) -> torch.Tensor:
-    """(..., M, 2) -> (..., 2, M) contiguous: the layout in which the stages compute."""
-    return x.transpose(-1, -2).contiguous()
 
 
 def sample_pixels(
