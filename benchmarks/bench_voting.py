@@ -91,10 +91,14 @@ def same(a, b) -> str:
         return "yes" if torch.equal(a, b) else f"no ({int((a != b).sum())} px differ)"
     if all(torch.equal(x, y) for x, y in zip(a, b)):
         return "yes"
+    def diff(x, y, unit=""):
+        d = float((x - y).abs().max())
+        return "same" if d == 0 else f"{d:.0e}{unit}"
+
     cov = float((a.cov - b.cov).abs().max() / a.cov.abs().max().clamp_min(1e-30))
-    ratio = float((a.inlier_ratio - b.inlier_ratio).abs().max())
-    return (f"mean {float((a.mean - b.mean).abs().max()):.1e} px, ratio {ratio:.1e}, cov {cov:.0e} rel., "
-            f"valid {'same' if torch.equal(a.valid, b.valid) else 'differs'}")
+    valid = "same" if torch.equal(a.valid, b.valid) else "differs"
+    return (f"mean {diff(a.mean, b.mean, ' px')}, ratio {diff(a.inlier_ratio, b.inlier_ratio)}, "
+            f"cov {'same' if cov == 0 else f'{cov:.0e} rel.'}, valid {valid}")
 
 
 def main():
