@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from . import voting as _voting
+from .voting import check_mask_and_field, count_inliers, draw_hypotheses, inlier_mask, sample_pixels
 
 __all__ = ["enforce_detection", "unimodal_mask"]
 
@@ -36,14 +36,17 @@ def enforce_detection(seg_logits: torch.Tensor, min_pixels: int, step: float = 0
     mask = prob > 0.5
     empty = ~mask.any(dim=1)
     if bool(empty.any()):
+        rows = empty.nonzero()[:, 0]  # only the empty images are lifted
+        p = prob[rows]
         n = min(int(min_pixels), H * W)
-        q = torch.topk(prob, n, dim=1).values[:, -1:]  # (B,1) the n-th largest probability
+        q = torch.topk(p, n, dim=1, sorted=False).values.amin(1, keepdim=True)  # the n-th largest probability
         steps = torch.floor((0.5 - q) / float(step)) + 1
-        lifted = prob + steps * float(step) > 0.5
+        lifted = p + steps * float(step) > 0.5
         # rounding can leave the n-th pixel exactly at the threshold: one more step then
         short = lifted.sum(1, keepdim=True) < n
-        lifted = torch.where(short, prob + (steps + 1) * float(step) > 0.5, lifted)
-        mask = torch.where(empty[:, None], lifted, mask)
+        if bool(short.any()):
+            lifted = torch.where(short, p + (steps + 1) * float(step) > 0.5, lifted)
+        mask[rows] = lifted
     return mask.reshape(B, H, W)
 
 
@@ -79,7 +82,7 @@ def unimodal_mask(
 
     Returns the (B, H, W) bool mask (unchanged where no noisy centre was found).
     """
-    _voting.check_mask_and_field(mask, vector_field)
+    check_mask_and_field(mask, vector_field)
     B, H, W = mask.shape
     K = vector_field.shape[1]
     if not -K <= int(centre_index) < K:
@@ -94,12 +97,16 @@ def unimodal_mask(
         raise ValueError(f"top_cos, inlier_cos: expected 0 < top_cos <= inlier_cos < 1, got {top_cos}, {inlier_cos}")
     dev = vector_field.device
     mask = mask.to(device=dev, dtype=torch.bool)
-    gen = _voting._generator(dev, seed)
+    gen = torch.Generator(device=dev)
+    if seed is None:
+        gen.seed()
+    else:
+        gen.manual_seed(int(seed))
     cf = vector_field[:, int(centre_index)][:, None]  # (B,1,2,H,W)
     with torch.no_grad():
-        px = _voting._gather_pixels(mask, cf, int(max_pixels), gen)
-        h, ok = _voting._draw_hypotheses(px, int(n_hypotheses), gen)  # centred px
-        w = _voting._count(px, h, ok, float(inlier_cos) ** 2, 128)[:, 0].float()  # (B,N)
+        px = sample_pixels(mask, cf, int(max_pixels), gen)
+        h, ok = draw_hypotheses(px, int(n_hypotheses), gen)  # centred px
+        w = count_inliers(px, h, float(inlier_cos), ok)[:, 0].float()  # (B,N)
         h = h[:, 0]
         hi = h + px.centre[:, None]  # image px
         bin_px = float(bin_px)
@@ -122,16 +129,20 @@ def unimodal_mask(
             return torch.gather(h, 1, i[:, None, None].expand(B, 1, 2))[:, 0]
 
         c_top, c_noisy = best_in(top), best_in(second)
-        in_top = _voting._inliers(px, c_top[:, None, None], float(top_cos) ** 2)[:, 0, 0]  # (B,P)
-        in_noisy = _voting._inliers(px, c_noisy[:, None, None], float(inlier_cos) ** 2)[:, 0, 0]
-        exclusive = (in_noisy * (1 - in_top)).sum(-1)
-        top_support = _voting._inliers(px, c_top[:, None, None], float(inlier_cos) ** 2)[:, 0, 0].sum(-1)
+        in_top = inlier_mask(px, c_top[:, None, None], float(top_cos))[:, 0, 0]  # (B,P)
+        in_noisy = inlier_mask(px, c_noisy[:, None, None], float(inlier_cos))[:, 0, 0]
+        exclusive = (in_noisy & ~in_top).sum(-1)
+        top_support = count_inliers(px, c_top[:, None, None], float(inlier_cos))[:, 0, 0]
         noisy = (top_v > 0) & (second_v > 0) & (exclusive > float(ratio) * top_support)
 
+        if not bool(noisy.any()):
+            return mask.clone()
         c_top, c_noisy = c_top + px.centre, c_noisy + px.centre
-        vv, uu = torch.meshgrid(torch.arange(H, device=dev), torch.arange(W, device=dev), indexing="ij")
-        uv = torch.stack([uu, vv], -1).float()[None]  # (1,H,W,2)
-        d_top = ((uv - c_top[:, None, None]) ** 2).sum(-1)
-        d_noisy = ((uv - c_noisy[:, None, None]) ** 2).sum(-1)
-        silence = noisy[:, None, None] & (d_noisy < d_top)
+        u = torch.arange(W, device=dev, dtype=torch.float32)[None, None, :]  # (1,1,W)
+        v = torch.arange(H, device=dev, dtype=torch.float32)[None, :, None]  # (1,H,1)
+
+        def dist2(c):  # (B,H,W) squared distances of the pixel centres to c (B,2), separably
+            return (u - c[:, 0, None, None]) ** 2 + (v - c[:, 1, None, None]) ** 2
+
+        silence = noisy[:, None, None] & (dist2(c_noisy) < dist2(c_top))
     return mask & ~silence

@@ -2,24 +2,29 @@
 
 Pixel convention (shared with ``mvpvnet.losses``): pixel (row i, column j) has its centre at (u, v) = (j, i).
 
-Algorithm, per image b and keypoint k (all of them at once):
-1. keep the object pixels of ``mask`` (a random subset of ``max_pixels`` when there are more) and their
-   unit vectors; a hypothesis is the intersection of the lines of two random object pixels (pairs whose
-   directions are nearly parallel, or a pixel with itself, give no hypothesis);
-2. weight w_i of hypothesis h_i (Eq. 2.2) = the number of pixels whose vector has cosine >= ``inlier_cos``
-   with the direction from the pixel to h_i;
-3. of ``n_hypotheses`` hypotheses, the ``topk`` with most inliers (as in PVNet's uncertainty code; a few
+Algorithm, per image b and keypoint k (all of them at once), each step a public stage:
+1. ``sample_pixels``: keep the object pixels of ``mask`` (a random subset of ``max_pixels`` when there are
+   more) and their unit vectors; ``draw_hypotheses``: a hypothesis is the intersection of the lines of two
+   random object pixels (pairs whose directions are nearly parallel, or a pixel with itself, give none);
+2. ``count_inliers``: weight w_i of hypothesis h_i (Eq. 2.2) = the number of pixels whose vector has
+   cosine > ``inlier_cos`` with the direction from the pixel to h_i (``inlier_mask``: which pixels);
+3. ``hypothesis_distribution``: of ``n_hypotheses`` hypotheses, the ``topk`` with most inliers (as in PVNet's uncertainty code; a few
    ill-conditioned intersections with fair support otherwise dominate the spread) form the distribution:
    Eq. 2.3 weighted mean mu and Eq. 2.4 covariance ``cov`` = sum_i w_i (h_i - mu)(h_i - mu)^T / sum_i w_i;
 4. RANSAC: the hypothesis with most inliers wins; further rounds of ``round_hypotheses`` run (up to
    ``max_rounds`` rounds in all) only while 1 - (1 - r^2)^n < ``confidence`` (r the winner's inlier ratio,
    n the hypotheses drawn so far), as in the original PVNet;
-5. least-squares refinement over the winner's inlier pixels: ``mean`` minimises the squared sines of
+5. ``refine_keypoints``: least-squares refinement over the winner's inlier pixels: ``mean`` minimises the squared sines of
    the angles between the votes and the directions to it (one linear step, then Gauss-Newton; inliers
    re-selected each step). This is unbiased under angular vote noise, unlike perpendicular distances.
 
 Keypoints may lie outside the image. Fewer than ``min_pixels`` object pixels, or no usable hypothesis,
 gives ``valid=False`` with zero mean and covariance, never NaN.
+
+The stages work in the centred coordinates of ``VotePixels`` (pixel minus the object's mean), float32
+except where noted, on whatever device the inputs are on. The inlier test needs no square root: each
+pixel's inlier cone is the intersection of two half-planes, so the tests of a chunk of hypotheses
+against all pixels are one small matrix product per keypoint and a sign-bit AND (``_cone_planes``).
 """
 from __future__ import annotations
 
@@ -29,13 +34,27 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-__all__ = ["VotingResult", "ransac_voting", "ransac_voting_naive"]
+__all__ = [
+    "VotePixels",
+    "VotingResult",
+    "check_mask_and_field",
+    "count_inliers",
+    "draw_hypotheses",
+    "hypothesis_distribution",
+    "inlier_mask",
+    "ransac_voting",
+    "ransac_voting_naive",
+    "refine_keypoints",
+    "sample_pixels",
+]
 
 # |sin| between two unit directions below this: the lines are treated as parallel (no hypothesis).
 _PARALLEL_SIN = 1e-3
 # Hypotheses farther than this from the object pixels (px) are treated as points at infinity.
 _FAR_PX = 1e5
 _GN_ITERS = 3
+# pixel-hypothesis pairs per chunk and CPU thread of the inlier counting (2 floats each: 1 MiB)
+_CHUNK_PAIRS = 1 << 17
 
 
 class VotingResult(NamedTuple):
@@ -93,126 +112,251 @@ def _generator(device, seed):
     return gen
 
 
-class _Pixels(NamedTuple):
-    uv: torch.Tensor  # (B, P, 2) centred pixel coordinates
-    direction: torch.Tensor  # (B, K, P, 2) unit vectors (zero where unusable)
-    usable: torch.Tensor  # (B, K, P) bool: real object pixel with a non-zero vector
-    count: torch.Tensor  # (B,) number of object pixels kept (<= P)
-    centre: torch.Tensor  # (B, 2) offset removed from uv (px)
+class VotePixels(NamedTuple):
+    """The object pixels of B images with their votes for K keypoints (``sample_pixels``).
+
+    uv: (B, P, 2) pixel centres (u, v) minus ``centre`` (all stages work in these centred coordinates).
+    direction: (B, K, P, 2) unit vote directions, zero where ``usable`` is False.
+    usable: (B, K, P) bool: an object pixel with a finite, non-zero vote.
+    count: (B,) object pixels kept; they are the first ``count`` of the P entries (the rest is padding).
+    centre: (B, 2) px, the mean of the kept object pixels.
+
+    ``uv`` and ``direction`` are stored component-major (their last dimension has the largest stride):
+    ``uv[..., 0]`` and ``direction[..., 0]`` are contiguous, which the stages rely on for speed.
+    """
+
+    uv: torch.Tensor
+    direction: torch.Tensor
+    usable: torch.Tensor
+    count: torch.Tensor
+    centre: torch.Tensor
 
 
-def _gather_pixels(mask, vector_field, max_pixels, gen) -> _Pixels:
+def sample_pixels(
+    mask: torch.Tensor, vector_field: torch.Tensor, max_pixels: int = 1024, generator: torch.Generator | None = None
+) -> VotePixels:
+    """Object pixels of each image (a random subset of ``max_pixels`` where there are more) and their votes.
+
+    Args:
+        mask: (B, H, W) bool object mask.
+        vector_field: (B, K, 2, H, W) votes (dx, dy) of every pixel for K keypoints, any length.
+        max_pixels: most pixels kept per image.
+        generator: random source of the subset (on ``vector_field``'s device).
+
+    Returns ``VotePixels`` with P = min(max object pixels over the batch, ``max_pixels``) (at least 1).
+    """
     B, K, _, H, W = vector_field.shape
     dev = vector_field.device
-    flat = mask.reshape(B, H * W)
+    flat = mask.to(device=dev, dtype=torch.bool).reshape(B, H * W)
     n_fg = flat.sum(dim=1)
-    P = max(int(min(int(n_fg.max()), max_pixels)), 1)
+    P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
     # random keys: object pixels in [0, 1), background 2 -> the P smallest are a random object subset
-    keys = torch.rand((B, H * W), generator=gen, device=dev)
-    keys = torch.where(flat, keys, torch.full_like(keys, 2.0))
+    keys = torch.rand((B, H * W), generator=generator, device=dev).masked_fill_(~flat, 2.0)
     idx = torch.topk(keys, P, dim=1, largest=False, sorted=False).indices  # (B, P)
     count = n_fg.clamp(max=P)
     is_obj = torch.arange(P, device=dev)[None] < count[:, None]
-    # topk does not order ties; make the first `count` entries the object ones
-    is_obj_sel = torch.gather(flat, 1, idx)
-    order = torch.argsort((~is_obj_sel).to(torch.int8), dim=1, stable=True)
-    idx = torch.gather(idx, 1, order)
-    uv = torch.stack([(idx % W).float(), (idx // W).float()], dim=-1)  # (B,P,2)
+    if bool((count < P).any()):
+        # background pixels were drawn too; topk does not order ties: make the first `count` the object ones
+        order = torch.argsort((~torch.gather(flat, 1, idx)).to(torch.int8), dim=1, stable=True)
+        idx = torch.gather(idx, 1, order)
+    uv = torch.stack([idx % W, idx // W], dim=1).float()  # (B,2,P)
     w_obj = is_obj.float()
-    centre = (uv * w_obj[..., None]).sum(1) / w_obj.sum(1).clamp_min(1)[:, None]
-    uv = uv - centre[:, None]
-    vf = vector_field.reshape(B, K, 2, H * W).float()
-    vec = torch.gather(vf, 3, idx[:, None, None, :].expand(B, K, 2, P)).permute(0, 1, 3, 2)  # (B,K,P,2)
-    norm = vec.norm(dim=-1)
-    ok = torch.isfinite(norm) & (norm > 1e-6)
-    usable = ok & is_obj[:, None, :]
-    direction = torch.where(usable[..., None], vec / norm.clamp_min(1e-6)[..., None], torch.zeros_like(vec))
-    return _Pixels(uv, direction, usable, count, centre)
+    centre = (uv * w_obj[:, None]).sum(-1) / w_obj.sum(1).clamp_min(1)[:, None]  # integer sums: exact
+    uv = uv - centre[..., None]
+    vec = torch.gather(vector_field.reshape(B, K, 2, H * W), 3, idx[:, None, None, :].expand(B, K, 2, P)).float()
+    norm = (vec[:, :, 0] * vec[:, :, 0] + vec[:, :, 1] * vec[:, :, 1]).sqrt_()  # (B,K,P)
+    usable = torch.isfinite(norm) & (norm > 1e-6) & is_obj[:, None, :]
+    direction = torch.where(usable[:, :, None], vec / norm.clamp_min(1e-6)[:, :, None], 0.0)  # (B,K,2,P)
+    return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), usable, count, centre)
 
 
-def _draw_hypotheses(px: _Pixels, n: int, gen):
-    """n hypotheses per (b, k): (B, K, n, 2) centred px and (B, K, n) bool ok."""
-    B, K, P, _ = px.direction.shape
-    dev = px.uv.device
-    c = px.count.clamp_min(1).float()[:, None, None]
-    r = torch.rand((B, K, n, 2), generator=gen, device=dev)
-    i = torch.minimum((r[..., 0] * c).long(), (c - 1).long())
-    j = torch.minimum((r[..., 1] * c).long(), (c - 1).long())
-    uv = px.uv[:, None].expand(B, K, P, 2)
-    p1 = torch.gather(uv, 2, i[..., None].expand(B, K, n, 2))
-    p2 = torch.gather(uv, 2, j[..., None].expand(B, K, n, 2))
-    d1 = torch.gather(px.direction, 2, i[..., None].expand(B, K, n, 2))
-    d2 = torch.gather(px.direction, 2, j[..., None].expand(B, K, n, 2))
-    ok = torch.gather(px.usable, 2, i) & torch.gather(px.usable, 2, j) & (i != j)
-    cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
-    q = p2 - p1
-    s = (q[..., 0] * d2[..., 1] - q[..., 1] * d2[..., 0]) / torch.where(cross.abs() > 0, cross, torch.ones_like(cross))
-    h = p1 + s[..., None] * d1
-    ok = ok & (cross.abs() > _PARALLEL_SIN) & torch.isfinite(h).all(-1) & (h.abs().amax(-1) < _FAR_PX)
-    h = torch.where(ok[..., None], h, torch.zeros_like(h))
-    return h, ok
+def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | None = None):
+    """``n`` keypoint hypotheses per image and keypoint: intersections of the vote lines of random pixel pairs.
 
-
-def _inliers(px: _Pixels, h: torch.Tensor, cos2: float) -> torch.Tensor:
-    """(B, K, N, P) float 0/1: pixel p's vector has cosine > inlier_cos with the direction p -> h."""
-    d = px.direction  # (B,K,P,2), zero for unusable pixels -> never inliers
-    p = px.uv[:, None]  # (B,1,P,2)
-    # dot = d . (h - p) and cos^2 |h - p|^2 as small matmuls, then in-place float ops: several times
-    # faster on CPU than broadcasting the differences and combining bool tensors.
-    one_n = torch.ones_like(h[..., :1])
-    H3 = torch.cat([h, one_n], -1)  # (B,K,N,3)
-    D3 = torch.cat([d, -(d * p).sum(-1, keepdim=True)], -1)  # (B,K,P,3)
-    dot2 = (H3 @ D3.transpose(-1, -2)).clamp_min_(0).square_()
-    H4 = torch.cat([(h * h).sum(-1, keepdim=True), h, one_n], -1) * cos2  # (B,K,N,4)
-    P4 = torch.cat([torch.ones_like(p[..., :1]), -2 * p, (p * p).sum(-1, keepdim=True)], -1)  # (B,1,P,4)
-    return dot2.sub_(H4 @ P4.transpose(-1, -2)).clamp_(min=0).sign_()
-
-
-def _count(px, h, ok, cos2, chunk):
-    counts = [_inliers(px, h[:, :, s : s + chunk], cos2).sum(-1) for s in range(0, h.shape[2], chunk)]
-    return torch.cat(counts, 2).round_().long() * ok
-
-
-def _solve2(A, g, fallback):
-    """x = A^-1 g for batched 2x2 A (..., 2, 2); ``fallback`` where A is (near) singular."""
-    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
-    tr = A[..., 0, 0] + A[..., 1, 1]
-    good = (tr > 0) & (det > 1e-9 * tr * tr)
-    sdet = torch.where(good, det, torch.ones_like(det))
-    x = (A[..., 1, 1] * g[..., 0] - A[..., 0, 1] * g[..., 1]) / sdet
-    y = (A[..., 0, 0] * g[..., 1] - A[..., 1, 0] * g[..., 0]) / sdet
-    return torch.where(good[..., None], torch.stack([x, y], -1), fallback)
-
-
-def _refine(px: _Pixels, h0: torch.Tensor, cos2: float):
-    """Refine the winner h0 (B, K, 2) over its inlier lines (float64), inliers re-selected every step.
-
-    One linear step (point nearest the lines, each weighted by 1 / distance^2), then Gauss-Newton on the
-    angular residuals sin(angle(vote, p -> x)). Minimising plain perpendicular distances, as the original
-    PVNet does, pulls keypoints far from the object towards it by a bias that grows with the vote noise.
+    Returns (points, ok): points (B, K, n, 2) in ``pixels``' centred coordinates (component-major like
+    ``VotePixels.uv``), zero where ok (B, K, n) is False (a pixel paired with itself, an unusable vote,
+    nearly parallel lines or a point farther than 1e5 px).
     """
-    h = h0.double()
-    d = px.direction.double()
-    p = px.uv[:, None].double()
-    nrm = torch.stack([-d[..., 1], d[..., 0]], -1)  # (B,K,P,2) line normals
-    for it in range(1 + _GN_ITERS):
-        inl = _inliers(px, h[:, :, None].float(), cos2)[:, :, 0].double()  # (B,K,P)
-        r = h[:, :, None] - p  # (B,K,P,2)
-        dist2 = (r * r).sum(-1).clamp_min(1.0)
-        nr = (nrm * r).sum(-1)  # perpendicular distance (signed)
+    B, K, P, _ = pixels.direction.shape
+    dev = pixels.uv.device
+    c = pixels.count.clamp_min(1).float()[:, None, None, None]
+    r = torch.rand((B, K, n, 2), generator=generator, device=dev)
+    ij = torch.minimum((r * c).long(), (c - 1).long()).transpose(2, 3).reshape(B, K, 1, 2 * n)  # i's, then j's
+    uv = pixels.uv.transpose(1, 2)[:, None].expand(B, K, 2, P)
+    table = torch.cat([uv, pixels.direction.transpose(2, 3), pixels.usable[:, :, None].to(uv.dtype)], 2)  # (B,K,5,P)
+    t = torch.gather(table, 3, ij.expand(B, K, 5, 2 * n))  # (B,K,5,2n)
+    p1x, p1y, d1x, d1y, u1 = t[..., :n].unbind(2)
+    p2x, p2y, d2x, d2y, u2 = t[..., n:].unbind(2)
+    cross = d1x * d2y - d1y * d2x
+    s = ((p2x - p1x) * d2y - (p2y - p1y) * d2x) / torch.where(cross.abs() > 0, cross, 1.0)
+    h = torch.stack([p1x + s * d1x, p1y + s * d1y], 2)  # (B,K,2,n)
+    ok = (u1 * u2 > 0) & (ij[:, :, 0, :n] != ij[:, :, 0, n:]) & (cross.abs() > _PARALLEL_SIN)
+    ok &= h.abs().amax(2) < _FAR_PX  # NaN fails the test
+    h = torch.where(ok[:, :, None], h, 0.0)
+    return h.transpose(2, 3), ok
+
+
+def _cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
+    """(B*K, 3, 2P): the two half-planes whose intersection is pixel p's inlier cone.
+
+    cos(vote v, h - p) > c  <=>  |v x (h - p)| < t v . (h - p) with t = tan(arccos c)  <=>
+    b1 = (w - t v) . (h - p) < 0 and b2 = (-w - t v) . (h - p) < 0, w = v rotated by +90 degrees. Column
+    p (p + P) holds (m, -m . p) of b1 (b2), so [h, 1] @ planes gives both. Negative, not positive: an
+    exact zero (h on the cone's edge or at p) sums to +0 in IEEE arithmetic, whose sign bit is clear,
+    so "both sign bits set" is the strict test. Unusable pixels get b1 = 1.
+    """
+    B, K, P, _ = pixels.direction.shape
+    c = float(inlier_cos)
+    t = math.sqrt(max(1.0 - c * c, 0.0)) / c
+    v = pixels.direction.transpose(2, 3)  # (B,K,2,P)
+    tv = t * v
+    w = torch.stack([-v[:, :, 1], v[:, :, 0]], 2)
+    n = torch.cat([w - tv, -w - tv], 3)  # (B,K,2,2P)
+    uv = pixels.uv.transpose(1, 2).repeat(1, 1, 2)[:, None]  # (B,1,2,2P)
+    off = -(n[:, :, 0] * uv[:, :, 0] + n[:, :, 1] * uv[:, :, 1])  # (B,K,2P)
+    off[..., :P].masked_fill_(~pixels.usable, 1.0)
+    return torch.cat([n, off[:, :, None]], 2).reshape(B * K, 3, 2 * P)
+
+
+def _chunk_size(pixels: VotePixels, n: int) -> int:
+    B, K, P, _ = pixels.direction.shape
+    # CPU: keep each thread's share of a chunk's (hypotheses x 2P) floats in its cache; other devices: large chunks
+    cpu = pixels.uv.device.type == "cpu"
+    pairs = _CHUNK_PAIRS * min(max(torch.get_num_threads(), 1), 8) if cpu else 64 * _CHUNK_PAIRS
+    return max(1, min(n, pairs // max(B * K * P, 1)))
+
+
+def _homogeneous(points: torch.Tensor) -> torch.Tensor:
+    """(B, K, N, 2) -> (B*K, N, 3) rows [x, y, 1] (float32; a transposed view of a (B*K, 3, N) tensor)."""
+    B, K, N, _ = points.shape
+    xy = points.transpose(2, 3).float()
+    return torch.cat([xy, torch.ones_like(xy[:, :, :1])], 2).reshape(B * K, 3, N).transpose(1, 2)
+
+
+def _count_with_planes(planes: torch.Tensor, points: torch.Tensor, chunk: int) -> torch.Tensor:
+    """(B, K, N) int32 inlier counts of points (B, K, N, 2) against planes from ``_cone_planes``."""
+    B, K, N, _ = points.shape
+    P = planes.shape[-1] // 2
+    hom = _homogeneous(points)
+    counts = torch.empty(B * K, N, dtype=torch.int32, device=points.device)
+    c = min(chunk, N)
+    buf = torch.empty(B * K * c * 2 * P, dtype=planes.dtype, device=points.device)
+    full = buf.view(B * K, c, 2 * P)
+    for h, out in zip(hom.split(c, 1), counts.split(c, 1)):
+        a = full if h.shape[1] == c else buf[: B * K * h.shape[1] * 2 * P].view(B * K, -1, 2 * P)
+        torch.bmm(h, planes, out=a)
+        ai = a.view(torch.int32)
+        # the sign bit of b1 & b2 (as int32) is set iff b1 < 0 and b2 < 0; >> 31 turns it into -1
+        torch.sum(ai[..., :P].bitwise_and_(ai[..., P:]).bitwise_right_shift_(31), -1, dtype=torch.int32, out=out)
+    return counts.neg_().reshape(B, K, N)
+
+
+def count_inliers(
+    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, ok: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 2.2 support of each point: the number of pixels whose vote has cosine > ``inlier_cos`` with
+    the direction from the pixel to the point.
+
+    Args:
+        pixels: ``VotePixels`` of B images, K keypoints and P pixels.
+        points: (B, K, N, 2) finite points in ``pixels``' centred coordinates.
+        inlier_cos: cosine threshold in (0, 1).
+        ok: optional (B, K, N) bool; points where it is False get 0.
+
+    Returns (B, K, N) int64. No square roots and no (N, P, 2) differences: the test is one small matrix
+    product per keypoint (see ``_cone_planes``), evaluated in chunks of hypotheses (float32: a point
+    within rounding of a cone's edge may count either way).
+    """
+    N = points.shape[2]
+    counts = _count_with_planes(_cone_planes(pixels, inlier_cos), points, _chunk_size(pixels, N)).long()
+    return counts if ok is None else counts * ok
+
+
+def inlier_mask(pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99) -> torch.Tensor:
+    """(B, K, N, P) bool: pixel p supports point n (the test of ``count_inliers``); points (B, K, N, 2)."""
+    return _inliers_with_planes(_cone_planes(pixels, inlier_cos), points)
+
+
+def _inliers_with_planes(planes: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    B, K, N, _ = points.shape
+    P = planes.shape[-1] // 2
+    a = torch.bmm(_homogeneous(points), planes).view(B, K, N, 2 * P).view(torch.int32)
+    return torch.bitwise_and(a[..., :P], a[..., P:]) < 0  # both < 0, as in _count_with_planes
+
+
+def _solve2(S: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
+    """x = A^-1 g for S (..., 5) = (A00, A11, A01, g0, g1) of a symmetric 2x2 A; ``fallback`` where A is
+    (near) singular."""
+    a, c, b, g0, g1 = S.unbind(-1)
+    det = a * c - b * b
+    tr = a + c
+    good = (tr > 0) & (det > 1e-9 * tr * tr)
+    sdet = torch.where(good, det, 1.0)
+    x = torch.stack([c * g0 - b * g1, a * g1 - b * g0], -1) / sdet[..., None]
+    return torch.where(good[..., None], x, fallback)
+
+
+def refine_keypoints(
+    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, iterations: int = _GN_ITERS
+) -> torch.Tensor:
+    """Least-squares refinement of one point per image and keypoint over its inlier votes.
+
+    points: (B, K, 2) starting points (the RANSAC winners) in ``pixels``' centred coordinates. One linear
+    step (the point nearest the inlier lines, each weighted by 1 / distance^2), then ``iterations``
+    Gauss-Newton steps on the angular residuals sin(angle(vote, p -> x)); the inliers (cosine >
+    ``inlier_cos``) are re-selected before every step. Minimising plain perpendicular distances, as the
+    original PVNet does, pulls keypoints far from the object towards it by a bias that grows with the
+    vote noise. Per-pixel sums in float32, the point and the 2x2 solves in float64; returns (B, K, 2) in
+    ``points``' dtype.
+    """
+    return _refine(pixels, _cone_planes(pixels, inlier_cos), points, int(iterations)).to(points.dtype)
+
+
+def _refine(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:
+    # per-pixel terms and their sums in float32 (Gauss-Newton corrects their rounding), x and solves in float64
+    x = x.double()
+    v = pixels.direction.transpose(2, 3)  # (B,K,2,P) unit votes
+    nrm = torch.stack([-v[:, :, 1], v[:, :, 0]], 2)  # line normals
+    p = pixels.uv.transpose(1, 2)[:, None]  # (B,1,2,P)
+    n_p = (nrm * p).sum(2, keepdim=True)  # (B,K,1,P)
+    lin = torch.cat([nrm * nrm, nrm[:, :, :1] * nrm[:, :, 1:], nrm * n_p], 2)  # (B,K,5,P): n n^T, n (n . p)
+    for it in range(1 + iterations):
+        inl = _inliers_with_planes(planes, x[:, :, None])[:, :, 0, None].float()  # (B,K,1,P)
+        r = (x[..., None] - p).float()  # (B,K,2,P)
+        rr = r * r
+        dist2 = (rr[:, :, :1] + rr[:, :, 1:]).clamp_min_(1.0)  # (B,K,1,P)
         if it == 0:
-            wgt = inl / dist2
-            A = torch.einsum("bkp,bkpi,bkpj->bkij", wgt, nrm, nrm)
-            g = torch.einsum("bkp,bkpi,bkp->bki", wgt, nrm, (nrm * p.expand_as(nrm)).sum(-1))
-            h = _solve2(A, g, h)
+            S = (lin @ (inl / dist2).transpose(2, 3))[..., 0]  # (B,K,5) = (A00, A11, A01, g0, g1)
+            x = _solve2(S.double(), x)
         else:
             dist = dist2.sqrt()
-            res = nr / dist
-            J = nrm / dist[..., None] - (nr / (dist2 * dist))[..., None] * r  # d res / d x
-            A = torch.einsum("bkp,bkpi,bkpj->bkij", inl, J, J)
-            g = torch.einsum("bkp,bkpi,bkp->bki", inl, J, res)
-            h = h - _solve2(A, g, torch.zeros_like(h))
-    return h
+            s = (nrm * r).sum(2, keepdim=True)  # signed distance to the vote's line
+            res = s / dist  # sin of the angle between the vote and p -> x
+            J = nrm / dist - (s / (dist2 * dist)) * r  # (B,K,2,P) d res / d x
+            F = torch.cat([J * J, J[:, :, :1] * J[:, :, 1:], J * res], 2)  # (B,K,5,P)
+            S = (F @ inl.transpose(2, 3))[..., 0]
+            x = x - _solve2(S.double(), torch.zeros_like(x))
+    return x
+
+
+def hypothesis_distribution(points: torch.Tensor, weights: torch.Tensor, topk: int | None = None):
+    """Eq. 2.3 weighted mean and Eq. 2.4 covariance of weighted hypotheses.
+
+    points: (B, K, N, 2); weights: (B, K, N) (e.g. ``count_inliers``); ``topk``: use only the ``topk``
+    largest weights (None: all). Returns (mean (B, K, 2), cov (B, K, 2, 2), weight sum (B, K)), float64.
+    """
+    hc = points.transpose(2, 3)  # (B,K,2,N)
+    if topk is not None and int(topk) < weights.shape[2]:
+        weights, top = torch.topk(weights, int(topk), dim=2)
+        hc = torch.gather(hc, 3, top[:, :, None].expand(*top.shape[:2], 2, top.shape[2]))
+    wd = weights.double()[..., None]  # (B,K,n,1)
+    wsum = wd.sum((2, 3))
+    scale = 1.0 / wsum.clamp_min(1e-12)
+    hd = hc.double()
+    mu = (hd @ wd)[..., 0] * scale[..., None]  # (B,K,2)
+    diff = hd - mu[..., None]
+    cov = (diff * wd.transpose(2, 3)) @ diff.transpose(2, 3) * scale[..., None, None]
+    return mu, cov, wsum
 
 
 def ransac_voting(
@@ -238,7 +382,7 @@ def ransac_voting(
         inlier_cos: cosine threshold theta of Eq. 2.2.
         max_rounds: most rounds of ``round_hypotheses`` in all (the distribution's rounds included).
         confidence: RANSAC early-stop confidence.
-        round_hypotheses: hypotheses per RANSAC round (also the chunk size of the inlier counting).
+        round_hypotheses: hypotheses per RANSAC round.
         topk: the distribution uses the ``topk`` best-supported of the ``n_hypotheses`` (None: all).
         max_pixels: object pixels kept per image (a random subset when there are more).
         min_pixels: fewer object pixels than this gives ``valid=False``.
@@ -253,15 +397,20 @@ def ransac_voting(
         raise ValueError(f"topk: expected >= 1 or None, got {topk}")
     B, K = vector_field.shape[:2]
     dev = vector_field.device
-    mask = mask.to(device=dev, dtype=torch.bool)
     gen = _generator(dev, seed)
-    cos2 = float(inlier_cos) ** 2
+    cos = float(inlier_cos)
     chunk = int(round_hypotheses)
 
     with torch.no_grad():
-        px = _gather_pixels(mask, vector_field, int(max_pixels), gen)
-        h, ok = _draw_hypotheses(px, int(n_hypotheses), gen)
-        w = _count(px, h, ok, cos2, chunk)  # (B,K,N) Eq. 2.2 weights
+        px = sample_pixels(mask, vector_field, int(max_pixels), gen)
+        planes = _cone_planes(px, cos)
+        count_chunk = _chunk_size(px, max(int(n_hypotheses), chunk))
+
+        def draw_and_count(n):
+            h, ok = draw_hypotheses(px, n, gen)
+            return h, _count_with_planes(planes, h, count_chunk).long() * ok
+
+        h, w = draw_and_count(int(n_hypotheses))  # (B,K,N) Eq. 2.2 weights
         best_w, best_i = w.max(dim=2)
         best_h = torch.gather(h, 2, best_i[..., None, None].expand(B, K, 1, 2))[:, :, 0]
 
@@ -278,8 +427,7 @@ def ransac_voting(
 
         done = done_mask()
         while rounds < int(max_rounds) and not bool(done.all()):
-            h_r, ok_r = _draw_hypotheses(px, chunk, gen)
-            w_r = _count(px, h_r, ok_r, cos2, chunk)
+            h_r, w_r = draw_and_count(chunk)
             bw, bi = w_r.max(dim=2)
             bh = torch.gather(h_r, 2, bi[..., None, None].expand(B, K, 1, 2))[:, :, 0]
             better = (bw > best_w) & ~done
@@ -289,22 +437,14 @@ def ransac_voting(
             rounds += 1
             done = done_mask()
 
-        mean = _refine(px, best_h, cos2)
-        if topk is not None and int(topk) < w.shape[2]:
-            w, top = torch.topk(w, int(topk), dim=2)
-            h = torch.gather(h, 2, top[..., None].expand(*top.shape, 2))
-        wd = w.double()
-        wsum = wd.sum(2)
-        hd = h.double()
-        mu = (wd[..., None] * hd).sum(2) / wsum.clamp_min(1e-12)[..., None]
-        diff = hd - mu[:, :, None]
-        cov = torch.einsum("bkn,bkni,bknj->bkij", wd, diff, diff) / wsum.clamp_min(1e-12)[..., None, None]
+        mean = _refine(px, planes, best_h.double(), _GN_ITERS)
+        _, cov, wsum = hypothesis_distribution(h, w, topk)
 
         valid = enough & (best_w >= 2) & (wsum > 0) & torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(2).all(-1)
         mean = mean + px.centre.double()[:, None]
-        mean = torch.where(valid[..., None], mean, torch.zeros_like(mean)).float()
-        cov = torch.where(valid[..., None, None], cov, torch.zeros_like(cov)).float()
-        ratio = torch.where(valid, best_w.float() / n_pix.clamp_min(1), torch.zeros_like(n_pix))
+        mean = torch.where(valid[..., None], mean, 0.0).float()
+        cov = torch.where(valid[..., None, None], cov, 0.0).float()
+        ratio = torch.where(valid, best_w.float() / n_pix.clamp_min(1), 0.0)
     return VotingResult(mean, cov, ratio, valid)
 
 
