@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
+import sys
+from pathlib import Path
 import statistics
 import time
 from typing import NamedTuple
@@ -28,29 +29,11 @@ from mvpvnet.losses import vector_field_target
 from mvpvnet.priors import enforce_detection, unimodal_mask
 from mvpvnet.voting import VotingResult, check_mask_and_field, ransac_voting, ransac_voting_naive
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from machine import cpu_info, loadavg  # noqa: E402
+
 GOAL_MS = 5.0  # ransac_voting, one view at 320x180, 3800 px, 2 CPU threads
 CASES = [(180, 320, 3800), (360, 640, 20000)]
-
-
-def cpu_info() -> tuple[str, str]:
-    model, flags = platform.processor() or "CPU", ""
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name") and model in ("CPU", platform.processor()):
-                model = line.split(":", 1)[1].strip()
-            elif line.startswith("flags"):
-                flags = line
-    except OSError:
-        pass
-    have = [f for f in ("avx512_bf16", "amx_bf16") if f" {f}" in flags]
-    return model, ", ".join(have) if have else "no bf16 (avx512_bf16 / amx_bf16 absent)"
-
-
-def loadavg() -> str:
-    try:
-        return " ".join(open("/proc/loadavg").read().split()[:3])
-    except OSError:
-        return "n/a"
 
 
 def scene(H: int, W: int, n_px: int, noise_deg: float = 3.0, seed: int = 0):

@@ -99,6 +99,10 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "synth.poses": ((int,), 2, "poses per texture"),
     "synth.frames": ((int,), 40, "frames per pose"),
     "synth.scale": (_NUM, 0.25, "image scale relative to TOD's 1280x720"),
+    "synth.texture_per_pose": ((bool,), False, "a new instance of each texture family for every pose sequence"),
+    "synth.test_poses": ((int, _NONE), None, "pose sequences of the held-out texture (null = synth.poses)"),
+    "synth.test_frames": ((int, _NONE), None, "frames per pose of the held-out texture (null = synth.frames)"),
+    "synth.workers": ((int,), 2, "rendering processes"),
 }
 
 _CHOICES = {

@@ -51,8 +51,15 @@ def synthesize(cfg: dict) -> Path:
     from .data.synth import generate
     s = cfg["synth"]
     root = Path(cfg["data"]["root"])
-    generate(root, objects=list(s["objects"]), textures=[int(t) for t in s["textures"]], poses=int(s["poses"]),
-             frames=int(s["frames"]), scale=float(s["scale"]), seed=int(cfg["seed"]))
+    test = cfg["data"]["test_texture"]
+    common = dict(objects=list(s["objects"]), scale=float(s["scale"]), seed=int(cfg["seed"]),
+                  texture_per_pose=bool(s["texture_per_pose"]), workers=int(s["workers"]))
+    train_textures = [int(t) for t in s["textures"] if t != test]
+    if train_textures:  # many short sequences: every pose is a new table, placement and light
+        generate(root, textures=train_textures, poses=int(s["poses"]), frames=int(s["frames"]), **common)
+    if isinstance(test, int) and test in [int(t) for t in s["textures"]]:
+        generate(root, textures=[test], poses=int(s["test_poses"] if s["test_poses"] is not None else s["poses"]),
+                 frames=int(s["test_frames"] if s["test_frames"] is not None else s["frames"]), **common)
     return root
 
 
