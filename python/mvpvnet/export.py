@@ -1,0 +1,218 @@
+"""Deployable networks: a checkpoint's PVNet as TorchScript or ONNX, and running them in a Predictor.
+
+Exported is the **network only** (normalised RGB in, segmentation logits and vector field out, any
+image size). The single-object priors, RANSAC voting and the PnP solver stay in the package
+(:class:`mvpvnet.Predictor`), which runs an exported network loaded with :func:`load_exported`.
+
+Both formats carry the prediction keys of the checkpoint (``keypoints_3d``, ``K``, ``baseline``,
+``min_mask_pixels``, ``image_scale``, ``object_name``, ``model_config``) as JSON: in TorchScript
+the extra file ``mvpvnet.json``, in ONNX the model's ``metadata_props["mvpvnet.json"]``.
+
+Input ``image`` (B, 3*views, H, W) float32, ImageNet-normalised (``mvpvnet.nets.normalize_rgb``);
+outputs ``seg`` (B, views, 2, H, W) and ``vector_field`` (B, views, K, 2, H, W), as ``PVNet``.
+"""
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+from typing import Tuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["FORMATS", "ScriptablePVNet", "ExportedNetwork", "export_network", "export_checkpoint", "load_exported",
+           "is_exported", "onnx_available"]
+
+FORMATS = ("torchscript", "onnx")
+META_NAME = "mvpvnet.json"
+_META_KEYS = ("keypoints_3d", "K", "baseline", "min_mask_pixels", "image_scale", "object_name", "system")
+
+
+class ScriptablePVNet(nn.Module):
+    """The layers of a ``PVNet`` (shared, not copied) behind a forward that TorchScript and the ONNX
+    exporters accept: the same arithmetic as ``PVNet.forward`` without its Python-side checks, and
+    always padding (by zero rows when the size is a multiple of the output stride), so that the
+    image size stays dynamic."""
+
+    __constants__ = ["views", "num_keypoints", "output_stride"]
+
+    def __init__(self, net):
+        super().__init__()
+        self.views = int(net.views)
+        self.num_keypoints = int(net.num_keypoints)
+        self.output_stride = int(net.output_stride)
+        self.backbone = net.backbone
+        self.head8s, self.conv8s, self.conv4s, self.conv2s, self.convraw = (
+            net.head8s, net.conv8s, net.conv4s, net.conv2s, net.convraw)
+
+    def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        B, H, W = x.shape[0], x.shape[2], x.shape[3]
+        m = self.output_stride
+        ph = (m - H % m) % m
+        pw = (m - W % m) % m
+        xp = F.pad(x, [0, pw, 0, ph], mode="replicate")
+        x2s, x4s, x8s, x32 = self.backbone(xp)
+        top = self.head8s(x32)
+        if m == 16:
+            top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False)
+        fm = self.conv8s(torch.cat([top, x8s], 1))
+        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
+        fm = self.conv4s(torch.cat([fm, x4s], 1))
+        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
+        fm = self.conv2s(torch.cat([fm, x2s], 1))
+        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
+        out = self.convraw(torch.cat([fm, xp], 1))[:, :, :H, :W]
+        V, K = self.views, self.num_keypoints
+        seg = out[:, : 2 * V].reshape(B, V, 2, H, W)
+        vector_field = out[:, 2 * V:].reshape(B, V, K, 2, H, W)
+        return seg, vector_field
+
+
+class ExportedNetwork(nn.Module):
+    """An exported network as the ``Predictor`` expects a PVNet: ``views``, ``num_keypoints``,
+    ``backbone_name`` and ``forward(x) -> PVNetOutput``.
+
+    ``module``: a TorchScript module, or None with ``session`` an onnxruntime InferenceSession.
+    """
+
+    def __init__(self, module, views: int, num_keypoints: int, backbone_name: str = "exported", session=None,
+                 meta: dict | None = None):
+        super().__init__()
+        self.module = module
+        self.session = session
+        self.views, self.num_keypoints, self.backbone_name = int(views), int(num_keypoints), backbone_name
+        self.meta = dict(meta or {})
+        if module is None or not any(True for _ in module.parameters()):
+            # the Predictor takes its default device from the parameters
+            self.register_parameter("_device_anchor", nn.Parameter(torch.zeros(0), requires_grad=False))
+
+    def forward(self, x: torch.Tensor):
+        from .nets import PVNetOutput
+        if self.session is not None:
+            seg, vf = self.session.run(None, {"image": x.detach().float().cpu().contiguous().numpy()})
+            return PVNetOutput(torch.from_numpy(seg).to(x.device), torch.from_numpy(vf).to(x.device))
+        seg, vf = self.module(x)
+        return PVNetOutput(seg, vf)
+
+
+def onnx_available() -> bool:
+    """The optional ``onnx`` package (export) is installed."""
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _json_meta(meta: dict) -> str:
+    out = {}
+    for k, v in meta.items():
+        if isinstance(v, np.ndarray):
+            v = v.tolist()
+        elif isinstance(v, (np.floating, np.integer)):
+            v = v.item()
+        out[k] = v
+    return json.dumps(out)
+
+
+def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None, opset: int = 17) -> Path:
+    """Write ``net`` (a ``PVNet``) as TorchScript (``torch.jit.script``) or ONNX with a dynamic batch
+    and image size, with ``meta`` (JSON-able prediction keys) inside. Returns the path."""
+    if fmt not in FORMATS:
+        raise ValueError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    wrapped = ScriptablePVNet(net.cpu().eval()).eval()
+    meta = dict(meta or {}, views=int(net.views), num_keypoints=int(net.num_keypoints),
+                backbone=getattr(net, "backbone_name", "resnet18"), format=fmt)
+    text = _json_meta(meta)
+    if fmt == "torchscript":
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            scripted = torch.jit.script(wrapped)
+            torch.jit.save(scripted, str(path), _extra_files={META_NAME: text})
+        return path
+    if not onnx_available():
+        raise ValueError("--format onnx: needs the optional 'onnx' package (pip install 'mvpvnet[onnx]')")
+    import onnx
+    x = torch.zeros(1, 3 * net.views, 64, 96)
+    dyn = {"image": {0: "batch", 2: "height", 3: "width"}, "seg": {0: "batch", 3: "height", 4: "width"},
+           "vector_field": {0: "batch", 4: "height", 5: "width"}}
+    import warnings
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(wrapped, (x,), str(path), input_names=["image"], output_names=["seg", "vector_field"],
+                          dynamic_axes=dyn, opset_version=opset, dynamo=False)
+    model = onnx.load(str(path))
+    entry = model.metadata_props.add()
+    entry.key, entry.value = META_NAME, text
+    onnx.save(model, str(path))
+    return path
+
+
+def export_checkpoint(checkpoint, out, fmt: str = "torchscript", opset: int = 17) -> Path:
+    """``mvpvnet-export``: the network of a training checkpoint -> ``out`` (see :func:`export_network`)."""
+    from . import checkpoint as ckpt
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise ValueError(f"--checkpoint: no such file {checkpoint}")
+    try:
+        ck = ckpt.load(checkpoint, require=ckpt.PREDICTION_KEYS)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is a user error here
+        raise ValueError(f"--checkpoint: {checkpoint} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:120]})") \
+            from None
+    net = ckpt.build_net(ck)
+    meta = {k: ck[k] for k in _META_KEYS if k in ck}
+    meta["model_config"] = dict(ck["model_config"])
+    return export_network(net, out, fmt, meta, opset)
+
+
+def is_exported(path) -> bool:
+    """A file written by :func:`export_network` (ONNX by suffix, TorchScript by its mvpvnet.json)."""
+    path = Path(path)
+    if path.suffix.lower() == ".onnx":
+        return True
+    if not zipfile.is_zipfile(path):
+        return False
+    with zipfile.ZipFile(path) as z:
+        return any(n.endswith("extra/" + META_NAME) for n in z.namelist())
+
+
+def load_exported(path, device=None) -> tuple[ExportedNetwork, dict]:
+    """(network usable by ``Predictor``, meta dict with numpy arrays) of an exported file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such exported network")
+    if path.suffix.lower() == ".onnx":
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise ValueError(f"{path}: running an ONNX network needs the 'onnxruntime' package") from None
+        import onnx
+        model = onnx.load(str(path), load_external_data=False)
+        props = {p.key: p.value for p in model.metadata_props}
+        if META_NAME not in props:
+            raise ValueError(f"{path}: an ONNX file without mvpvnet metadata (not written by mvpvnet-export)")
+        meta = json.loads(props[META_NAME])
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        net = ExportedNetwork(None, meta["views"], meta["num_keypoints"], meta.get("backbone", "exported"),
+                              session=session, meta=meta)
+    else:
+        extra = {META_NAME: ""}
+        try:
+            module = torch.jit.load(str(path), map_location=device or "cpu", _extra_files=extra)
+        except Exception as e:  # noqa: BLE001
+            raise ValueError(f"{path}: not a TorchScript network ({str(e).splitlines()[0][:120]})") from None
+        if not extra[META_NAME]:
+            raise ValueError(f"{path}: a TorchScript file without mvpvnet metadata (not written by mvpvnet-export)")
+        meta = json.loads(extra[META_NAME])
+        net = ExportedNetwork(module, meta["views"], meta["num_keypoints"], meta.get("backbone", "exported"),
+                              meta=meta)
+    for k in ("keypoints_3d", "K"):
+        if meta.get(k) is not None:
+            meta[k] = np.asarray(meta[k], np.float64)
+    return net.eval(), meta

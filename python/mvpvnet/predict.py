@@ -1,0 +1,610 @@
+"""Poses for your own frames: image pairs, folders of pairs, stereo videos -> poses.jsonl / CSV / BOP / overlays.
+
+:func:`predict_folder` is what ``mvpvnet-predict`` runs: it reads frames from a source
+(:func:`pair_source`, :func:`folder_source`, :func:`video_source`), brings them to the network's
+images (rectified through a :class:`mvpvnet.rig.StereoRig` when a calibration is given, and resized to
+the network's pixel scale), runs :class:`mvpvnet.Predictor` in batches and writes, in input order:
+
+- ``poses.jsonl``: one JSON object per frame (see :func:`frame_record`);
+- ``poses.csv``: index, name, valid, reason, R (9, row-major), t (m), views used, total ms;
+- ``bop_results.csv``: the valid poses in the BOP results format (:mod:`mvpvnet.io.bop`);
+- ``run.json``: checkpoint, mode, the rectified K and baseline the poses and keypoints refer to;
+- ``overlays/<name>_L.png`` / ``_R.png`` (``overlays=True``): the 3D box and the voted keypoints.
+
+Frames: R, t map the model into the left camera; with a calibration that is the raw (physical) left
+camera (``R``, ``t``) and the rectified one (``R_rectified``, ``t_rectified``). Keypoints and
+covariances are in the pixels of the rectified left / right images at the rectified size of the rig
+(``run.json`` ``K_rectified``), or of the input images when they come rectified.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import numpy as np
+
+__all__ = ["Frame", "FrameSource", "pair_source", "folder_source", "video_source", "open_source", "load_model",
+           "InputGeometry", "PredictRun", "predict_folder", "frame_record", "OUTPUT_FILES"]
+
+OUTPUT_FILES = ("poses.jsonl", "poses.csv", "bop_results.csv", "run.json", "overlays")
+_IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+# ------------------------------------------------------------------------------------------ frames
+@dataclass
+class Frame:
+    """One input frame: RGB uint8 images (right None in mono), a name for the output files, the BOP ids."""
+    index: int
+    name: str
+    left: np.ndarray
+    right: np.ndarray | None
+    scene_id: int = 0
+    im_id: int = 0
+    files: tuple = ()
+
+
+@dataclass
+class FrameSource:
+    """An iterable of :class:`Frame` with a length when known (the progress bar's total)."""
+    frames: Iterable
+    length: int | None
+    description: str
+    camera: object = None  # (K (3,3), baseline m) of the images when the source knows it (TOD data_params)
+
+    def __iter__(self) -> Iterator[Frame]:
+        return iter(self.frames)
+
+    def __len__(self) -> int:
+        return self.length or 0
+
+
+def read_rgb(path) -> np.ndarray:
+    """An image file -> (H, W, 3) uint8 RGB; ValueError naming the file when it cannot be read."""
+    import cv2
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such image file")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: not an image OpenCV can read")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def pair_source(left, right=None) -> FrameSource:
+    """One pair (or, in mono, one left image)."""
+    left = Path(left)
+    right = None if right is None else Path(right)
+    for p, name in ((left, "--left"), (right, "--right")):
+        if p is not None and not p.is_file():
+            raise ValueError(f"{name}: no such image file {p}")
+    stem = re.sub(r"_L$", "", left.stem)
+
+    def gen():
+        yield Frame(0, stem, read_rgb(left), None if right is None else read_rgb(right), 0, 0,
+                    (str(left),) + (() if right is None else (str(right),)))
+    return FrameSource(gen(), 1, f"pair {left.name}")
+
+
+def _tod_camera(folder: Path):
+    """(K, baseline) from the first data_params.pbtxt under ``folder`` (TOD layout), else None."""
+    params = sorted(folder.rglob("data_params.pbtxt"))
+    if not params:
+        return None
+    from .data.tod_proto import parse_data_params
+    try:
+        cam = parse_data_params(params[0]).camera
+    except ValueError as e:
+        raise ValueError(f"{params[0]}: {e}") from None
+    return np.asarray(cam.K, np.float64), float(cam.baseline), (int(cam.resx), int(cam.resy)), str(params[0])
+
+
+def folder_source(folder, need_right: bool = True) -> FrameSource:
+    """Every ``*_L.<ext>`` under ``folder`` (recursively, sorted by path) with its ``*_R.<ext>``: a
+    folder of pairs or a TOD-layout folder (``texture_T_pose_P/NNNNNN_L.png``). TOD folders give
+    their camera (data_params.pbtxt) and BOP ids (scene = sequence folder, image = frame number)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"--pairs: no such folder {folder}")
+    lefts = sorted(p for p in folder.rglob("*_L.*") if p.suffix.lower() in _IMAGE_EXT and p.is_file())
+    if not lefts:
+        raise ValueError(f"--pairs: no *_L.png (or .jpg) images under {folder}")
+    pairs = []
+    for p in lefts:
+        r = p.with_name(p.name[: -len("_L" + p.suffix)] + "_R" + p.suffix)
+        if not r.is_file():
+            if need_right:
+                raise ValueError(f"{r}: missing right image of {p}")
+            r = None
+        pairs.append((p, r))
+    scenes: dict[Path, int] = {}
+    for p, _ in pairs:
+        scenes.setdefault(p.parent, len(scenes))
+
+    def gen():
+        for i, (lp, rp) in enumerate(pairs):
+            rel = lp.relative_to(folder)
+            stem = lp.name[: -len("_L" + lp.suffix)]
+            name = "__".join(rel.parent.parts + (stem,)) if rel.parent.parts else stem
+            im_id = int(stem) if stem.isdigit() else i
+            yield Frame(i, name, read_rgb(lp), None if rp is None else read_rgb(rp), scenes[lp.parent], im_id,
+                        (str(lp),) + (() if rp is None else (str(rp),)))
+    return FrameSource(gen(), len(pairs), f"{len(pairs)} pairs in {folder}", camera=_tod_camera(folder))
+
+
+def video_source(left, right=None, sbs: bool = False) -> FrameSource:
+    """Two synchronised videos (left, right), or one side-by-side video (``sbs``: left half | right half)."""
+    import cv2
+    paths = [Path(left)] + ([] if right is None else [Path(right)])
+    if sbs and right is not None:
+        raise ValueError("--video: give one side-by-side video with --sbs, or two videos without it")
+    if not sbs and right is None:
+        raise ValueError("--video: give the left and the right video, or one side-by-side video with --sbs")
+    caps = []
+    for p in paths:
+        if not p.is_file():
+            raise ValueError(f"--video: no such file {p}")
+        cap = cv2.VideoCapture(str(p))
+        if not cap.isOpened():
+            raise ValueError(f"{p}: not a video OpenCV can read")
+        caps.append(cap)
+    counts = [int(c.get(cv2.CAP_PROP_FRAME_COUNT)) for c in caps]
+    length = min(counts) if all(n > 0 for n in counts) else None
+
+    def gen():
+        try:
+            i = 0
+            while True:
+                imgs = []
+                for c in caps:
+                    ok, img = c.read()
+                    if not ok:
+                        return
+                    imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+                if sbs:
+                    w = imgs[0].shape[1]
+                    if w % 2:
+                        raise ValueError(f"{paths[0]}: side-by-side frames must have an even width, got {w}")
+                    imgs = [np.ascontiguousarray(imgs[0][:, : w // 2]), np.ascontiguousarray(imgs[0][:, w // 2:])]
+                yield Frame(i, f"frame_{i:06d}", imgs[0], imgs[1], 0, i, tuple(str(p) for p in paths))
+                i += 1
+        finally:
+            for c in caps:
+                c.release()
+    return FrameSource(gen(), length, f"video {', '.join(p.name for p in paths)}")
+
+
+def open_source(*, left=None, right=None, pairs=None, video=None, sbs: bool = False, mono: bool = False) -> FrameSource:
+    """The one source among ``left``/``right``, ``pairs`` and ``video`` (a path or [left, right])."""
+    given = [n for n, v in (("--left", left), ("--pairs", pairs), ("--video", video)) if v is not None]
+    if len(given) != 1:
+        raise ValueError("input: give exactly one of --left/--right, --pairs or --video"
+                         + (f" (got {', '.join(given)})" if given else ""))
+    if left is not None:
+        if right is None and not mono:
+            raise ValueError("--right: a stereo mode needs the right image too (or use --mode mono)")
+        return pair_source(left, right)
+    if right is not None:
+        raise ValueError("--right: goes with --left")
+    if pairs is not None:
+        return folder_source(pairs, need_right=not mono)
+    vids = [video] if isinstance(video, (str, Path)) else list(video)
+    if not 1 <= len(vids) <= 2:
+        raise ValueError(f"--video: expected 1 (with --sbs) or 2 videos, got {len(vids)}")
+    return video_source(vids[0], vids[1] if len(vids) == 2 else None, sbs=sbs)
+
+
+# ------------------------------------------------------------------------------------------ model
+def load_model(path, network=None, map_location="cpu"):
+    """(net, meta) of a training checkpoint, or of a network exported by ``mvpvnet-export`` (which
+    carries the same prediction keys). ``network``: an exported file or module to run instead of the
+    checkpoint's weights. meta holds keypoints_3d, K, baseline, min_mask_pixels, image_scale and what
+    else the checkpoint records (object_name, config)."""
+    from . import checkpoint as ckpt
+    from .export import is_exported, load_exported
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--checkpoint: no such file {path}")
+    if is_exported(path):
+        net, meta = load_exported(path)
+    else:
+        try:
+            ck = ckpt.load(path, require=ckpt.PREDICTION_KEYS, map_location=map_location)
+        except Exception as e:  # noqa: BLE001 - a file torch cannot read is a user error here
+            raise ValueError(f"--checkpoint: {path} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:120]})") \
+                from None
+        net = ckpt.build_net(ck)
+        meta = {k: v for k, v in ck.items() if k in ("keypoints_3d", "K", "baseline", "min_mask_pixels",
+                                                     "image_scale", "object_name", "config", "system")}
+    for key in ("keypoints_3d", "K"):
+        if meta.get(key) is None:
+            raise ValueError(f"--checkpoint: {path} lacks {key!r}, which prediction needs")
+    if network is not None:
+        if isinstance(network, (str, Path)):
+            if not Path(network).is_file():
+                raise ValueError(f"--network: no such file {network}")
+            net, _ = load_exported(network)
+        else:
+            net = network
+        if net.num_keypoints != len(meta["keypoints_3d"]):
+            raise ValueError(f"--network: predicts {net.num_keypoints} keypoints, the checkpoint has "
+                             f"{len(meta['keypoints_3d'])}")
+    return net, meta
+
+
+# ------------------------------------------------------------------------------------------ geometry
+@dataclass
+class InputGeometry:
+    """How input frames become the network's images, and what the outputs are relative to.
+
+    native: rectified images at the input (rig) resolution -- the frame of the reported pixels;
+    network: the same resized so the focal length equals the network's (``rescale``).
+    """
+    K_native: np.ndarray
+    K_net: np.ndarray
+    T_right: np.ndarray
+    baseline: float | None
+    rescale: object  # checkpoint.ImageRescale native -> network
+    rig: object = None  # StereoRig at the native scale
+    rig_net: object = None  # StereoRig rectifying directly to the network's scale
+    layout: str = "horizontal"
+    R_cam_rect: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def network_images(self, left, right):
+        if self.rig_net is not None:
+            return self.rig_net.rectify(left, right)
+        return self.rescale.image(left), None if right is None else self.rescale.image(right)
+
+    def native_images(self, left, right):
+        if self.rig is not None:
+            return self.rig.rectify(left, right)
+        return left, right
+
+    def summary(self) -> dict:
+        d = {"K_rectified": self.K_native.tolist(), "rectified_size": [self.rescale.width, self.rescale.height],
+             "K_network": self.K_net.tolist(), "network_size": list(self.rescale.size[::-1]),
+             "baseline_m": self.baseline, "T_right": self.T_right.tolist(), "layout": self.layout}
+        if self.rig is not None:
+            d["calibration"] = self.rig.summary()
+        return d
+
+
+def _implied_size(K) -> tuple[float, float]:
+    """(w, h) of the images a K belongs to, guessed from its principal point (about the centre)."""
+    return 2.0 * (K[0, 2] + 0.5), 2.0 * (K[1, 2] + 0.5)
+
+
+def input_geometry(meta: dict, shape, *, rig=None, camera=None) -> InputGeometry:
+    """Geometry for frames of ``shape`` (H, W, ...) given the checkpoint ``meta`` and either a
+    StereoRig (raw images), a source camera (K, baseline, (w, h)) of rectified images, or neither
+    (rectified images at the network's resolution, or at the stored one before ``image_scale``)."""
+    from .checkpoint import ImageRescale
+    from .geometry import scale_intrinsics, stereo_right_transform
+    K_ck = np.asarray(meta["K"], np.float64)
+    f_net = float(K_ck[0, 0])
+    h, w = int(shape[0]), int(shape[1])
+    if rig is not None:
+        rig.check_image(np.empty((h, w, 0)), "left")
+        rig_net = rig.for_network(K_ck)
+        rescale = ImageRescale(rig.rectified_size[1], rig.rectified_size[0], rig_net.scale)
+        return InputGeometry(rig.K, rig_net.K, rig.T_right, rig.baseline, rescale, rig, rig_net, rig.layout, rig.R1.T)
+    baseline = meta.get("baseline")
+    if camera is not None:
+        K_img, baseline, size, where = camera
+        if size != (w, h):
+            raise ValueError(f"{where}: camera is {size[0]}x{size[1]} but the images are {w}x{h}")
+        scale = f_net / float(K_img[0, 0])
+    else:
+        iw, ih = _implied_size(K_ck)
+        s_ck = float(meta.get("image_scale") or 1.0)
+        if abs(w - iw) <= 0.1 * iw + 8 and abs(h - ih) <= 0.1 * ih + 8:
+            scale = 1.0
+            K_img = K_ck
+        elif s_ck != 1.0 and abs(w * s_ck - iw) <= 0.1 * iw + 8 and abs(h * s_ck - ih) <= 0.1 * ih + 8:
+            scale = s_ck
+            K_img = scale_intrinsics(K_ck, 1.0 / s_ck, 1.0 / s_ck)
+        else:
+            raise ValueError(f"input: images are {w}x{h} but the network's K (fx={f_net:.1f}, cx={K_ck[0, 2]:.1f}, "
+                             f"cy={K_ck[1, 2]:.1f}) belongs to images of about {iw:.0f}x{ih:.0f}; pass --calibration "
+                             "for your camera")
+    rescale = ImageRescale(h, w, scale)
+    T_right = stereo_right_transform(float(baseline)) if baseline else np.eye(4)
+    return InputGeometry(np.asarray(K_img, np.float64), rescale.intrinsics(K_img), T_right,
+                         None if baseline is None else float(baseline), rescale)
+
+
+def make_predictor(net, meta: dict, geom: InputGeometry, mode: str, *, device=None, priors=True, **kwargs):
+    """A Predictor for the network images of ``geom``; non-horizontal rigs get their true right-camera
+    transform (mono and parallel only: a stereo network has learnt horizontal disparities)."""
+    from .predictor import Predictor
+    from .systems import image_views
+    if image_views(mode) == 2:
+        if not geom.baseline:
+            raise ValueError(f"--mode {mode}: needs a stereo baseline (from the checkpoint or --calibration)")
+        if geom.layout != "horizontal" and mode == "stereo":
+            raise ValueError(f"--calibration: the rectified rig is {geom.layout} (camera 2 "
+                             f"{'below/above' if geom.layout == 'vertical' else 'left of'} camera 1); a stereo "
+                             "network is trained on horizontal pairs with the right camera on the right: use "
+                             "--mode parallel or --mode mono" + (", or swap the cameras" if geom.layout !=
+                                                                 "vertical" else ""))
+    n_min = meta.get("min_mask_pixels")
+    if n_min and "min_mask_pixels" not in kwargs:
+        kwargs["min_mask_pixels"] = int(n_min)
+    pred = Predictor(net, np.asarray(meta["keypoints_3d"], np.float64), geom.K_net,
+                     geom.baseline if image_views(mode) == 2 else None, mode=mode, priors=priors, device=device,
+                     **kwargs)
+    if image_views(mode) == 2 and geom.layout != "horizontal":
+        pred.T_cam_ref = [np.eye(4), np.asarray(geom.T_right, np.float64)]
+    return pred
+
+
+# ------------------------------------------------------------------------------------------ records
+def _clean(v):
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list):
+        return [_clean(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    return v
+
+
+def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
+    """The poses.jsonl object of one frame.
+
+    Keys: index, name, files, valid, reason (None when valid), R (3x3), t (m) in the left camera
+    (raw when calibrated), R_rectified / t_rectified, keypoints_px (V,K,2) and keypoint_cov_px2
+    (V,K,2,2) in the rectified images' pixels, keypoint_valid (V,K), view_scores (V), views_used (V),
+    rms_px, timings_ms (read, rectify, network, priors, voting, pnp, total).
+    """
+    sx, sy = geom.rescale.factors
+    kp = geom.rescale.stored_px(p.keypoints_px)
+    D = np.diag([1.0 / sx, 1.0 / sy])
+    cov = D @ np.asarray(p.keypoint_cov_px2, np.float64) @ D
+    R_rect, t_rect = np.asarray(p.R, np.float64), np.asarray(p.t, np.float64).reshape(3)
+    R, t = geom.R_cam_rect @ R_rect, geom.R_cam_rect @ t_rect
+    timings = dict(extra_ms)
+    timings.update({k: float(v) for k, v in p.timings_ms.items() if k != "total"})
+    timings["total"] = float(p.timings_ms.get("total", 0.0)) + sum(extra_ms.values())
+    rec = {
+        "index": frame.index, "name": frame.name, "files": list(frame.files),
+        "valid": bool(p.valid), "reason": None if p.valid else (p.error or "invalid"),
+        "R": R.tolist(), "t": t.tolist(), "R_rectified": R_rect.tolist(), "t_rectified": t_rect.tolist(),
+        "keypoints_px": kp.tolist(), "keypoint_cov_px2": cov.tolist(),
+        "keypoint_valid": np.asarray(p.keypoint_valid, bool).tolist(),
+        "view_scores": np.asarray(p.view_scores, np.float64).tolist(),
+        "views_used": np.asarray(p.views_used, bool).tolist(),
+        "rms_px": float(p.pnp.rms_px) if p.pnp is not None and hasattr(p.pnp, "rms_px") else None,
+        "timings_ms": timings,
+    }
+    return _clean(rec)
+
+
+_CSV_HEADER = (["index", "name", "valid", "reason"] + [f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)]
+               + ["tx_m", "ty_m", "tz_m", "views_used", "total_ms"])
+
+
+def _csv_row(rec: dict) -> list:
+    R = np.asarray([[np.nan if x is None else x for x in row] for row in rec["R"]], np.float64).reshape(9)
+    t = np.asarray([np.nan if x is None else x for x in rec["t"]], np.float64)
+    fmt = lambda x: "" if not np.isfinite(x) else repr(float(x))  # noqa: E731
+    return ([rec["index"], rec["name"], int(rec["valid"]), rec["reason"] or ""] + [fmt(x) for x in R]
+            + [fmt(x) for x in t] + ["".join("1" if u else "0" for u in rec["views_used"]),
+                                     f"{rec['timings_ms']['total']:.2f}"])
+
+
+# ------------------------------------------------------------------------------------------ overlays
+def _box_corners(meta: dict, model_path=None) -> np.ndarray:
+    from .viz import box_corners
+    candidates = [Path(model_path)] if model_path else []
+    cfg = meta.get("config") or {}
+    root, obj = (cfg.get("data") or {}).get("root"), meta.get("object_name")
+    if not model_path and root and obj:
+        candidates.append(Path(root) / "objects" / f"{obj}.obj")
+    for c in candidates:
+        if c.is_file():
+            from .data.tod import read_tod_model
+            return box_corners(read_tod_model(c).vertices)
+        if model_path:
+            raise ValueError(f"--model: no such file {c}")
+    return box_corners(np.asarray(meta["keypoints_3d"], np.float64))
+
+
+def draw_frame(images, rec: dict, p, geom: InputGeometry, corners: np.ndarray, mode: str) -> list[np.ndarray]:
+    """Overlay pictures (RGB) of one frame: the predicted masks, the 3D box of a valid pose and the
+    voted keypoints, on the rectified images (one per view)."""
+    import cv2
+    from .viz import MASK_RGB, MONO_RGB, MULTI_RGB, draw_box, draw_crosses, overlay_mask
+    colour = MONO_RGB if mode == "mono" else MULTI_RGB
+    R_rect = np.asarray(rec["R_rectified"], np.float64) if rec["valid"] else None
+    t_rect = np.asarray(rec["t_rectified"], np.float64) if rec["valid"] else None
+    out = []
+    for v, img in enumerate(images):
+        if img is None:
+            continue
+        pic = np.ascontiguousarray(img.copy())
+        if p.masks is not None and v < len(p.masks):
+            pic = overlay_mask(pic, geom.rescale.stored_mask(np.asarray(p.masks[v])), MASK_RGB)
+        if R_rect is not None:
+            T = geom.T_right if v == 1 else np.eye(4)
+            draw_box(pic, corners, geom.K_native, T[:3, :3] @ R_rect, T[:3, :3] @ t_rect + T[:3, 3], colour)
+        kp = np.asarray([[np.nan if x is None else x for x in uv] for uv in rec["keypoints_px"][v]], np.float64)
+        kv = np.asarray(rec["keypoint_valid"][v], bool)
+        draw_crosses(pic, kp[kv], colour)
+        text = mode if rec["valid"] else f"invalid: {rec['reason']}"
+        scale = max(0.35, pic.shape[0] / 720)
+        cv2.putText(pic, text[:80], (6, int(18 * scale) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
+                    colour if rec["valid"] else (255, 60, 60), 1, cv2.LINE_AA)
+        out.append(pic)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ the run
+@dataclass
+class PredictRun:
+    """What :func:`predict_folder` did: the output folder, files written, frames and valid poses."""
+    out_dir: Path
+    files: dict
+    n_frames: int
+    n_valid: int
+    records: list = field(default_factory=list)
+
+
+def _prepare_out(out_dir: Path, overwrite: bool) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out: {out_dir} exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise ValueError(f"--out: {out_dir} exists and is not empty; pass --overwrite to replace its poses")
+        for name in OUTPUT_FILES:  # only what a previous run wrote
+            p = out_dir / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+
+def _batches(source: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
+    batch: list[Frame] = []
+    for f in source:
+        if batch and (f.left.shape != batch[0].left.shape):
+            yield batch
+            batch = []
+        batch.append(f)
+        if len(batch) >= size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, calibration=None,
+                   right_calibration=None, calibration_units: str = "m", network=None, device=None,
+                   batch: int = 1, overlays: bool = False, overwrite: bool = False, progress: bool = True,
+                   priors: bool = True, model_path=None, obj_id: int = 1, alpha: float = 0.0,
+                   predictor_kwargs: dict | None = None) -> PredictRun:
+    """Predict the pose in every frame of ``source`` and write the outputs into ``out_dir``.
+
+    checkpoint: a checkpoint of ``mvpvnet-train`` or a network from ``mvpvnet-export``.
+    source: a :class:`FrameSource`, a folder of pairs / TOD-layout folder, or a (left, right) pair of
+        image paths.
+    mode: "mono", "parallel" or "stereo" (default: the network's, "stereo" for a views=2 net).
+    calibration: a :class:`mvpvnet.rig.StereoRig`, or a calibration file (``right_calibration``: the
+        right ROS camera_info file); the frames are then the raw images of that rig.
+    network: an exported network (file or module) to run instead of the checkpoint's weights.
+    batch: frames per network forward. overlays: write overlays/. overwrite: replace the poses of a
+    previous run in a non-empty ``out_dir`` (otherwise ValueError).
+    Returns a :class:`PredictRun`. User mistakes raise ValueError with one line naming the argument.
+    """
+    from .io.bop import BOPResult, write_bop_results
+    from .rig import StereoRig
+    from .systems import default_system, image_views, require_system
+
+    if int(batch) < 1:
+        raise ValueError(f"--batch: expected >= 1, got {batch}")
+    out_dir = Path(out_dir)
+    net, meta = load_model(checkpoint, network)
+    if mode is None:
+        mode = default_system(net.views)
+    require_system(mode, "--mode")
+    if net.views != (2 if mode == "stereo" else 1):
+        raise ValueError(f"--mode {mode}: needs a views={2 if mode == 'stereo' else 1} network, this one has "
+                         f"views={net.views} (try --mode {default_system(net.views)})")
+    rig = calibration
+    if calibration is not None and not isinstance(calibration, StereoRig):
+        rig = StereoRig.from_file(calibration, right_calibration, units=calibration_units, alpha=alpha)
+    views = image_views(mode)
+    if source is None:
+        raise ValueError("input: give --left/--right, --pairs or --video")
+    if isinstance(source, (str, Path)):
+        source = folder_source(source, need_right=views == 2)
+    elif isinstance(source, (tuple, list)):
+        source = pair_source(*source)
+    _prepare_out(out_dir, overwrite)
+
+    corners = _box_corners(meta, model_path) if overlays else None
+    files = {"poses_jsonl": out_dir / "poses.jsonl", "poses_csv": out_dir / "poses.csv",
+             "bop_csv": out_dir / "bop_results.csv", "run_json": out_dir / "run.json"}
+    if overlays:
+        files["overlays"] = []
+        (out_dir / "overlays").mkdir(exist_ok=True)
+    from tqdm.auto import tqdm
+    bar = tqdm(total=source.length, desc=f"predict {mode}", unit="frame", disable=not progress, dynamic_ncols=True)
+    geoms: dict = {}
+    predictors: dict = {}
+    records, bop = [], []
+    n_valid = 0
+    import cv2
+    with open(files["poses_jsonl"], "w", encoding="utf-8") as fj, \
+            open(files["poses_csv"], "w", newline="", encoding="utf-8") as fc:
+        writer = csv.writer(fc)
+        writer.writerow(_CSV_HEADER)
+        it = iter(source)
+        while True:
+            t_read = time.perf_counter()
+            chunk: list[Frame] = []
+            try:
+                for f in it:
+                    chunk.append(f)
+                    if len(chunk) >= int(batch) or chunk[0].left.shape != f.left.shape:
+                        break
+            finally:
+                read_ms = (time.perf_counter() - t_read) * 1e3
+            if not chunk:
+                break
+            groups = list(_batches(chunk, int(batch)))
+            for group in groups:
+                shape = group[0].left.shape
+                for f in group:
+                    if views == 2 and f.right is None:
+                        raise ValueError(f"{f.files[0] if f.files else f.name}: no right image for mode {mode!r}")
+                    if f.right is not None and f.right.shape != f.left.shape:
+                        raise ValueError(f"{f.files[-1] if f.files else f.name}: right image is "
+                                         f"{f.right.shape[1]}x{f.right.shape[0]}, left {shape[1]}x{shape[0]}")
+                key = tuple(shape)
+                if key not in geoms:
+                    geoms[key] = input_geometry(meta, shape, rig=rig, camera=source.camera if rig is None else None)
+                    predictors[key] = make_predictor(net, meta, geoms[key], mode, device=device, priors=priors,
+                                                     **(predictor_kwargs or {}))
+                geom, pred = geoms[key], predictors[key]
+                t0 = time.perf_counter()
+                nets = [geom.network_images(f.left, f.right if views == 2 else None) for f in group]
+                rect_ms = (time.perf_counter() - t0) * 1e3 / len(group)
+                L = np.stack([n[0] for n in nets])
+                Rt = np.stack([n[1] for n in nets]) if views == 2 else None
+                preds = pred.predict(L, Rt) if Rt is not None else pred.predict(L)
+                for f, p in zip(group, preds):
+                    rec = frame_record(f, p, geom, {"read": read_ms / len(chunk), "rectify": rect_ms})
+                    fj.write(json.dumps(rec) + "\n")
+                    writer.writerow(_csv_row(rec))
+                    records.append(rec)
+                    if rec["valid"]:
+                        n_valid += 1
+                        bop.append(BOPResult(f.scene_id, f.im_id, int(obj_id), 1.0, np.asarray(rec["R"]),
+                                             np.asarray(rec["t"]), rec["timings_ms"]["total"] / 1e3))
+                    if overlays:
+                        native = geom.native_images(f.left, f.right if views == 2 else None)
+                        for v, pic in enumerate(draw_frame(native, rec, p, geom, corners, mode)):
+                            path = out_dir / "overlays" / f"{f.name}_{'LR'[v]}.png"
+                            cv2.imwrite(str(path), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+                            files["overlays"].append(path)
+                    bar.update(1)
+                fj.flush()
+    bar.close()
+    write_bop_results(files["bop_csv"], bop)
+    first = next(iter(geoms.values()), None)
+    run = {"checkpoint": str(checkpoint), "network": None if network is None else str(network), "mode": mode,
+           "source": source.description, "frames": len(records), "valid": n_valid, "obj_id": int(obj_id),
+           "pose_frame": "raw left camera (R, t); rectified left camera (R_rectified, t_rectified)"
+           if rig is not None else "left camera (the input images are rectified)",
+           "keypoints_frame": "pixels of the rectified images at rectified_size (K_rectified)",
+           "geometry": None if first is None else first.summary()}
+    files["run_json"].write_text(json.dumps(_clean(run), indent=2) + "\n", encoding="utf-8")
+    return PredictRun(out_dir, files, len(records), n_valid, records)
