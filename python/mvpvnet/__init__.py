@@ -29,6 +29,10 @@ _LAZY = {
     "evaluate_pose": "mvpvnet.eval.scoring",
     "summarize": "mvpvnet.eval.scoring",
     "write_report": "mvpvnet.eval.tables",
+    "StereoRig": "mvpvnet.rig",
+    "CalibrationError": "mvpvnet.rig",
+    "predict_folder": "mvpvnet.predict",
+    "load_exported": "mvpvnet.export",
 }
 
 __all__ = sorted(_LAZY) + ["__version__"]

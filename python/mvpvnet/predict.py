@@ -361,7 +361,7 @@ def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
     Keys: index, name, files, valid, reason (None when valid), R (3x3), t (m) in the left camera
     (raw when calibrated), R_rectified / t_rectified, keypoints_px (V,K,2) and keypoint_cov_px2
     (V,K,2,2) in the rectified images' pixels, keypoint_valid (V,K), view_scores (V), views_used (V),
-    rms_px, timings_ms (read, rectify, network, priors, voting, pnp, total).
+    rms_px (the solver's reprojection RMS), timings_ms (read, rectify, network, priors, voting, pnp, total).
     """
     sx, sy = geom.rescale.factors
     kp = geom.rescale.stored_px(p.keypoints_px)
@@ -380,7 +380,8 @@ def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
         "keypoint_valid": np.asarray(p.keypoint_valid, bool).tolist(),
         "view_scores": np.asarray(p.view_scores, np.float64).tolist(),
         "views_used": np.asarray(p.views_used, bool).tolist(),
-        "rms_px": float(p.pnp.rms_px) if p.pnp is not None and hasattr(p.pnp, "rms_px") else None,
+        "rms_px": np.asarray(p.pnp.rms_px, np.float64).tolist() if getattr(p.pnp, "rms_px", None) is not None
+        else None,
         "timings_ms": timings,
     }
     return _clean(rec)

@@ -73,8 +73,9 @@ def _load_mapping(path: Path) -> dict:
         def _matrix(loader, node):
             return loader.construct_mapping(node, deep=True)
 
-        _Loader.add_constructor("tag:yaml.org,2002:opencv-matrix", _matrix)
-        _Loader.add_constructor("!opencv-matrix", _matrix)
+        for tag in ("opencv-matrix", "opencv-nd-matrix"):  # 1-D arrays are written as nd-matrices
+            _Loader.add_constructor(f"tag:yaml.org,2002:{tag}", _matrix)
+            _Loader.add_constructor(f"!{tag}", _matrix)
         try:
             data = yaml.load("\n".join(lines), Loader=_Loader)  # noqa: S506 (SafeLoader subclass)
         except yaml.YAMLError as e:
@@ -93,6 +94,12 @@ def _matrix_value(value, path: Path, key: str) -> np.ndarray:
             raise CalibrationError(f"{path}: {key}: a matrix needs 'data' (and 'rows', 'cols')")
         data = np.asarray(value["data"], dtype=np.float64).reshape(-1)
         rows, cols = value.get("rows"), value.get("cols")
+        sizes = value.get("sizes")
+        if sizes is not None and rows is None:
+            sizes = [int(v) for v in np.asarray(sizes).reshape(-1)]
+            if int(np.prod(sizes)) != data.size:
+                raise CalibrationError(f"{path}: {key}: sizes {sizes} but {data.size} numbers")
+            return data.reshape(sizes)
         if rows is not None and cols is not None:
             if int(rows) * int(cols) != data.size:
                 raise CalibrationError(f"{path}: {key}: rows x cols = {rows} x {cols} but {data.size} numbers")
