@@ -203,8 +203,11 @@ def load_exported(path, device=None) -> tuple[ExportedNetwork, dict]:
                               session=session, meta=meta)
     else:
         extra = {META_NAME: ""}
+        import warnings
         try:
-            module = torch.jit.load(str(path), map_location=device or "cpu", _extra_files=extra)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                module = torch.jit.load(str(path), map_location=device or "cpu", _extra_files=extra)
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"{path}: not a TorchScript network ({str(e).splitlines()[0][:120]})") from None
         if not extra[META_NAME]:
