@@ -272,7 +272,7 @@ def test_bad_arguments_name_the_argument(tmp_path):
     with pytest.raises(ValueError, match="objects"):
         generate(tmp_path, ["teapot"], [0], 1, 1, progress=False)
     with pytest.raises(ValueError, match="textures"):
-        generate(tmp_path, ["mug_0"], [10], 1, 1, progress=False)
+        generate(tmp_path, ["mug_0"], [11], 1, 1, progress=False)  # 0..9 TOD's tables, 10 the photo family
     with pytest.raises(ValueError, match="scale"):
         generate(tmp_path, ["mug_0"], [0], 1, 1, scale=0, progress=False)
 
@@ -367,3 +367,13 @@ def test_texture_per_pose_gives_each_sequence_its_own_table():
     bg = ~c.mask_left
     assert np.abs(b.left[bg].astype(int) - c.left[bg].astype(int)).mean() > 10
     assert not np.allclose(a.t, b.t)
+
+
+def test_photo_texture_family_is_seamless_and_seeded():
+    from mvpvnet.data.synth.scenes import TEXTURE_NAMES, make_texture
+    assert TEXTURE_NAMES[10] == "photo"
+    a, b, c = make_texture(10, 1, 256), make_texture(10, 1, 256), make_texture(10, 2, 256)
+    assert a.shape == (256, 256, 3) and a.dtype == np.float32 and 0 <= a.min() and a.max() <= 1
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    # mirror tiling: the wrapped edges match, so the table shows no seam
+    assert np.allclose(a[:, 0], a[:, -1], atol=1e-5) and np.allclose(a[0], a[-1], atol=1e-5)
