@@ -36,6 +36,7 @@ class DemoResult:
     mae_parallel_m: float
     eval_dir: Path
     seconds: dict
+    labels: dict  # system -> the label every table uses (e.g. "Pr-18/cpu")
 
 
 def _demo_config_path() -> Path:
@@ -84,7 +85,7 @@ def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
     times["evaluation_s"] = time.time() - t0
     table = rep.files["summary_md"].read_text()
     return DemoResult(table, rep.summaries["mono"]["average"]["mae_m"], rep.summaries["parallel"]["average"]["mae_m"],
-                      rep.out_dir, times)
+                      rep.out_dir, times, dict(rep.labels))
 
 
 def main(argv=None) -> int:
@@ -102,7 +103,7 @@ def main(argv=None) -> int:
     print()
     print(res.table)
     ratio = res.mae_mono_m / res.mae_parallel_m if res.mae_parallel_m else float("nan")
-    print(f"MAE {system_name('mono')} {1000 * res.mae_mono_m:.1f} mm -> {system_name('parallel')} "
+    print(f"MAE {res.labels['mono']} {1000 * res.mae_mono_m:.1f} mm -> {res.labels['parallel']} "
           f"{1000 * res.mae_parallel_m:.1f} mm ({ratio:.1f}x lower with both views)")
     print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, blue Mono, magenta Parallel; mask yellow) "
           f"and {res.eval_dir / 'accuracy_curve.png'}")

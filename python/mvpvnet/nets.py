@@ -253,7 +253,9 @@ class PVNet(nn.Module):
         self.backbone = ResNetBackbone(_BACKBONE_LAYERS[backbone], in_channels=cin, width=self.width,
                                        output_stride=self.output_stride)
         c1, c2, _, c4 = self.backbone.channels
-        d8, d4, d2 = (max(8, int(round(c * self.width / 8.0)) * 8) for c in (128, 64, 32))
+        # the decoder is never narrower than the thesis net's last stage (32): 2 + 2K outputs per pixel
+        # come from it, and a narrower one is what starves the vector field of the CPU-sized variant
+        d8, d4, d2 = (max(32, int(round(c * self.width / 8.0)) * 8) for c in (128, 64, 32))
         head = c2 * 2  # 256 at full width
         self.head8s = nn.Sequential(nn.Conv2d(c4, head, 3, 1, 1, bias=False), nn.BatchNorm2d(head), nn.ReLU(True))
         self.conv8s = _conv_bn_lrelu(head + c2, d8)
