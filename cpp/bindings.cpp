@@ -1,6 +1,7 @@
-// pybind11 face of the multi-view PnP library. The Python wrappers in mvpvnet/pnp.py map option
-// strings to the integer codes used here; every array is checked (shape, dtype conversion) before
-// the solver runs, and mvpnp::InputError becomes ValueError.
+// pybind11 face of the multi-view PnP library. Options are passed by name (the tables in mvpnp.h,
+// exported as WEIGHTINGS / INITS / LOSSES); results come back as the named classes Result and
+// BatchResult. Every array is checked (shape, dtype conversion) before the solver runs, and
+// mvpnp::InputError becomes ValueError.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -61,14 +62,29 @@ Arr AsArray(py::handle h, const std::string& name, std::initializer_list<py::ssi
   return a;
 }
 
-mvpnp::Options MakeOptions(int weighting, int init, double reject_ratio, int loss, double loss_scale,
-                           py::handle initial_pose, int max_iterations, mvpnp::Naming naming,
+template <class E, size_t N>
+py::tuple Names(const mvpnp::EnumName<E> (&table)[N]) {
+  py::tuple t(N);
+  for (size_t i = 0; i < N; ++i) t[i] = py::str(table[i].name);
+  return t;
+}
+
+// A str goes to the library's parser; anything else is refused here with the same choices.
+template <class E, size_t N>
+E ParseOption(py::handle h, const mvpnp::EnumName<E> (&table)[N], E (*parse)(const std::string&), const char* arg) {
+  if (py::isinstance<py::str>(h)) return parse(h.cast<std::string>());
+  const std::string choices = py::repr(Names(table)), got = py::repr(h);
+  Fail(arg, "expected one of " + choices + ", got " + got);
+}
+
+mvpnp::Options MakeOptions(py::handle weighting, py::handle init, double reject_ratio, py::handle loss,
+                           double loss_scale, py::handle initial_pose, int max_iterations, mvpnp::Naming naming,
                            std::vector<py::object>* keep) {
   mvpnp::Options o;
-  o.weighting = static_cast<mvpnp::Weighting>(weighting);
-  o.init = static_cast<mvpnp::Init>(init);
+  o.weighting = ParseOption(weighting, mvpnp::kWeightingNames, &mvpnp::ParseWeighting, "weighting");
+  o.init = init.is_none() ? mvpnp::Init::kAuto : ParseOption(init, mvpnp::kInitNames, &mvpnp::ParseInit, "init");
   o.reject_ratio = reject_ratio;
-  o.loss = static_cast<mvpnp::Loss>(loss);
+  o.loss = ParseOption(loss, mvpnp::kLossNames, &mvpnp::ParseLoss, "loss");
   o.loss_scale = loss_scale;
   o.max_iterations = max_iterations;
   o.naming = naming;
@@ -87,7 +103,12 @@ mvpnp::Options MakeOptions(int weighting, int init, double reject_ratio, int los
   return o;
 }
 
-py::tuple ToTuple(const mvpnp::Result& r) {
+// One solve's result, its fields already Python objects (see PnPResult in mvpvnet/pnp.py).
+struct PyResult {
+  py::object R, t, cost, rms_px, iterations, converged, views_used, view_scores, init;
+};
+
+PyResult ToPython(const mvpnp::Result& r) {
   py::array_t<double> R({3, 3});
   py::array_t<double> t(3);
   auto Rm = R.mutable_unchecked<2>();
@@ -96,14 +117,21 @@ py::tuple ToTuple(const mvpnp::Result& r) {
     t.mutable_data()[i] = r.t(i);
   }
   const py::ssize_t V = static_cast<py::ssize_t>(r.rms_px.size());
-  py::array_t<double> rms(V);
+  py::array_t<double> rms(V), scores(V);
   py::array_t<bool> used(V);
   for (py::ssize_t v = 0; v < V; ++v) {
     rms.mutable_data()[v] = r.rms_px[v];
+    scores.mutable_data()[v] = r.view_scores[v];
     used.mutable_data()[v] = r.views_used[v] != 0;
   }
-  return py::make_tuple(R, t, r.cost, rms, r.iterations, r.converged, used, r.init);
+  return PyResult{R, t, py::float_(r.cost), rms, py::int_(r.iterations), py::bool_(r.converged), used, scores,
+                  py::str(r.init)};
 }
+
+// B stereo results stacked (see PnPBatchResult in mvpvnet/pnp.py).
+struct PyBatchResult {
+  py::object R, t, cost, rms_px, iterations, converged, views_used, view_scores, error;
+};
 
 mvpnp::Result Run(const double* X, int n, const std::vector<mvpnp::ViewData>& views, const mvpnp::Options& o) {
   py::gil_scoped_release release;
@@ -111,11 +139,11 @@ mvpnp::Result Run(const double* X, int n, const std::vector<mvpnp::ViewData>& vi
 }
 
 // N views given as Python lists.
-py::tuple SolveMulti(py::handle object_points, py::list points, py::list K, py::list T_cam_ref, py::object cov,
-                     py::object valid, int weighting, int init, double reject_ratio, int loss, double loss_scale,
-                     py::object initial_pose, int max_iterations, int naming) {
+py::object SolveMulti(py::handle object_points, py::list points, py::list K, py::list T_cam_ref, py::object cov,
+                      py::object valid, py::handle weighting, py::handle init, double reject_ratio, py::handle loss,
+                      double loss_scale, py::object initial_pose, int max_iterations, bool mono) {
   std::vector<py::object> keep;
-  const auto nm = static_cast<mvpnp::Naming>(naming);
+  const auto nm = mono ? mvpnp::Naming::kMono : mvpnp::Naming::kMulti;
   mvpnp::Options o =
       MakeOptions(weighting, init, reject_ratio, loss, loss_scale, initial_pose, max_iterations, nm, &keep);
   DArr X = AsArray<DArr>(object_points, "object_points", {-1, 3}, "N3");
@@ -163,7 +191,7 @@ py::tuple SolveMulti(py::handle object_points, py::list points, py::list K, py::
       keep.push_back(m);
     }
   }
-  return ToTuple(Run(X.data(), n, views, o));
+  return py::cast(ToPython(Run(X.data(), n, views, o)));
 }
 
 void StereoRig(double baseline, double* T_right) {
@@ -177,10 +205,10 @@ void CheckBaseline(double b) {
 
 constexpr double kIdentity4[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
 
-py::tuple SolveStereo(py::handle object_points, py::handle left_points, py::handle right_points, py::handle K,
-                      double baseline, py::object left_cov, py::object right_cov, py::object left_valid,
-                      py::object right_valid, int weighting, int init, double reject_ratio, int loss,
-                      double loss_scale, py::object initial_pose, int max_iterations) {
+py::object SolveStereo(py::handle object_points, py::handle left_points, py::handle right_points, py::handle K,
+                       double baseline, py::object left_cov, py::object right_cov, py::object left_valid,
+                       py::object right_valid, py::handle weighting, py::handle init, double reject_ratio,
+                       py::handle loss, double loss_scale, py::object initial_pose, int max_iterations) {
   std::vector<py::object> keep;
   mvpnp::Options o = MakeOptions(weighting, init, reject_ratio, loss, loss_scale, initial_pose, max_iterations,
                                  mvpnp::Naming::kStereo, &keep);
@@ -218,15 +246,16 @@ py::tuple SolveStereo(py::handle object_points, py::handle left_points, py::hand
     views[1].valid = reinterpret_cast<const std::uint8_t*>(m.data());
     keep.push_back(m);
   }
-  return ToTuple(Run(X.data(), n, views, o));
+  return py::cast(ToPython(Run(X.data(), n, views, o)));
 }
 
 // B stereo problems. object_points (B,N,3) or (N,3); points (B,N,2); K (3,3) or (B,3,3); baseline (B,);
 // covs (B,N,2,2) or None; valid (B,N) or None; initial_pose (B,4,4), (4,4) or None.
-py::tuple SolveStereoBatch(py::handle object_points, py::handle left_points, py::handle right_points, py::handle K,
-                           py::handle baseline, py::object left_cov, py::object right_cov, py::object left_valid,
-                           py::object right_valid, int weighting, int init, double reject_ratio, int loss,
-                           double loss_scale, py::object initial_pose, int max_iterations, int n_threads) {
+py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py::handle right_points,
+                            py::handle K, py::handle baseline, py::object left_cov, py::object right_cov,
+                            py::object left_valid, py::object right_valid, py::handle weighting, py::handle init,
+                            double reject_ratio, py::handle loss, double loss_scale, py::object initial_pose,
+                            int max_iterations, int n_threads) {
   std::vector<py::object> keep;
   mvpnp::Options o = MakeOptions(weighting, init, reject_ratio, loss, loss_scale, py::none(), max_iterations,
                                  mvpnp::Naming::kStereo, &keep);
@@ -304,12 +333,13 @@ py::tuple SolveStereoBatch(py::handle object_points, py::handle left_points, py:
       }
   }
   py::array_t<double> R({B, py::ssize_t(3), py::ssize_t(3)}), t({B, py::ssize_t(3)}), cost(B),
-      rms({B, py::ssize_t(2)});
+      rms({B, py::ssize_t(2)}), scores({B, py::ssize_t(2)});
   py::array_t<int> iterations(B);
   py::array_t<bool> converged(B), used({B, py::ssize_t(2)});
   double* Rp = R.mutable_data();
   double* tp = t.mutable_data();
   double* rp = rms.mutable_data();
+  double* sp = scores.mutable_data();
   bool* up = used.mutable_data();
   py::list err;
   const double nan = std::numeric_limits<double>::quiet_NaN();
@@ -323,13 +353,14 @@ py::tuple SolveStereoBatch(py::handle object_points, py::handle left_points, py:
     cost.mutable_data()[b] = ok ? r.cost : nan;
     for (int v = 0; v < 2; ++v) {
       rp[2 * b + v] = ok ? r.rms_px[v] : nan;
+      sp[2 * b + v] = ok ? r.view_scores[v] : nan;
       up[2 * b + v] = ok && r.views_used[v] != 0;
     }
     iterations.mutable_data()[b] = ok ? r.iterations : 0;
     converged.mutable_data()[b] = ok && r.converged;
     err.append(py::str(errors[b]));
   }
-  return py::make_tuple(R, t, cost, rms, iterations, converged, used, err);
+  return py::cast(PyBatchResult{R, t, cost, rms, iterations, converged, used, scores, err});
 }
 
 py::tuple ClassicPnP(py::handle object_points, py::handle points, py::handle K, bool four_point) {
@@ -375,6 +406,29 @@ PYBIND11_MODULE(_mvpnp, m) {
     }
   });
   m.def("version", &mvpnp::version);
+  m.attr("WEIGHTINGS") = Names(mvpnp::kWeightingNames);
+  m.attr("INITS") = Names(mvpnp::kInitNames);
+  m.attr("LOSSES") = Names(mvpnp::kLossNames);
+  py::class_<PyResult>(m, "Result", "One solve (fields as in mvpvnet.pnp.PnPResult).")
+      .def_readonly("R", &PyResult::R)
+      .def_readonly("t", &PyResult::t)
+      .def_readonly("cost", &PyResult::cost)
+      .def_readonly("rms_px", &PyResult::rms_px)
+      .def_readonly("iterations", &PyResult::iterations)
+      .def_readonly("converged", &PyResult::converged)
+      .def_readonly("views_used", &PyResult::views_used)
+      .def_readonly("view_scores", &PyResult::view_scores)
+      .def_readonly("init", &PyResult::init);
+  py::class_<PyBatchResult>(m, "BatchResult", "B stereo solves (fields as in mvpvnet.pnp.PnPBatchResult).")
+      .def_readonly("R", &PyBatchResult::R)
+      .def_readonly("t", &PyBatchResult::t)
+      .def_readonly("cost", &PyBatchResult::cost)
+      .def_readonly("rms_px", &PyBatchResult::rms_px)
+      .def_readonly("iterations", &PyBatchResult::iterations)
+      .def_readonly("converged", &PyBatchResult::converged)
+      .def_readonly("views_used", &PyBatchResult::views_used)
+      .def_readonly("view_scores", &PyBatchResult::view_scores)
+      .def_readonly("error", &PyBatchResult::error);
   m.def("solve", &SolveMulti);
   m.def("solve_stereo", &SolveStereo);
   m.def("solve_stereo_batch", &SolveStereoBatch);

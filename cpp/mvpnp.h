@@ -37,6 +37,26 @@ enum class Init : int {
 
 enum class Loss : int { kNone = 0, kHuber = 1, kCauchy = 2 };
 
+// The option names callers use (the Python API takes these strings), the one table of them. The
+// first entry of each is the default. Init::kAuto has no name: callers pass None for it.
+template <class E>
+struct EnumName {
+  const char* name;
+  E value;
+};
+inline constexpr EnumName<Weighting> kWeightingNames[] = {
+    {"mahalanobis", Weighting::kMahalanobis}, {"none", Weighting::kNone}, {"inverse_cov", Weighting::kInverseCov}};
+inline constexpr EnumName<Init> kInitNames[] = {{"lowest_variance", Init::kLowestVariance},
+                                                {"triangulate", Init::kTriangulate},
+                                                {"epnp", Init::kEpnp},
+                                                {"given", Init::kGiven}};
+inline constexpr EnumName<Loss> kLossNames[] = {{"none", Loss::kNone}, {"huber", Loss::kHuber}, {"cauchy", Loss::kCauchy}};
+
+// Parses an option name; throws InputError("<arg>: expected one of (...), got '<name>'").
+Weighting ParseWeighting(const std::string& name);
+Init ParseInit(const std::string& name);
+Loss ParseLoss(const std::string& name);
+
 // How argument names are spelled in error messages.
 enum class Naming : int {
   kMono = 0,    // points, cov, valid, K, initial_pose
@@ -81,6 +101,11 @@ struct Result {
   // of its camera.
   bool converged = false;
   std::vector<std::uint8_t> views_used;  // (V,) 1 where the view entered the solve
+  // (V,) the view's score for choosing the best view and rejecting the worst (px^2, lower = more
+  // certain): the sum of the covariance traces of its 4 lowest-variance valid keypoints (with k < 4
+  // valid keypoints: their sum * 4 / k); inf for a view without valid keypoints, NaN for every view
+  // when no covariances are given (no score exists then).
+  std::vector<double> view_scores;
   std::string init;                  // which initialisation ran
 };
 

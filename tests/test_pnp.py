@@ -158,7 +158,7 @@ def test_public_names_and_docs():
     for word in ("left_cov", "baseline", "px", "PnPResult"):
         assert word in doc
     assert set(mvpvnet.PnPResult._fields) == {"R", "t", "cost", "rms_px", "iterations", "converged",
-                                               "views_used", "init"}
+                                               "views_used", "init", "view_scores"}
 
 
 # ----------------------------------------------------------------------------- against the reference
@@ -253,6 +253,32 @@ def test_view_rejection_fires_exactly_past_the_ratio(ratio):
         # the worst view may also be the left one
         res2 = solve_stereo_pnp(X, pts[1], pts[0], K, BASELINE, right_cov, left_cov, reject_ratio=ratio)
         assert list(res2.views_used) == [not rejected, True]
+
+
+def test_view_scores_are_the_rejection_scores():
+    # independent numpy score: sum of the 4 smallest covariance traces over the valid keypoints
+    rng = np.random.default_rng(21)
+    for _ in range(20):
+        X, R, t, pts, covs = make_problem(rng, RIGS[3], sigma_scale=rng.uniform(0.5, 4.0, 3))
+        valid = [rng.uniform(size=9) > 0.2 for _ in range(3)]
+        for v in valid:
+            v[:4] = True
+        res = solve_multiview_pnp(X, pts, K, RIGS[3], covs, valid=valid, reject_ratio=2.0)
+        want = np.array([np.sort(np.trace(c[m], axis1=1, axis2=2))[:4].sum() for c, m in zip(covs, valid)])
+        np.testing.assert_allclose(res.view_scores, want, rtol=1e-12)
+        worst = int(np.argmax(want))
+        assert res.views_used[worst] == (want[worst] <= 2.0 * want.min())
+        assert res.views_used.sum() >= 2
+    # fewer than 4 valid keypoints: the sum scaled to 4; none: inf
+    n = len(X)
+    lv = np.zeros(n, bool)
+    lv[:2] = True
+    res = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1], left_valid=lv)
+    tr = np.trace(covs[0][:2], axis1=1, axis2=2)
+    np.testing.assert_allclose(res.view_scores[0], tr.sum() * 2.0, rtol=1e-12)
+    res = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1], left_valid=np.zeros(n, bool))
+    assert res.view_scores[0] == math.inf and np.isfinite(res.view_scores[1])
+    assert np.isnan(solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE).view_scores).all()  # no covariances
 
 
 def test_rejection_keeps_the_only_solvable_view():
@@ -522,6 +548,7 @@ def test_batch_equals_loop(with_cov):
         np.testing.assert_allclose(out.rms_px[b], one.rms_px, rtol=1e-12)
         assert out.iterations[b] == one.iterations and out.converged[b] == one.converged
         assert list(out.views_used[b]) == list(one.views_used)
+        np.testing.assert_array_equal(out.view_scores[b], one.view_scores)
 
 
 def test_batch_shared_object_points_and_given_pose():

@@ -48,14 +48,10 @@ __all__ = [
     "LOSSES",
 ]
 
-WEIGHTINGS = ("mahalanobis", "none", "inverse_cov")
-INITS = ("lowest_variance", "triangulate", "epnp", "given")
-LOSSES = ("none", "huber", "cauchy")
-
-_WEIGHTING_CODE = {"none": 0, "mahalanobis": 1, "inverse_cov": 2}
-_INIT_CODE = {None: 0, "lowest_variance": 1, "triangulate": 2, "epnp": 3, "given": 4}
-_LOSS_CODE = {"none": 0, "huber": 1, "cauchy": 2}
-_NAMING_MONO, _NAMING_STEREO, _NAMING_MULTI = 0, 1, 2
+# The option names, from the one table in the C++ library (cpp/mvpnp.h); the first is the default.
+WEIGHTINGS = tuple(_mvpnp.WEIGHTINGS)
+INITS = tuple(_mvpnp.INITS)
+LOSSES = tuple(_mvpnp.LOSSES)
 _EYE4 = np.eye(4)
 _EYE4.setflags(write=False)
 
@@ -78,7 +74,11 @@ class PnPResult(NamedTuple):
     lies in front of its camera. views_used: (V,) bool, False
     for a view rejected by the variance test or without valid keypoints. init: the initialisation
     that ran ("lowest_variance", "triangulate", "epnp" or "given"; "epnp" also when the 4-point
-    lowest-variance set was degenerate).
+    lowest-variance set was degenerate). view_scores: (V,) float, px^2, the score by which the
+    solver picks the best view and rejects the worst (lower = more certain): the sum of the
+    covariance traces of the view's 4 lowest-variance valid keypoints (with k < 4 valid keypoints,
+    that sum times 4 / k); inf for a view without valid keypoints; NaN for every view when no
+    covariances were given (there is no score then).
     """
 
     R: np.ndarray
@@ -89,13 +89,14 @@ class PnPResult(NamedTuple):
     converged: bool
     views_used: np.ndarray
     init: str
+    view_scores: np.ndarray
 
 
 class PnPBatchResult(NamedTuple):
     """Stacked results of B stereo problems (see PnPResult for the meaning of each field).
 
     R (B, 3, 3), t (B, 3), cost (B,), rms_px (B, 2), iterations (B,), converged (B,) bool,
-    views_used (B, 2) bool, error (B,) str: empty where the problem was solved, else the message a
+    views_used (B, 2) bool, view_scores (B, 2), error (B,) str: empty where the problem was solved, else the message a
     single solve would have raised (the row's numbers are then NaN / False / 0). One bad problem
     never stops the batch.
     """
@@ -108,23 +109,17 @@ class PnPBatchResult(NamedTuple):
     converged: np.ndarray
     views_used: np.ndarray
     error: np.ndarray
+    view_scores: np.ndarray
 
 
-def _codes(weighting, init, loss, initial_pose):
-    w = _WEIGHTING_CODE.get(weighting) if isinstance(weighting, str) else None
-    if w is None:
-        raise ValueError(f"weighting: expected one of {WEIGHTINGS}, got {weighting!r}")
-    if init is not None and not isinstance(init, str):
-        raise ValueError(f"init: expected None or one of {INITS}, got {init!r}")
-    i = _INIT_CODE.get(init)
-    if i is None:
-        raise ValueError(f"init: expected None or one of {INITS}, got {init!r}")
-    if initial_pose is not None and init not in (None, "given"):
+def _check_pose_init(init, initial_pose):
+    # The names themselves are checked in C++ against its table; this pairing is checked here.
+    if initial_pose is not None and isinstance(init, str) and init in INITS and init != "given":
         raise ValueError(f"initial_pose: only used with init='given' or init=None, not init={init!r}")
-    lo = _LOSS_CODE.get(loss) if isinstance(loss, str) else None
-    if lo is None:
-        raise ValueError(f"loss: expected one of {LOSSES}, got {loss!r}")
-    return w, i, lo
+
+
+def _result(r) -> PnPResult:
+    return PnPResult(r.R, r.t, r.cost, r.rms_px, r.iterations, r.converged, r.views_used, r.init, r.view_scores)
 
 
 def _number(x, name: str, kind=float):
@@ -221,7 +216,7 @@ def solve_multiview_pnp(
         non-symmetric or non-positive-definite covariance, mismatched shapes, bad options, a
         degenerate keypoint configuration, no usable view.
     """
-    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    _check_pose_init(init, initial_pose)
     if not isinstance(points, (list, tuple)):
         raise ValueError("points: expected a list of (N, 2) arrays, one per view")
     if not isinstance(T_cam_ref, (list, tuple)):
@@ -230,10 +225,10 @@ def solve_multiview_pnp(
     out = _mvpnp.solve(
         object_points, list(points), Ks, list(T_cam_ref),
         None if cov is None else list(cov), None if valid is None else list(valid),
-        w, i, _number(reject_ratio, "reject_ratio"), lo, _number(loss_scale_px, "loss_scale_px"),
-        _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), _NAMING_MULTI,
+        weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
+        _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), False,
     )
-    return PnPResult._make(out)
+    return _result(out)
 
 
 def solve_stereo_pnp(
@@ -278,14 +273,14 @@ def solve_stereo_pnp(
         >>> res = solve_stereo_pnp(X, uv_left, uv_right, K, 0.12, cov_left, cov_right)
         >>> res.R, res.t, res.rms_px, res.converged
     """
-    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    _check_pose_init(init, initial_pose)
     out = _mvpnp.solve_stereo(
         object_points, left_points, right_points, K, _number(baseline, "baseline"),
         left_cov, right_cov, left_valid, right_valid,
-        w, i, _number(reject_ratio, "reject_ratio"), lo, _number(loss_scale_px, "loss_scale_px"),
+        weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
         _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int),
     )
-    return PnPResult._make(out)
+    return _result(out)
 
 
 def solve_pnp(
@@ -319,14 +314,14 @@ def solve_pnp(
     Raises:
         ValueError naming the argument (``points``, ``cov``, ``K``, ...).
     """
-    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    _check_pose_init(init, initial_pose)
     out = _mvpnp.solve(
         object_points, [points], [K], [_EYE4], None if cov is None else [cov],
         None if valid is None else [valid],
-        w, i, 3.0, lo, _number(loss_scale_px, "loss_scale_px"),
-        _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), _NAMING_MONO,
+        weighting, init, 3.0, loss, _number(loss_scale_px, "loss_scale_px"),
+        _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), True,
     )
-    return PnPResult._make(out)
+    return _result(out)
 
 
 def solve_stereo_pnp_batch(
@@ -369,7 +364,7 @@ def solve_stereo_pnp_batch(
     Raises:
         ValueError for arguments that concern the whole batch (array shapes, options).
     """
-    w, i, lo = _codes(weighting, init, loss, initial_pose)
+    _check_pose_init(init, initial_pose)
     left = np.asarray(left_points, np.float64)
     if left.ndim != 3 or left.shape[2] != 2:
         raise ValueError(f"left_points: expected shape (B, N, 2), got {left.shape}")
@@ -393,11 +388,11 @@ def solve_stereo_pnp_batch(
     n_threads = _number(n_threads, "n_threads", int)
     out = _mvpnp.solve_stereo_batch(
         object_points, left, right_points, K, base, left_cov, right_cov, left_valid, right_valid,
-        w, i, _number(reject_ratio, "reject_ratio"), lo, _number(loss_scale_px, "loss_scale_px"),
+        weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
         T0, _number(max_iterations, "max_iterations", int), n_threads,
     )
-    R, t, cost, rms, iters, conv, used, err = out
-    return PnPBatchResult(R, t, cost, rms, iters, conv, used, np.array(err, dtype=str))
+    return PnPBatchResult(out.R, out.t, out.cost, out.rms_px, out.iterations, out.converged, out.views_used,
+                          np.array(out.error, dtype=str), out.view_scores)
 
 
 def epnp(object_points, points, K) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,250 @@
+#include "solver.h"
+
+#include <ceres/ceres.h>
+#include <ceres/rotation.h>
+#include <ceres/tiny_solver.h>
+#include <glog/logging.h>
+
+#include <cmath>
+#include <limits>
+#include <memory>
+#include <string>
+
+#include "init.h"
+#include "residuals.h"
+
+namespace mvpnp {
+
+int version() { return 2; }
+
+namespace detail {
+namespace {
+
+constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
+
+using PoseSolver = ceres::TinySolver<PoseResiduals>;
+using ReprojectionCost = ceres::AutoDiffCostFunction<ReprojectionResidual, 2, 3, 3>;
+
+// Per-thread pool of observations and their cost functions, reused across solves.
+struct Slot {
+  Observation obs;
+  ReprojectionCost cost;
+  Slot() : cost(new ReprojectionResidual{&obs}) {}
+};
+
+struct ThreadResources {
+  std::vector<std::unique_ptr<Slot>> slots;
+  std::vector<LmObs> lm_obs;
+  std::vector<LmView> lm_views;
+  std::vector<double> lm_residuals;
+  PoseSolver pose_solver;  // keeps its buffers between solves of the same size
+  std::unique_ptr<ceres::Context> context{ceres::Context::Create()};
+  Slot* Get(size_t i) {
+    while (slots.size() <= i) slots.emplace_back(new Slot());
+    return slots[i].get();
+  }
+};
+
+ThreadResources& Resources() {
+  thread_local ThreadResources r;
+  return r;
+}
+
+void QuietGlog() {
+  static const bool once = [] {
+    if (FLAGS_minloglevel < google::GLOG_ERROR) FLAGS_minloglevel = google::GLOG_ERROR;
+    return true;
+  }();
+  (void)once;
+}
+
+}  // namespace
+
+std::vector<View> SelectViews(const double* X, int n, const std::vector<ViewData>& data, bool has_cov,
+                              const Options& o) {
+  const int V = static_cast<int>(data.size());
+  std::vector<View> views;
+  views.reserve(V);
+  for (int v = 0; v < V; ++v) views.push_back(MakeView(data[v], v, n, has_cov, o));
+
+  // The best view is the one the initialisation solves alone, so only a view with >= 4 usable
+  // keypoints can be it; otherwise rejection could leave fewer than 4 observations.
+  int best = -1, worst = -1;
+  for (int v = 0; v < V; ++v) {
+    if (!std::isfinite(views[v].score)) continue;
+    if (views[v].valid_idx.size() >= 4 && (best < 0 || views[v].score < views[best].score)) best = v;
+    if (worst < 0 || views[v].score > views[worst].score) worst = v;
+  }
+  if (best >= 0 && worst != best && views[worst].score > o.reject_ratio * views[best].score)
+    views[worst].rejected = true;
+
+  int n_obs = 0;
+  for (const auto& view : views)
+    if (!view.rejected) n_obs += static_cast<int>(view.valid_idx.size());
+  if (n_obs < 4)
+    Fail(AllPointsName(o.naming), std::to_string(n_obs) +
+                                      " usable keypoint observations (valid, in views not rejected), at least 4 needed");
+  return views;
+}
+
+Minimum MinimiseLeastSquares(const double* X, const std::vector<View>& views, const Options& o, double pose[6]) {
+  ThreadResources& tr = Resources();
+  tr.lm_obs.clear();
+  tr.lm_views.clear();
+  for (const View& view : views) {
+    if (view.rejected || view.valid_idx.empty()) continue;
+    LmView lv;
+    lv.R = view.R;
+    lv.t = view.t;
+    lv.identity = view.R == Matrix3d::Identity();
+    lv.K[0] = view.K(0, 0);
+    lv.K[1] = view.K(0, 1);
+    lv.K[2] = view.K(0, 2);
+    lv.K[3] = view.K(1, 1);
+    lv.K[4] = view.K(1, 2);
+    lv.begin = static_cast<int>(tr.lm_obs.size());
+    for (size_t j = 0; j < view.valid_idx.size(); ++j) {
+      LmObs ob;
+      FillPointAndWeight(X, view, j, &ob);
+      tr.lm_obs.push_back(ob);
+    }
+    lv.end = static_cast<int>(tr.lm_obs.size());
+    tr.lm_views.push_back(lv);
+  }
+  const PoseResiduals f{tr.lm_obs.data(), tr.lm_views.data(), static_cast<int>(tr.lm_views.size()),
+                        static_cast<int>(tr.lm_obs.size())};
+  Minimum m;
+  // TinySolver does not check its start: a start that cannot be evaluated is reported here.
+  tr.lm_residuals.resize(f.NumResiduals());
+  if (!f(pose, tr.lm_residuals.data(), nullptr)) {
+    m.cost = kNaN;
+    return m;
+  }
+  PoseSolver& solver = tr.pose_solver;
+  // Its loop runs from iteration 1 while iteration < max_num_iterations: + 1 allows
+  // max_iterations LM steps, as Ceres' max_num_iterations does on the robust path.
+  solver.options.max_num_iterations = o.max_iterations + 1;
+  solver.options.gradient_tolerance = kTinyGradientTolerance;
+  solver.options.parameter_tolerance = kTinyParameterTolerance;
+  solver.options.function_tolerance = kTinyFunctionTolerance;
+  Eigen::Map<PoseSolver::Parameters> x(pose);
+  PoseSolver::Parameters xv = x;
+  const PoseSolver::Summary& summary = solver.Solve(f, &xv);
+  x = xv;
+  m.cost = summary.final_cost;
+  // LM steps tried, accepted or not; at the limit TinySolver's counter has run one past.
+  m.iterations = summary.status == PoseSolver::HIT_MAX_ITERATIONS ? summary.iterations - 1 : summary.iterations;
+  m.converged = summary.status != PoseSolver::HIT_MAX_ITERATIONS;
+  return m;
+}
+
+Minimum MinimiseRobust(const double* X, const std::vector<View>& views, const Options& o, double pose[6]) {
+  // A ceres::Problem with one residual block (and loss) per usable (view, keypoint).
+  ThreadResources& tr = Resources();
+  ceres::Problem::Options popts;
+  popts.cost_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
+  popts.loss_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
+  popts.disable_all_safety_checks = true;
+  popts.context = tr.context.get();
+  ceres::Problem problem(popts);
+  std::unique_ptr<ceres::LossFunction> loss;
+  if (o.loss == Loss::kHuber) loss.reset(new ceres::HuberLoss(o.loss_scale));
+  if (o.loss == Loss::kCauchy) loss.reset(new ceres::CauchyLoss(o.loss_scale));
+  size_t k = 0;
+  for (const View& view : views) {
+    if (view.rejected) continue;
+    const bool identity = view.R == Matrix3d::Identity() && view.t.isZero(0.0);
+    for (size_t j = 0; j < view.valid_idx.size(); ++j) {
+      Slot* s = tr.Get(k++);
+      Observation& ob = s->obs;
+      FillPointAndWeight(X, view, j, &ob);
+      for (int r = 0; r < 3; ++r) {
+        for (int c = 0; c < 3; ++c) ob.Rv[3 * r + c] = view.R(r, c);
+        ob.tv[r] = view.t(r);
+      }
+      ob.K[0] = view.K(0, 0);
+      ob.K[1] = view.K(0, 1);
+      ob.K[2] = view.K(0, 2);
+      ob.K[3] = view.K(1, 1);
+      ob.K[4] = view.K(1, 2);
+      ob.identity_view = identity;
+      problem.AddResidualBlock(&s->cost, loss.get(), pose, pose + 3);
+    }
+  }
+  ceres::Solver::Options so;
+  so.linear_solver_type = ceres::DENSE_NORMAL_CHOLESKY;
+  so.dense_linear_algebra_library_type = ceres::EIGEN;
+  so.num_threads = 1;
+  so.max_num_iterations = o.max_iterations;
+  so.function_tolerance = 1e-10;
+  so.parameter_tolerance = 1e-10;
+  so.gradient_tolerance = 1e-12;
+  so.logging_type = ceres::SILENT;
+  so.minimizer_progress_to_stdout = false;
+  ceres::Solver::Summary summary;
+  ceres::Solve(so, &problem, &summary);
+  Minimum m;
+  // Ceres reports -1 when the start cannot be evaluated (a point behind its camera): NaN, as above.
+  m.cost = summary.final_cost < 0.0 ? kNaN : summary.final_cost;
+  m.iterations = summary.num_successful_steps + summary.num_unsuccessful_steps;
+  m.converged = summary.termination_type == ceres::CONVERGENCE;
+  return m;
+}
+
+Result Finish(const double* X, const std::vector<View>& views, bool has_cov, const double pose[6],
+              const Minimum& m) {
+  Result res;
+  const int V = static_cast<int>(views.size());
+  ceres::AngleAxisToRotationMatrix(pose, res.R.data());
+  res.t = Vector3d(pose[3], pose[4], pose[5]);
+  res.cost = m.cost;
+  res.iterations = m.iterations;
+  bool in_front = true;
+  res.rms_px.assign(V, kNaN);
+  res.views_used.assign(V, 0);
+  res.view_scores.assign(V, kNaN);
+  for (int v = 0; v < V; ++v) {
+    const View& view = views[v];
+    res.views_used[v] = !view.rejected && !view.valid_idx.empty();
+    if (has_cov) res.view_scores[v] = view.score;
+    double se = 0.0;
+    for (int i : view.valid_idx) {
+      const Vector3d q = view.R * (res.R * Vector3d(X[3 * i], X[3 * i + 1], X[3 * i + 2]) + res.t) + view.t;
+      if (!(q(2) > kMinDepth) && res.views_used[v]) in_front = false;
+      const Vector3d h = view.K * (q / q(2));
+      se += (h.head<2>() - Vector2d(view.points[2 * i], view.points[2 * i + 1])).squaredNorm();
+    }
+    if (!view.valid_idx.empty()) res.rms_px[v] = std::sqrt(se / view.valid_idx.size());
+  }
+  res.converged = m.converged && in_front && res.R.allFinite() && res.t.allFinite() && std::isfinite(res.cost);
+  return res;
+}
+
+}  // namespace detail
+
+Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Options& o) {
+  using namespace detail;
+  QuietGlog();
+  CheckOptions(o);
+  if (data.empty()) Fail(AllPointsName(o.naming), "at least one view is needed");
+  CheckObjectPoints(X, n);
+  const bool has_cov = data[0].cov != nullptr;
+  const std::vector<View> views = SelectViews(X, n, data, has_cov, o);
+
+  Matrix3d R0;
+  Vector3d t0;
+  const std::string init = Initialise(X, n, views, data, has_cov, o, &R0, &t0);
+
+  double pose[6];
+  ceres::RotationMatrixToAngleAxis(R0.data(), pose);  // Eigen storage is column-major, as Ceres expects
+  pose[3] = t0(0);
+  pose[4] = t0(1);
+  pose[5] = t0(2);
+  const Minimum m = o.loss == Loss::kNone ? MinimiseLeastSquares(X, views, o, pose) : MinimiseRobust(X, views, o, pose);
+
+  Result res = Finish(X, views, has_cov, pose, m);
+  res.init = init;
+  return res;
+}
+
+}  // namespace mvpnp

@@ -1,0 +1,33 @@
+// mvpnp::Solve in stages: select and reject views, initialise, minimise (without a robust loss by
+// ceres::TinySolver, with one by ceres::Solve), finish (pose, per-view errors, convergence).
+#pragma once
+
+#include <vector>
+
+#include "validate.h"
+
+namespace mvpnp {
+namespace detail {
+
+// Validates the views and rejects the worst one when its score > reject_ratio * the best view's
+// (thesis 3.1.1). Throws when fewer than 4 observations remain.
+std::vector<View> SelectViews(const double* X, int n, const std::vector<ViewData>& data, bool has_cov,
+                              const Options& o);
+
+// What a minimiser reports. cost is NaN when the start cannot be evaluated.
+struct Minimum {
+  double cost = 0.0;
+  int iterations = 0;
+  bool converged = false;  // stopped on a convergence test, not on the iteration limit
+};
+
+// Minimise over pose = (angle-axis, t), in place, from its current value.
+Minimum MinimiseLeastSquares(const double* X, const std::vector<View>& views, const Options& o, double pose[6]);
+Minimum MinimiseRobust(const double* X, const std::vector<View>& views, const Options& o, double pose[6]);
+
+// The result: pose from the parameters, per-view RMS and scores, views used, convergence.
+Result Finish(const double* X, const std::vector<View>& views, bool has_cov, const double pose[6],
+              const Minimum& m);
+
+}  // namespace detail
+}  // namespace mvpnp
