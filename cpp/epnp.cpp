@@ -90,6 +90,7 @@ struct EpnpSolver {
     if (pcs[0](2) < 0.0)
       for (auto& p : pcs) p = -p;
     Kabsch(pws, pcs, R, t);
+    RefitTranslation(*R, t);
     double err = 0.0;
     for (int i = 0; i < n; ++i) {
       const Vector3d q = *R * pws[i] + *t;
@@ -97,6 +98,24 @@ struct EpnpSolver {
       err += std::hypot(us[i](0) - ue, us[i](1) - ve);
     }
     return err / n;
+  }
+
+  // t given R by linear least squares on the projection equations (x_n (R p + t)_z = (R p + t)_x,
+  // same for y). Kabsch's t inherits any error in the scale of the betas, which planar scenes (a
+  // degenerate control point, a larger null space of M) produce while R stays exact.
+  void RefitTranslation(const Matrix3d& R, Vector3d* t) const {
+    Matrix3d AtA = Matrix3d::Zero();
+    Vector3d Atb = Vector3d::Zero();
+    for (int i = 0; i < n; ++i) {
+      const Vector3d q = R * pws[i];
+      const double xn = us[i](0) / fu, yn = us[i](1) / fv;
+      const Vector3d a0(1.0, 0.0, -xn), a1(0.0, 1.0, -yn);
+      AtA.noalias() += a0 * a0.transpose() + a1 * a1.transpose();
+      Atb += a0 * (xn * q(2) - q(0)) + a1 * (yn * q(2) - q(1));
+    }
+    const Eigen::LDLT<Matrix3d> ldlt(AtA);
+    const Vector3d tr = ldlt.solve(Atb);
+    if (ldlt.info() == Eigen::Success && tr.allFinite() && tr(2) > 0.0) *t = tr;
   }
 
   static void GaussNewton(const Eigen::Matrix<double, 6, 10>& L, const Eigen::Matrix<double, 6, 1>& rho,
