@@ -35,6 +35,6 @@ endif()
 
 if(MVPNP_BUILD_TESTS)
   add_executable(test_solvers cpp/tests/test_solvers.cpp)
-  target_link_libraries(test_solvers PRIVATE mvpnp)
+  target_link_libraries(test_solvers PRIVATE mvpnp_minimal)
   target_compile_options(test_solvers PRIVATE -O2)
 endif()
