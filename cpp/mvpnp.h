@@ -93,12 +93,10 @@ struct Result {
   double cost = 0.0;                 // final cost: 0.5 * sum_i rho(|r_i|^2), r weighted; NaN if the
                                      // start pose puts a used point behind its camera
   std::vector<double> rms_px;        // (V,) plain pixel RMS over each view's valid keypoints
-  // Without a robust loss (ceres::TinySolver): LM steps tried, accepted or rejected. With one
-  // (ceres::Solve): successful + unsuccessful steps as Ceres counts them, the start included.
+  // Levenberg-Marquardt steps tried (ceres::TinySolver), accepted or rejected.
   int iterations = 0;
-  // The minimiser stopped on a convergence test (TinySolver: gradient, relative step, cost or cost
-  // change too small, not HIT_MAX_ITERATIONS; Ceres: CONVERGENCE) and every used point lies in front
-  // of its camera.
+  // The minimiser stopped on a convergence test (gradient, relative step, cost or cost change too
+  // small, not HIT_MAX_ITERATIONS) and every used point lies in front of its camera.
   bool converged = false;
   std::vector<std::uint8_t> views_used;  // (V,) 1 where the view entered the solve
   // (V,) the view's score for choosing the best view and rejecting the worst (px^2, lower = more

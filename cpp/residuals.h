@@ -1,6 +1,6 @@
-// The two residuals of the pose (angle-axis aa, translation t in the reference frame): the
-// templated one for ceres::Problem (robust loss) and the analytic one for ceres::TinySolver.
-// Both compute r = W (pi(K_v (R_v (R(aa) X + t) + t_v)) - uv) for one (view, keypoint).
+// The residuals of the pose (angle-axis aa, translation t in the reference frame) for
+// ceres::TinySolver: r = W (pi(K_v (R_v (R(aa) X + t) + t_v)) - uv) per (view, keypoint), with an
+// analytic Jacobian, and the robust loss folded into both.
 #pragma once
 
 #include <ceres/jet.h>
@@ -8,6 +8,7 @@
 
 #include <Eigen/Core>
 #include <algorithm>
+#include <cmath>
 #include <limits>
 
 #include "validate.h"
@@ -15,51 +16,67 @@
 namespace mvpnp {
 namespace detail {
 
-struct Observation {
-  double X[3];   // model point, m
-  double uv[2];  // observed, px
-  double W[4];   // residual weight, row-major 2x2: r_weighted = W r
-  double Rv[9];  // camera_v <- reference rotation, row-major
-  double tv[3];
-  double K[5];   // fx, skew, cx, fy, cy
-  bool identity_view;
-};
+// The problem is a 6-parameter least-squares problem. Building a ceres::Problem for it costs more
+// than solving it, so it is minimised by ceres::TinySolver, Ceres' dense Levenberg-Marquardt for
+// small problems (Jacobi scaling, 6x6 normal equations by LDLT; its buffers, kept per thread, are
+// reallocated only when the number of residuals changes), with the analytic Jacobian below.
+//
+// A robust loss rho(s), s = |r|^2, enters as the residual r' = f(s) r with f = sqrt(rho(s) / s):
+// then 0.5 |r'|^2 = 0.5 rho(s) exactly, so TinySolver's cost, step acceptance and stopping tests
+// see the robust objective itself, and its exact Jacobian J' = f J + 2 f'(s) r (r^T J) makes LM a
+// Gauss-Newton method on it (Ceres' Corrector instead rescales r and J so that only the gradient
+// matches, which needs a solver that evaluates rho separately).
+struct RobustLoss {
+  Loss kind = Loss::kNone;
+  double scale = 1.0;  // c: Huber rho = s (s <= c^2), 2 c sqrt(s) - c^2; Cauchy rho = c^2 log(1 + s / c^2)
 
-struct ReprojectionResidual {
-  const Observation* o;
-  template <typename T>
-  bool operator()(const T* aa, const T* t, T* res) const {
-    const T X[3] = {T(o->X[0]), T(o->X[1]), T(o->X[2])};
-    T p[3];
-    ceres::AngleAxisRotatePoint(aa, X, p);
-    p[0] += t[0];
-    p[1] += t[1];
-    p[2] += t[2];
-    T q[3];
-    if (o->identity_view) {
-      q[0] = p[0];
-      q[1] = p[1];
-      q[2] = p[2];
-    } else {
-      const double* Rv = o->Rv;
-      for (int r = 0; r < 3; ++r) q[r] = Rv[3 * r] * p[0] + Rv[3 * r + 1] * p[1] + Rv[3 * r + 2] * p[2] + o->tv[r];
+  // f(s) and f'(s); false where f = 1, f' = 0 (no change).
+  bool Factor(double s, double* f, double* df) const {
+    const double c2 = scale * scale;
+    if (kind == Loss::kHuber) {
+      if (s <= c2) return false;
+      const double is = 1.0 / s, irs = std::sqrt(is);  // 1 / s, 1 / sqrt(s)
+      const double g = 2.0 * scale * irs - c2 * is;   // f^2
+      *f = std::sqrt(g);
+      *df = (c2 * is * is - scale * irs * is) / (2.0 * *f);
+      return true;
     }
-    if (!(q[2] > T(kMinDepth))) return false;  // behind the camera: Ceres rejects the step
-    const T x = q[0] / q[2], y = q[1] / q[2];
-    const T r0 = o->K[0] * x + o->K[1] * y + o->K[2] - o->uv[0];
-    const T r1 = o->K[3] * y + o->K[4] - o->uv[1];
-    res[0] = o->W[0] * r0 + o->W[1] * r1;
-    res[1] = o->W[2] * r0 + o->W[3] * r1;
-    return true;
+    if (kind == Loss::kCauchy) {
+      const double u = s / c2;
+      double g, dg;  // g(u) = log1p(u) / u = f^2, and g'(u)
+      if (u < 1e-4) {  // series: the closed forms cancel catastrophically near 0
+        g = 1.0 + u * (-0.5 + u * (1.0 / 3.0 - 0.25 * u));
+        dg = -0.5 + u * (2.0 / 3.0 - 0.75 * u);
+      } else {
+        const double l = std::log1p(u);
+        g = l / u;
+        dg = (u / (1.0 + u) - l) / (u * u);
+      }
+      *f = std::sqrt(g);
+      *df = dg / (2.0 * *f * c2);
+      return true;
+    }
+    return false;
+  }
+
+  // r (2) -> f r; J (2 rows of 6, column stride m, or null) -> f J + 2 f' r (r^T J).
+  void Apply(double* r, double* J, int m) const {
+    double f, df;
+    if (!Factor(r[0] * r[0] + r[1] * r[1], &f, &df)) return;
+    if (J != nullptr) {
+      const double a0 = 2.0 * df * r[0], a1 = 2.0 * df * r[1];
+      for (int j = 0; j < 6; ++j) {
+        double* c = J + j * m;
+        const double rJ = r[0] * c[0] + r[1] * c[1];
+        c[0] = f * c[0] + a0 * rJ;
+        c[1] = f * c[1] + a1 * rJ;
+      }
+    }
+    r[0] *= f;
+    r[1] *= f;
   }
 };
 
-
-// Without a robust loss the problem is a plain 6-parameter least-squares problem. Building a
-// ceres::Problem for it costs more than solving it, so it is minimised by ceres::TinySolver, Ceres'
-// dense Levenberg-Marquardt for small problems (Jacobi scaling, 6x6 normal equations by LDLT; its
-// buffers, kept per thread, are reallocated only when the number of residuals changes), with the
-// analytic Jacobian below. The same parameters as the robust path: angle-axis, translation.
 struct LmObs {
   double X[3];   // model point, m
   double uv[2];  // observed, px
@@ -74,7 +91,8 @@ struct LmView {
   int begin, end;  // its observations
 };
 
-// TinySolver functor: residual 2k, 2k+1 = W_k r_k of observation k; jacobian column-major (2n x 6).
+// TinySolver functor: residual 2k, 2k+1 = W_k r_k of observation k (robustified by loss);
+// jacobian column-major (2n x 6).
 struct PoseResiduals {
   using Scalar = double;
   enum { NUM_RESIDUALS = Eigen::Dynamic, NUM_PARAMETERS = 6 };
@@ -82,12 +100,13 @@ struct PoseResiduals {
   const LmView* views;
   int n_views;
   int n_obs;
+  RobustLoss loss;
 
   int NumResiduals() const { return 2 * n_obs; }
 
   // False when a point is not in front of its camera. TinySolver ignores the return value of a
   // trial step's evaluation, so the residuals are then NaN: the step's cost change is NaN and
-  // TinySolver rejects it (as Ceres rejects a step whose residual evaluation fails).
+  // TinySolver rejects it.
   bool operator()(const double* x, double* residuals, double* jacobian) const {
     Matrix3d R, dR[3];
     if (jacobian != nullptr) {
@@ -128,7 +147,10 @@ struct PoseResiduals {
         const double r1 = K[3] * yn + (K[4] - o.uv[1]);
         residuals[2 * k] = o.W[0] * r0 + o.W[1] * r1;
         residuals[2 * k + 1] = o.W[2] * r0 + o.W[3] * r1;
-        if (jacobian == nullptr) continue;
+        if (jacobian == nullptr) {
+          loss.Apply(residuals + 2 * k, nullptr, m);
+          continue;
+        }
         // A = W dr/dq (2x3); J = A [dq/daa | dq/dt] (2x6) with dq/dt = R_v.
         const double d00 = K[0] * iz, d01 = K[1] * iz, d02 = -(K[0] * xn + K[1] * yn) * iz;
         const double d11 = K[3] * iz, d12 = -K[3] * yn * iz;
@@ -145,13 +167,14 @@ struct PoseResiduals {
               J[(3 + j) * m] = A[r][0] * view.R(0, j) + A[r][1] * view.R(1, j) + A[r][2] * view.R(2, j);
           }
         }
+        loss.Apply(residuals + 2 * k, jacobian + 2 * k, m);
       }
     }
     return true;
   }
 };
 
-// TinySolver's stopping tests (values as on the robust path): max |J_s^T f| with the Jacobi-scaled
+// TinySolver's stopping tests: max |J_s^T f| with the Jacobi-scaled
 // Jacobian J_s; |dx| <= tol * (|x| + tol); and |2 * cost change| < tol, which unlike Ceres'
 // function_tolerance is absolute (squared weighted px). Its default 1e-6 for the latter stops
 // noise-free solves at costs ~1e-12 and ~2e-7 deg of rotation; the function test is the one that ends

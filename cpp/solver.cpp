@@ -1,13 +1,10 @@
 #include "solver.h"
 
-#include <ceres/ceres.h>
 #include <ceres/rotation.h>
 #include <ceres/tiny_solver.h>
-#include <glog/logging.h>
 
 #include <cmath>
 #include <limits>
-#include <memory>
 #include <string>
 
 #include "init.h"
@@ -23,39 +20,18 @@ namespace {
 constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 
 using PoseSolver = ceres::TinySolver<PoseResiduals>;
-using ReprojectionCost = ceres::AutoDiffCostFunction<ReprojectionResidual, 2, 3, 3>;
 
-// Per-thread pool of observations and their cost functions, reused across solves.
-struct Slot {
-  Observation obs;
-  ReprojectionCost cost;
-  Slot() : cost(new ReprojectionResidual{&obs}) {}
-};
-
+// Per-thread buffers, reused across solves.
 struct ThreadResources {
-  std::vector<std::unique_ptr<Slot>> slots;
   std::vector<LmObs> lm_obs;
   std::vector<LmView> lm_views;
   std::vector<double> lm_residuals;
   PoseSolver pose_solver;  // keeps its buffers between solves of the same size
-  std::unique_ptr<ceres::Context> context{ceres::Context::Create()};
-  Slot* Get(size_t i) {
-    while (slots.size() <= i) slots.emplace_back(new Slot());
-    return slots[i].get();
-  }
 };
 
 ThreadResources& Resources() {
   thread_local ThreadResources r;
   return r;
-}
-
-void QuietGlog() {
-  static const bool once = [] {
-    if (FLAGS_minloglevel < google::GLOG_ERROR) FLAGS_minloglevel = google::GLOG_ERROR;
-    return true;
-  }();
-  (void)once;
 }
 
 }  // namespace
@@ -87,7 +63,7 @@ std::vector<View> SelectViews(const double* X, int n, const std::vector<ViewData
   return views;
 }
 
-Minimum MinimiseLeastSquares(const double* X, const std::vector<View>& views, const Options& o, double pose[6]) {
+Minimum Minimise(const double* X, const std::vector<View>& views, const Options& o, double pose[6]) {
   ThreadResources& tr = Resources();
   tr.lm_obs.clear();
   tr.lm_views.clear();
@@ -112,7 +88,7 @@ Minimum MinimiseLeastSquares(const double* X, const std::vector<View>& views, co
     tr.lm_views.push_back(lv);
   }
   const PoseResiduals f{tr.lm_obs.data(), tr.lm_views.data(), static_cast<int>(tr.lm_views.size()),
-                        static_cast<int>(tr.lm_obs.size())};
+                        static_cast<int>(tr.lm_obs.size()), RobustLoss{o.loss, o.loss_scale}};
   Minimum m;
   // TinySolver does not check its start: a start that cannot be evaluated is reported here.
   tr.lm_residuals.resize(f.NumResiduals());
@@ -122,7 +98,7 @@ Minimum MinimiseLeastSquares(const double* X, const std::vector<View>& views, co
   }
   PoseSolver& solver = tr.pose_solver;
   // Its loop runs from iteration 1 while iteration < max_num_iterations: + 1 allows
-  // max_iterations LM steps, as Ceres' max_num_iterations does on the robust path.
+  // max_iterations LM steps.
   solver.options.max_num_iterations = o.max_iterations + 1;
   solver.options.gradient_tolerance = kTinyGradientTolerance;
   solver.options.parameter_tolerance = kTinyParameterTolerance;
@@ -135,59 +111,6 @@ Minimum MinimiseLeastSquares(const double* X, const std::vector<View>& views, co
   // LM steps tried, accepted or not; at the limit TinySolver's counter has run one past.
   m.iterations = summary.status == PoseSolver::HIT_MAX_ITERATIONS ? summary.iterations - 1 : summary.iterations;
   m.converged = summary.status != PoseSolver::HIT_MAX_ITERATIONS;
-  return m;
-}
-
-Minimum MinimiseRobust(const double* X, const std::vector<View>& views, const Options& o, double pose[6]) {
-  // A ceres::Problem with one residual block (and loss) per usable (view, keypoint).
-  ThreadResources& tr = Resources();
-  ceres::Problem::Options popts;
-  popts.cost_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
-  popts.loss_function_ownership = ceres::DO_NOT_TAKE_OWNERSHIP;
-  popts.disable_all_safety_checks = true;
-  popts.context = tr.context.get();
-  ceres::Problem problem(popts);
-  std::unique_ptr<ceres::LossFunction> loss;
-  if (o.loss == Loss::kHuber) loss.reset(new ceres::HuberLoss(o.loss_scale));
-  if (o.loss == Loss::kCauchy) loss.reset(new ceres::CauchyLoss(o.loss_scale));
-  size_t k = 0;
-  for (const View& view : views) {
-    if (view.rejected) continue;
-    const bool identity = view.R == Matrix3d::Identity() && view.t.isZero(0.0);
-    for (size_t j = 0; j < view.valid_idx.size(); ++j) {
-      Slot* s = tr.Get(k++);
-      Observation& ob = s->obs;
-      FillPointAndWeight(X, view, j, &ob);
-      for (int r = 0; r < 3; ++r) {
-        for (int c = 0; c < 3; ++c) ob.Rv[3 * r + c] = view.R(r, c);
-        ob.tv[r] = view.t(r);
-      }
-      ob.K[0] = view.K(0, 0);
-      ob.K[1] = view.K(0, 1);
-      ob.K[2] = view.K(0, 2);
-      ob.K[3] = view.K(1, 1);
-      ob.K[4] = view.K(1, 2);
-      ob.identity_view = identity;
-      problem.AddResidualBlock(&s->cost, loss.get(), pose, pose + 3);
-    }
-  }
-  ceres::Solver::Options so;
-  so.linear_solver_type = ceres::DENSE_NORMAL_CHOLESKY;
-  so.dense_linear_algebra_library_type = ceres::EIGEN;
-  so.num_threads = 1;
-  so.max_num_iterations = o.max_iterations;
-  so.function_tolerance = 1e-10;
-  so.parameter_tolerance = 1e-10;
-  so.gradient_tolerance = 1e-12;
-  so.logging_type = ceres::SILENT;
-  so.minimizer_progress_to_stdout = false;
-  ceres::Solver::Summary summary;
-  ceres::Solve(so, &problem, &summary);
-  Minimum m;
-  // Ceres reports -1 when the start cannot be evaluated (a point behind its camera): NaN, as above.
-  m.cost = summary.final_cost < 0.0 ? kNaN : summary.final_cost;
-  m.iterations = summary.num_successful_steps + summary.num_unsuccessful_steps;
-  m.converged = summary.termination_type == ceres::CONVERGENCE;
   return m;
 }
 
@@ -224,7 +147,6 @@ Result Finish(const double* X, const std::vector<View>& views, bool has_cov, con
 
 Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Options& o) {
   using namespace detail;
-  QuietGlog();
   CheckOptions(o);
   if (data.empty()) Fail(AllPointsName(o.naming), "at least one view is needed");
   CheckObjectPoints(X, n);
@@ -240,7 +162,7 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
   pose[3] = t0(0);
   pose[4] = t0(1);
   pose[5] = t0(2);
-  const Minimum m = o.loss == Loss::kNone ? MinimiseLeastSquares(X, views, o, pose) : MinimiseRobust(X, views, o, pose);
+  const Minimum m = Minimise(X, views, o, pose);
 
   Result res = Finish(X, views, has_cov, pose, m);
   res.init = init;

@@ -1,5 +1,5 @@
-// mvpnp::Solve in stages: select and reject views, initialise, minimise (without a robust loss by
-// ceres::TinySolver, with one by ceres::Solve), finish (pose, per-view errors, convergence).
+// mvpnp::Solve in stages: select and reject views, initialise, minimise (ceres::TinySolver, the
+// robust loss folded into the residuals), finish (pose, per-view errors, convergence).
 #pragma once
 
 #include <vector>
@@ -21,9 +21,8 @@ struct Minimum {
   bool converged = false;  // stopped on a convergence test, not on the iteration limit
 };
 
-// Minimise over pose = (angle-axis, t), in place, from its current value.
-Minimum MinimiseLeastSquares(const double* X, const std::vector<View>& views, const Options& o, double pose[6]);
-Minimum MinimiseRobust(const double* X, const std::vector<View>& views, const Options& o, double pose[6]);
+// Minimises 0.5 sum rho(|W r|^2) over pose = (angle-axis, t), in place, from its current value.
+Minimum Minimise(const double* X, const std::vector<View>& views, const Options& o, double pose[6]);
 
 // The result: pose from the parameters, per-view RMS and scores, views used, convergence.
 Result Finish(const double* X, const std::vector<View>& views, bool has_cov, const double pose[6],

@@ -206,6 +206,29 @@ def test_robust_cost_equals_reference(loss):
     assert agree >= 49
 
 
+@pytest.mark.parametrize("loss,weighting,n_views", [("huber", "mahalanobis", 2), ("huber", "none", 3),
+                                                    ("huber", "mahalanobis", 3), ("cauchy", "mahalanobis", 2),
+                                                    ("cauchy", "none", 3), ("cauchy", "inverse_cov", 1)])
+def test_robust_with_outliers_reaches_the_reference(loss, weighting, n_views):
+    # two outliers per view. With Huber and 2 or 3 views the solver's own initialisation must reach
+    # the reference minimum; Cauchy (not convex in the residuals) and a single view (2 of 9
+    # keypoints 30 px off) have other local minima near a start that bad, so there both start
+    # from the truth. (A single view, or weighting="inverse_cov", is often too flat for 50 steps.)
+    rng = np.random.default_rng(31 + n_views)
+    rig = RIGS[n_views]
+    agree = 0
+    for _ in range(100):
+        X, R, t, pts, covs = make_problem(rng, rig)
+        for v in range(n_views):
+            pts[v][rng.choice(9, 2, replace=False)] += rng.uniform(-30.0, 30.0, (2, 2))
+        res = solve_multiview_pnp(X, pts, K, rig, covs, weighting=weighting, loss=loss, loss_scale_px=2.0,
+                                  reject_ratio=math.inf,
+                                  initial_pose=(R, t) if loss == "cauchy" else None)
+        ref, _ = reference_cost(X, pts, rig, covs, weighting, R, t, loss=loss, scale=2.0)
+        agree += res.converged and abs(res.cost - ref) <= 1e-6 * ref
+    assert agree >= 98
+
+
 def test_valid_mask_equals_dropping_points():
     rng = np.random.default_rng(5)
     X, R, t, pts, covs = make_problem(rng, RIGS[2], n=12)

@@ -17,11 +17,11 @@ Residual of keypoint i in view v: ``r = pi(K_v x_v) - x_vi`` (px). Weightings:
 - ``"none"`` (Eq. 3.1): plain pixel residuals;
 - ``"inverse_cov"``: ``Sigma^-1 r`` (squares the weights; the variant of some public code, for ablation).
 
-Without covariances every weighting is ``"none"``. The pose is refined by Levenberg-Marquardt: by
-``ceres::TinySolver`` with an analytic Jacobian without a robust loss (the default), by
-``ceres::Solve`` on a ``ceres::Problem`` with ``"huber"`` / ``"cauchy"``. The reported ``cost`` is the
-minimiser's final cost, ``0.5 * sum rho(|weighted r|^2)`` over the views used (rho = identity without
-a robust loss).
+Without covariances every weighting is ``"none"``. The pose is refined by Levenberg-Marquardt
+(``ceres::TinySolver``, analytic Jacobian); a robust loss ``"huber"`` / ``"cauchy"`` enters as the
+residual ``sqrt(rho(s) / s) r`` (s = |weighted r|^2), whose squared norm is rho(s). The reported
+``cost`` is the minimiser's final cost, ``0.5 * sum rho(|weighted r|^2)`` over the views used
+(rho = identity without a robust loss).
 """
 from __future__ import annotations
 
@@ -68,10 +68,9 @@ class PnPResult(NamedTuple):
     nothing; NaN when the starting pose puts a used keypoint behind its camera). rms_px: (V,)
     plain pixel RMS reprojection error of each view over its valid keypoints, rejected views
     included (NaN for a view without valid keypoints). iterations: Levenberg-Marquardt steps
-    tried, accepted or rejected (with a robust loss Ceres' count, which also counts the start).
-    converged: the minimiser stopped on a convergence test (TinySolver: gradient, step, cost or
-    cost change too small, not the iteration limit; Ceres: CONVERGENCE) and every used keypoint
-    lies in front of its camera. views_used: (V,) bool, False
+    tried, accepted or rejected. converged: the minimiser stopped on a convergence test
+    (gradient, step, cost or cost change too small, not the iteration limit) and every used
+    keypoint lies in front of its camera. views_used: (V,) bool, False
     for a view rejected by the variance test or without valid keypoints. init: the initialisation
     that ran ("lowest_variance", "triangulate", "epnp" or "given"; "epnp" also when the 4-point
     lowest-variance set was degenerate). view_scores: (V,) float, px^2, the score by which the
