@@ -7,6 +7,12 @@ over all problems, wall clock and CPU time (all threads of the process; on a sha
 time is the steadier figure); accuracy is the median rotation (deg) / translation (mm) error to the
 truth.
 
+The scaling table runs the 1-thread batch alone, on 2 threads, and as 2 single-thread processes
+side by side on the same problems: if the processes scale and the threads do not, the cause is in
+the solver; if neither scales, the machine (shared or hyper-threaded cores) is the cause.
+
+Every table is headed by the CPU model, its bf16 / AMX flags, the cores and the load average.
+
 Usage: python benchmarks/bench_pnp.py [n_problems=2000] [repeats=5]
 """
 import os
@@ -14,6 +20,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # numpy's BLAS threads would spin on shared cores
 
 import math  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
@@ -24,6 +31,33 @@ from mvpvnet.pnp import epnp, solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batc
 K = np.array([[675.6, 0.0, 640.0], [0.0, 675.6, 360.0], [0.0, 0.0, 1.0]])
 BASELINE = 0.12
 N_KEYPOINTS = 9
+
+GOAL_STEREO_WEIGHTED_US = 20.0
+GOAL_HUBER_STEREO_US = 15.0
+GOAL_BATCH_SPEEDUP = 1.8  # 2 threads over 1, on 2 free cores
+
+
+def machine_line():
+    """CPU model, bf16 / AMX flags, cores and load average, from /proc."""
+    model, flags = "unknown CPU", set()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, val = line.partition(":")
+                key = key.strip()
+                if key == "model name" and model == "unknown CPU":
+                    model = val.strip()
+                elif key == "flags" and not flags:
+                    flags = set(val.split())
+    except OSError:
+        pass
+    bf16 = ", ".join(f"{f} {'yes' if f in flags else 'no'}" for f in ("avx512_bf16", "amx_bf16"))
+    try:
+        with open("/proc/loadavg") as f:
+            load = " ".join(f.read().split()[:3])
+    except OSError:
+        load = "n/a"
+    return f"CPU: {model}; {bf16}; cores: {os.cpu_count()}; load average (1/5/15 min): {load}"
 
 
 def random_rotation(rng):
@@ -84,6 +118,84 @@ def timed(fn, repeats, count):
     return (float(np.median(times)), float(np.median(cpu))), out
 
 
+def batch_worker(n_problems, repeats):
+    """One process of the side-by-side run: waits for 'go' on stdin, prints us per solve (1 thread)."""
+    X, _, _, pts, cov = make_problems(n_problems)
+    solve_stereo_pnp_batch(X, pts[0], pts[1], K, BASELINE, cov[0], cov[1], n_threads=1)  # warm up
+    print("ready", flush=True)
+    sys.stdin.readline()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        solve_stereo_pnp_batch(X, pts[0], pts[1], K, BASELINE, cov[0], cov[1], n_threads=1)
+        times.append((time.perf_counter() - t0) / n_problems * 1e6)
+    print(f"{float(np.median(times))}", flush=True)
+
+
+def spin_worker(n):
+    """Control without the solver: a pure-Python loop; prints its wall time in s after 'go'."""
+    print("ready", flush=True)
+    sys.stdin.readline()
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(n):
+        x += i
+    print(f"{time.perf_counter() - t0}", flush=True)
+
+
+def together(args, n_proc):
+    """Starts n_proc copies of this script with args, releases them at once, returns their outputs."""
+    cmd = [sys.executable, os.path.abspath(__file__), *map(str, args)]
+    procs = [subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True) for _ in range(n_proc)]
+    for p in procs:
+        assert p.stdout.readline().strip() == "ready"
+    for p in procs:
+        p.stdin.write("go\n")
+        p.stdin.flush()
+    out = [float(p.stdout.readline()) for p in procs]
+    for p in procs:
+        p.wait()
+    return out
+
+
+def scaling_table(X, pts, cov, repeats):
+    B = len(X)
+    rows = []  # (name, 1-worker value, 2-worker value, unit) with value = time per unit of work
+
+    def run(nt, weighted):
+        def f():
+            r = solve_stereo_pnp_batch(X, pts[0], pts[1], K, BASELINE, cov[0] if weighted else None,
+                                       cov[1] if weighted else None, n_threads=nt)
+            return r.R, r.t
+        return f
+
+    for label, weighted in (("weighted", True), ("unweighted", False)):
+        # interleaved, so that a change in the machine's load hits both alike
+        one, two = [], []
+        for _ in range(repeats):
+            one.append(timed(run(1, weighted), 1, B)[0])
+            two.append(timed(run(2, weighted), 1, B)[0])
+        (w1, c1), (w2, c2) = np.median(one, 0), np.median(two, 0)
+        rows.append((f"stereo {label}, batch, 2 threads vs 1 (CPU us / solve {c1:.2f} vs {c2:.2f})", w1, w2))
+    alone = np.median([together(["--batch-worker", B, repeats], 1)[0] for _ in range(3)])
+    both = [together(["--batch-worker", B, repeats], 2) for _ in range(3)]
+    both = np.median([1.0 / sum(1.0 / x for x in b) for b in both])  # us per solve of the pair together
+    rows.append(("stereo weighted, 2 single-thread processes side by side", alone, both))
+    spin_n = 5_000_000
+    s_alone = np.median([together(["--spin-worker", spin_n], 1)[0] for _ in range(3)])
+    s_both = np.median([max(together(["--spin-worker", spin_n], 2)) / 2 for _ in range(3)])
+    rows.append(("control: pure-Python loop, 2 processes side by side (s per loop)", s_alone, s_both))
+    print(f"\n{machine_line()}")
+    print(f"Batch scaling: {B} problems, median of {repeats} interleaved runs; speedup = (time per solve, 1 worker) / "
+          f"(time per solve, 2 workers together); goal >= {GOAL_BATCH_SPEEDUP} on 2 free cores\n")
+    print("| run | 1 worker | 2 workers (aggregate) | speedup | goal |")
+    print("| --- | ---: | ---: | ---: | ---: |")
+    for name, one, two in rows:
+        print(f"| {name} | {one:.2f} | {two:.2f} | {one / two:.2f} | >= {GOAL_BATCH_SPEEDUP} |")
+    print("\nThe control runs no solver: where it does not scale either, the second core is busy with other "
+          "work (see the load average) and no batch can scale there.")
+
+
 def main(n_problems=2000, repeats=5):
     import cv2
 
@@ -91,7 +203,7 @@ def main(n_problems=2000, repeats=5):
     L, Rr = pts
     CL, CR = cov
     B = n_problems
-    rows = []  # (name, us, R, t, n_problems_timed, note)
+    rows = []  # (name, (us, cpu us), (R, t), n_problems_timed, note, goal us or None)
 
     def loop(fn):
         def run():
@@ -106,29 +218,33 @@ def main(n_problems=2000, repeats=5):
 
     rows.append(("ours stereo weighted (Eq. 3.2)",
                  *timed(loop(lambda b: ours(solve_stereo_pnp(X[b], L[b], Rr[b], K, BASELINE, CL[b], CR[b]))),
-                        repeats, B), B, "single calls"))
+                        repeats, B), B, "single calls", GOAL_STEREO_WEIGHTED_US))
+    rows.append(("ours stereo weighted, Huber",
+                 *timed(loop(lambda b: ours(solve_stereo_pnp(X[b], L[b], Rr[b], K, BASELINE, CL[b], CR[b],
+                                                             loss="huber"))), repeats, B), B, "single calls",
+                 GOAL_HUBER_STEREO_US))
+    rows.append(("ours stereo weighted, Cauchy",
+                 *timed(loop(lambda b: ours(solve_stereo_pnp(X[b], L[b], Rr[b], K, BASELINE, CL[b], CR[b],
+                                                             loss="cauchy"))), repeats, B), B, "single calls", None))
     rows.append(("ours stereo unweighted (Eq. 3.1)",
                  *timed(loop(lambda b: ours(solve_stereo_pnp(X[b], L[b], Rr[b], K, BASELINE))), repeats, B), B,
-                 "single calls"))
+                 "single calls", None))
     rows.append(("ours mono weighted (PVNet)",
-                 *timed(loop(lambda b: ours(solve_pnp(X[b], L[b], K, CL[b]))), repeats, B), B, "left view"))
+                 *timed(loop(lambda b: ours(solve_pnp(X[b], L[b], K, CL[b]))), repeats, B), B, "left view", None))
     rows.append(("ours mono unweighted",
-                 *timed(loop(lambda b: ours(solve_pnp(X[b], L[b], K))), repeats, B), B, "left view"))
-    n_cores = os.cpu_count() or 1
+                 *timed(loop(lambda b: ours(solve_pnp(X[b], L[b], K))), repeats, B), B, "left view", None))
 
-    def batch(weighted, n_threads):
+    def batch(weighted, n_threads, loss="none"):
         def run():
             r = solve_stereo_pnp_batch(X, L, Rr, K, BASELINE, CL if weighted else None, CR if weighted else None,
-                                       n_threads=n_threads)
+                                       loss=loss, n_threads=n_threads)
             return r.R, r.t
         return run
 
-    for nt in sorted({1, n_cores}):
-        rows.append(("ours stereo weighted, batch", *timed(batch(True, nt), repeats, B), B,
-                     f"{nt} thread{'s' if nt > 1 else ''}"))
-    for nt in sorted({1, n_cores}):
-        rows.append(("ours stereo unweighted, batch", *timed(batch(False, nt), repeats, B), B,
-                     f"{nt} thread{'s' if nt > 1 else ''}"))
+    rows.append(("ours stereo weighted, batch", *timed(batch(True, 1), repeats, B), B, "1 thread", None))
+    rows.append(("ours stereo weighted Huber, batch", *timed(batch(True, 1, "huber"), repeats, B), B, "1 thread",
+                 None))
+    rows.append(("ours stereo unweighted, batch", *timed(batch(False, 1), repeats, B), B, "1 thread", None))
 
     def cv2_solve(flag):
         def one(b):
@@ -137,9 +253,11 @@ def main(n_problems=2000, repeats=5):
         return one
 
     rows.append(("cv2.solvePnP ITERATIVE", *timed(loop(cv2_solve(cv2.SOLVEPNP_ITERATIVE)), repeats, B), B,
-                 "left view"))
-    rows.append(("cv2.solvePnP SQPNP", *timed(loop(cv2_solve(cv2.SOLVEPNP_SQPNP)), repeats, B), B, "left view"))
-    rows.append(("cv2.solvePnP EPNP", *timed(loop(cv2_solve(cv2.SOLVEPNP_EPNP)), repeats, B), B, "left view"))
+                 "left view", None))
+    rows.append(("cv2.solvePnP SQPNP", *timed(loop(cv2_solve(cv2.SOLVEPNP_SQPNP)), repeats, B), B, "left view",
+                 None))
+    rows.append(("cv2.solvePnP EPNP", *timed(loop(cv2_solve(cv2.SOLVEPNP_EPNP)), repeats, B), B, "left view",
+                 None))
 
     inits = [epnp(X[b], L[b], K) for b in range(B)]  # shared starting poses for the refiners (not timed)
     try:
@@ -159,7 +277,7 @@ def main(n_problems=2000, repeats=5):
             return pose.R, pose.t
 
         rows.append(("PoseLib refine_generalized_absolute_pose", *timed(loop(pl), repeats, B), B,
-                     "both views, unweighted, from EPnP"))
+                     "both views, unweighted, from EPnP", None))
     else:
         print("note: poselib is not installed (pip install '.[bench]'); its row is skipped")
 
@@ -187,22 +305,30 @@ def main(n_problems=2000, repeats=5):
         return Rs, ts
 
     rows.append(("scipy least_squares reference", *timed(ref_run, max(1, repeats // 2), n_ref), n_ref,
-                 "stereo weighted, from EPnP"))
+                 "stereo weighted, from EPnP", None))
 
     base_us = rows[0][1][0]
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"\nTOD-like problems: {B}, repeats: {repeats}, cores: {n_cores}, load average (1 min) {load:.1f}; "
+    print(f"\n{machine_line()}")
+    print(f"TOD-like problems: {B}, repeats: {repeats}, threads: 1 (single calls and batch rows); "
           f"time = median over repeats of us per solve\n")
-    print("| solver | us / solve | CPU us / solve | x ours stereo weighted | solves / s | median rot err (deg) | "
-          "median t err (mm) | problems | note |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
-    for name, (us, cpu_us), (Rs, ts), count, note in rows:
+    print("| solver | us / solve | goal us | CPU us / solve | x ours stereo weighted | solves / s | "
+          "median rot err (deg) | median t err (mm) | problems | note |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for name, (us, cpu_us), (Rs, ts), count, note, goal in rows:
         rerr = np.median(rot_err_deg(Rs, Rt[:count]))
         terr = np.median(np.linalg.norm(ts - tt[:count], axis=1)) * 1e3
-        print(f"| {name} | {us:.1f} | {cpu_us:.1f} | {us / base_us:.2f} | {1e6 / us:,.0f} | {rerr:.3f} | {terr:.2f} | "
-              f"{count} | {note} |")
+        g = f"<= {goal:g}" if goal is not None else ""
+        print(f"| {name} | {us:.1f} | {g} | {cpu_us:.1f} | {us / base_us:.2f} | {1e6 / us:,.0f} | {rerr:.3f} | "
+              f"{terr:.2f} | {count} | {note} |")
+
+    scaling_table(X, pts, cov, repeats)
 
 
 if __name__ == "__main__":
-    args = [int(a) for a in sys.argv[1:3]]
-    main(*args)
+    if len(sys.argv) > 1 and sys.argv[1] == "--batch-worker":
+        batch_worker(int(sys.argv[2]), int(sys.argv[3]))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--spin-worker":
+        spin_worker(int(sys.argv[2]))
+    else:
+        args = [int(a) for a in sys.argv[1:3]]
+        main(*args)
