@@ -14,6 +14,9 @@ the solver; if neither scales, the machine (shared or hyper-threaded cores) is t
 Every table is headed by the CPU model, its bf16 / AMX flags, the cores and the load average.
 
 Usage: python benchmarks/bench_pnp.py [n_problems=2000] [repeats=5]
+       python benchmarks/bench_pnp.py --ab OLD_PYTHONPATH NEW_PYTHONPATH [rounds=6] [n_problems=2000]
+The second form times our own solves for two builds of mvpvnet (e.g. a checkout of an older commit
+with its extension built), alternating them process by process, so that both see the same load.
 """
 import os
 
@@ -196,6 +199,57 @@ def scaling_table(X, pts, cov, repeats):
           "work (see the load average) and no batch can scale there.")
 
 
+OURS = {  # name -> (loss, weighted, batch)
+    "stereo weighted, single calls": ("none", True, False),
+    "stereo weighted Huber, single calls": ("huber", True, False),
+    "stereo weighted Cauchy, single calls": ("cauchy", True, False),
+    "stereo weighted, batch 1 thread": ("none", True, True),
+    "stereo weighted Huber, batch 1 thread": ("huber", True, True),
+    "stereo unweighted, batch 1 thread": ("none", False, True),
+}
+
+
+def ours_worker(n_problems):
+    """Prints 'name wall_us cpu_us' per row of OURS for the mvpvnet on sys.path (median of 3)."""
+    X, _, _, pts, cov = make_problems(n_problems)
+    for name, (loss, weighted, batch) in OURS.items():
+        cl, cr = (cov[0], cov[1]) if weighted else (None, None)
+        if batch:
+            def fn():
+                solve_stereo_pnp_batch(X, pts[0], pts[1], K, BASELINE, cl, cr, loss=loss, n_threads=1)
+                return None
+        else:
+            def fn():
+                for b in range(n_problems):
+                    solve_stereo_pnp(X[b], pts[0, b], pts[1, b], K, BASELINE, None if cl is None else cl[b],
+                                     None if cr is None else cr[b], loss=loss)
+        (wall, cpu), _ = timed(fn, 3, n_problems)
+        print(f"{name}\t{wall}\t{cpu}", flush=True)
+
+
+def ab(old, new, rounds=6, n_problems=2000):
+    res = {"before": {}, "after": {}}
+    for _ in range(rounds):
+        for label, path in (("before", old), ("after", new)):
+            env = dict(os.environ, PYTHONPATH=path)
+            out = subprocess.run([sys.executable, os.path.abspath(__file__), "--ours-worker", str(n_problems)],
+                                 env=env, capture_output=True, text=True, check=True).stdout
+            for line in out.strip().splitlines():
+                name, wall, cpu = line.split("\t")
+                res[label].setdefault(name, []).append((float(wall), float(cpu)))
+    print(f"\n{machine_line()}")
+    print(f"Before / after: {n_problems} TOD-like problems, {rounds} alternating rounds (each the median of 3 "
+          f"runs); us per solve, median over rounds (wall / CPU)\n  before: {old}\n  after:  {new}\n")
+    goals = {"stereo weighted, single calls": GOAL_STEREO_WEIGHTED_US,
+             "stereo weighted Huber, single calls": GOAL_HUBER_STEREO_US}
+    print("| solve | before wall | before CPU | after wall | after CPU | CPU speedup | goal us |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name in OURS:
+        b, a = np.median(res["before"][name], 0), np.median(res["after"][name], 0)
+        g = f"<= {goals[name]:g}" if name in goals else ""
+        print(f"| {name} | {b[0]:.1f} | {b[1]:.1f} | {a[0]:.1f} | {a[1]:.1f} | {b[1] / a[1]:.2f} | {g} |")
+
+
 def main(n_problems=2000, repeats=5):
     import cv2
 
@@ -329,6 +383,10 @@ if __name__ == "__main__":
         batch_worker(int(sys.argv[2]), int(sys.argv[3]))
     elif len(sys.argv) > 1 and sys.argv[1] == "--spin-worker":
         spin_worker(int(sys.argv[2]))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--ours-worker":
+        ours_worker(int(sys.argv[2]))
+    elif len(sys.argv) > 1 and sys.argv[1] == "--ab":
+        ab(sys.argv[2], sys.argv[3], *[int(a) for a in sys.argv[4:6]])
     else:
         args = [int(a) for a in sys.argv[1:3]]
         main(*args)

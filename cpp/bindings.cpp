@@ -13,8 +13,10 @@
 
 #include "mvpnp.h"
 #include "py_arrays.h"
+#include "py_results.h"
 
 namespace py = pybind11;
+using namespace pybind11::literals;
 
 namespace {
 
@@ -64,12 +66,10 @@ mvpnp::Options MakeOptions(py::handle weighting, py::handle init, double reject_
   return o;
 }
 
-// One solve's result, its fields already Python objects (see PnPResult in mvpvnet/pnp.py).
-struct PyResult {
-  py::object R, t, cost, rms_px, iterations, converged, views_used, view_scores, init;
-};
+using mvpnp_py::Build;
+using mvpnp_py::kNumFields;
 
-PyResult ToPython(const mvpnp::Result& r) {
+py::object ToPython(const mvpnp::Result& r) {
   py::array_t<double> R({3, 3});
   py::array_t<double> t(3);
   auto Rm = R.mutable_unchecked<2>();
@@ -85,14 +85,10 @@ PyResult ToPython(const mvpnp::Result& r) {
     scores.mutable_data()[v] = r.view_scores[v];
     used.mutable_data()[v] = r.views_used[v] != 0;
   }
-  return PyResult{R, t, py::float_(r.cost), rms, py::int_(r.iterations), py::bool_(r.converged), used, scores,
-                  py::str(r.init)};
+  py::object values[kNumFields] = {R, t, py::float_(r.cost), rms, py::int_(r.iterations), py::bool_(r.converged),
+                                   used, scores, py::str(r.init)};
+  return Build(mvpnp_py::g_result, values);
 }
-
-// B stereo results stacked (see PnPBatchResult in mvpvnet/pnp.py).
-struct PyBatchResult {
-  py::object R, t, cost, rms_px, iterations, converged, views_used, view_scores, error;
-};
 
 mvpnp::Result Run(const double* X, int n, const std::vector<mvpnp::ViewData>& views, const mvpnp::Options& o) {
   py::gil_scoped_release release;
@@ -152,7 +148,7 @@ py::object SolveMulti(py::handle object_points, py::list points, py::list K, py:
       keep.push_back(m);
     }
   }
-  return py::cast(ToPython(Run(X.data(), n, views, o)));
+  return ToPython(Run(X.data(), n, views, o));
 }
 
 void StereoRig(double baseline, double* T_right) {
@@ -207,7 +203,7 @@ py::object SolveStereo(py::handle object_points, py::handle left_points, py::han
     views[1].valid = reinterpret_cast<const std::uint8_t*>(m.data());
     keep.push_back(m);
   }
-  return py::cast(ToPython(Run(X.data(), n, views, o)));
+  return ToPython(Run(X.data(), n, views, o));
 }
 
 // B stereo problems. object_points (B,N,3) or (N,3); points (B,N,2); K (3,3) or (B,3,3); baseline (B,);
@@ -321,7 +317,9 @@ py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py
     converged.mutable_data()[b] = ok && r.converged;
     err.append(py::str(errors[b]));
   }
-  return py::cast(PyBatchResult{R, t, cost, rms, iterations, converged, used, scores, err});
+  py::object values[kNumFields] = {R, t, cost, rms, iterations, converged, used, scores,
+                                   py::module_::import("numpy").attr("array")(err, "dtype"_a = "str")};
+  return Build(mvpnp_py::g_batch, values);
 }
 
 py::tuple ClassicPnP(py::handle object_points, py::handle points, py::handle K, bool four_point) {
@@ -370,26 +368,13 @@ PYBIND11_MODULE(_mvpnp, m) {
   m.attr("WEIGHTINGS") = Names(mvpnp::kWeightingNames);
   m.attr("INITS") = Names(mvpnp::kInitNames);
   m.attr("LOSSES") = Names(mvpnp::kLossNames);
-  py::class_<PyResult>(m, "Result", "One solve (fields as in mvpvnet.pnp.PnPResult).")
-      .def_readonly("R", &PyResult::R)
-      .def_readonly("t", &PyResult::t)
-      .def_readonly("cost", &PyResult::cost)
-      .def_readonly("rms_px", &PyResult::rms_px)
-      .def_readonly("iterations", &PyResult::iterations)
-      .def_readonly("converged", &PyResult::converged)
-      .def_readonly("views_used", &PyResult::views_used)
-      .def_readonly("view_scores", &PyResult::view_scores)
-      .def_readonly("init", &PyResult::init);
-  py::class_<PyBatchResult>(m, "BatchResult", "B stereo solves (fields as in mvpvnet.pnp.PnPBatchResult).")
-      .def_readonly("R", &PyBatchResult::R)
-      .def_readonly("t", &PyBatchResult::t)
-      .def_readonly("cost", &PyBatchResult::cost)
-      .def_readonly("rms_px", &PyBatchResult::rms_px)
-      .def_readonly("iterations", &PyBatchResult::iterations)
-      .def_readonly("converged", &PyBatchResult::converged)
-      .def_readonly("views_used", &PyBatchResult::views_used)
-      .def_readonly("view_scores", &PyBatchResult::view_scores)
-      .def_readonly("error", &PyBatchResult::error);
+  m.def(
+      "set_result_classes",
+      [](py::handle single, py::handle batch) {
+        mvpnp_py::g_result = mvpnp_py::Register(single, mvpnp_py::kResultFields, "single");
+        mvpnp_py::g_batch = mvpnp_py::Register(batch, mvpnp_py::kBatchFields, "batch");
+      },
+      "Registers the NamedTuple classes that results are returned in (fields matched by name).");
   m.def("solve", &SolveMulti);
   m.def("solve_stereo", &SolveStereo);
   m.def("solve_stereo_batch", &SolveStereoBatch);

@@ -125,6 +125,7 @@ struct PoseResiduals {
     }
     const Vector3d t(x[3], x[4], x[5]);
     const int m = 2 * n_obs;  // column stride of the jacobian
+    const bool robust = loss.kind != Loss::kNone;
     for (int v = 0; v < n_views; ++v) {
       const LmView& view = views[v];
       const Matrix3d M = view.R * R;
@@ -148,7 +149,7 @@ struct PoseResiduals {
         residuals[2 * k] = o.W[0] * r0 + o.W[1] * r1;
         residuals[2 * k + 1] = o.W[2] * r0 + o.W[3] * r1;
         if (jacobian == nullptr) {
-          loss.Apply(residuals + 2 * k, nullptr, m);
+          if (robust) loss.Apply(residuals + 2 * k, nullptr, m);
           continue;
         }
         // A = W dr/dq (2x3); J = A [dq/daa | dq/dt] (2x6) with dq/dt = R_v.
@@ -167,7 +168,7 @@ struct PoseResiduals {
               J[(3 + j) * m] = A[r][0] * view.R(0, j) + A[r][1] * view.R(1, j) + A[r][2] * view.R(2, j);
           }
         }
-        loss.Apply(residuals + 2 * k, jacobian + 2 * k, m);
+        if (robust) loss.Apply(residuals + 2 * k, jacobian + 2 * k, m);
       }
     }
     return true;

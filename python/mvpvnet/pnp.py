@@ -111,14 +111,14 @@ class PnPBatchResult(NamedTuple):
     view_scores: np.ndarray
 
 
+# The solver returns its results in these classes, filled field by field by name.
+_mvpnp.set_result_classes(PnPResult, PnPBatchResult)
+
+
 def _check_pose_init(init, initial_pose):
     # The names themselves are checked in C++ against its table; this pairing is checked here.
     if initial_pose is not None and isinstance(init, str) and init in INITS and init != "given":
         raise ValueError(f"initial_pose: only used with init='given' or init=None, not init={init!r}")
-
-
-def _result(r) -> PnPResult:
-    return PnPResult(r.R, r.t, r.cost, r.rms_px, r.iterations, r.converged, r.views_used, r.init, r.view_scores)
 
 
 def _number(x, name: str, kind=float):
@@ -227,7 +227,7 @@ def solve_multiview_pnp(
         weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
         _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), False,
     )
-    return _result(out)
+    return out
 
 
 def solve_stereo_pnp(
@@ -279,7 +279,7 @@ def solve_stereo_pnp(
         weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
         _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int),
     )
-    return _result(out)
+    return out
 
 
 def solve_pnp(
@@ -320,7 +320,7 @@ def solve_pnp(
         weighting, init, 3.0, loss, _number(loss_scale_px, "loss_scale_px"),
         _pose_matrix(initial_pose), _number(max_iterations, "max_iterations", int), True,
     )
-    return _result(out)
+    return out
 
 
 def solve_stereo_pnp_batch(
@@ -390,8 +390,7 @@ def solve_stereo_pnp_batch(
         weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
         T0, _number(max_iterations, "max_iterations", int), n_threads,
     )
-    return PnPBatchResult(out.R, out.t, out.cost, out.rms_px, out.iterations, out.converged, out.views_used,
-                          np.array(out.error, dtype=str), out.view_scores)
+    return out
 
 
 def epnp(object_points, points, K) -> tuple[np.ndarray, np.ndarray]:
