@@ -118,6 +118,14 @@ struct EpnpSolver {
     if (ldlt.info() == Eigen::Success && tr.allFinite() && tr(2) > 0.0) *t = tr;
   }
 
+  // Least squares L x = rho by column-pivoting QR for the 6x3, 6x4 and 6x5 systems alike: one
+  // instantiation of the QR (each costs several seconds of compile time) and no heap.
+  using Mat6x = Eigen::Matrix<double, 6, Eigen::Dynamic, 0, 6, 5>;
+  static Eigen::Matrix<double, Eigen::Dynamic, 1, 0, 5, 1> SolveLeastSquares(const Mat6x& L,
+                                                                            const Eigen::Matrix<double, 6, 1>& rho) {
+    return Eigen::ColPivHouseholderQR<Mat6x>(L).solve(rho);
+  }
+
   static void GaussNewton(const Eigen::Matrix<double, 6, 10>& L, const Eigen::Matrix<double, 6, 1>& rho,
                           Eigen::Vector4d* betas) {
     for (int it = 0; it < 5; ++it) {
@@ -141,7 +149,7 @@ struct EpnpSolver {
       const Eigen::LLT<Eigen::Matrix4d> llt(AtA);
       Eigen::Vector4d dx;
       if (llt.info() == Eigen::Success) dx = llt.solve(A.transpose() * b);
-      if (llt.info() != Eigen::Success || !dx.allFinite()) dx = Eigen::HouseholderQR<Eigen::Matrix<double, 6, 4>>(A).solve(b);
+      if (llt.info() != Eigen::Success || !dx.allFinite()) dx = SolveLeastSquares(A, b);
       *betas += dx;
     }
   }
@@ -180,7 +188,7 @@ struct EpnpSolver {
       if (approx == 1) {
         Eigen::Matrix<double, 6, 4> L4;
         L4 << L.col(0), L.col(1), L.col(3), L.col(6);
-        const Eigen::Vector4d b4 = Eigen::ColPivHouseholderQR<Eigen::Matrix<double, 6, 4>>(L4).solve(rho);
+        const Eigen::Vector4d b4 = SolveLeastSquares(L4, rho);
         if (b4(0) < 0) {
           betas(0) = std::sqrt(-b4(0));
           betas.tail<3>() = -b4.tail<3>() / betas(0);
@@ -192,10 +200,10 @@ struct EpnpSolver {
         Eigen::Matrix<double, 5, 1> b = Eigen::Matrix<double, 5, 1>::Zero();
         if (approx == 2) {
           const Eigen::Matrix<double, 6, 3> L3 = L.leftCols<3>();
-          b.head<3>() = Eigen::ColPivHouseholderQR<Eigen::Matrix<double, 6, 3>>(L3).solve(rho);
+          b.head<3>() = SolveLeastSquares(L3, rho);
         } else {
           const Eigen::Matrix<double, 6, 5> L5 = L.leftCols<5>();
-          b = Eigen::ColPivHouseholderQR<Eigen::Matrix<double, 6, 5>>(L5).solve(rho);
+          b = SolveLeastSquares(L5, rho);
         }
         if (b(0) < 0) {
           betas(0) = std::sqrt(-b(0));
