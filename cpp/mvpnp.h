@@ -2,8 +2,8 @@
 //
 // One implementation for 1, 2 or N calibrated views. Unknowns: the object pose (R, t) in the
 // reference frame, x_ref = R X + t. View v sees x_v = R_v x_ref + t_v (T_v = camera_v <- reference)
-// and projects it with its intrinsics K_v. Every input is validated before Ceres sees it, so bad
-// input throws InputError (message starts with the argument's name) and never aborts the process.
+// and projects it with its intrinsics K_v. Every input is validated before the minimiser sees it,
+// so bad input throws InputError (message starts with the argument's name) and never aborts.
 #pragma once
 
 #include <Eigen/Core>
