@@ -7,8 +7,9 @@ namespace mvpnp {
 namespace detail {
 
 // Real roots of a[0] x^4 + a[1] x^3 + a[2] x^2 + a[3] x + a[4] (a[0] != 0): Ferrari's closed form,
-// then Newton polish; nearly-real pairs are kept as real (noise makes true roots complex). Repeated
-// roots are returned once per multiplicity. Returns their number (0 when a[0] is negligible).
+// then Newton polish; nearly-real pairs are kept as real (noise makes true roots complex). A root
+// of multiplicity m is found to about eps^(1/m) and may come back up to m times. Returns their
+// number (0 when a[0] is negligible).
 int QuarticRoots(const double a[5], double roots[4]);
 
 // Up to 4 poses (model -> camera) from 3 model points and their unit bearing vectors.
