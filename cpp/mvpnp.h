@@ -2,8 +2,8 @@
 //
 // One implementation for 1, 2 or N calibrated views. Unknowns: the object pose (R, t) in the
 // reference frame, x_ref = R X + t. View v sees x_v = R_v x_ref + t_v (T_v = camera_v <- reference)
-// and projects it with its intrinsics K_v. Every input is validated before Ceres sees it, so bad
-// input throws InputError (message starts with the argument's name) and never aborts the process.
+// and projects it with its intrinsics K_v. Every input is validated before the minimiser sees it,
+// so bad input throws InputError (message starts with the argument's name) and never aborts.
 #pragma once
 
 #include <Eigen/Core>
@@ -36,6 +36,26 @@ enum class Init : int {
 };
 
 enum class Loss : int { kNone = 0, kHuber = 1, kCauchy = 2 };
+
+// The option names callers use (the Python API takes these strings), the one table of them. The
+// first entry of each is the default. Init::kAuto has no name: callers pass None for it.
+template <class E>
+struct EnumName {
+  const char* name;
+  E value;
+};
+inline constexpr EnumName<Weighting> kWeightingNames[] = {
+    {"mahalanobis", Weighting::kMahalanobis}, {"none", Weighting::kNone}, {"inverse_cov", Weighting::kInverseCov}};
+inline constexpr EnumName<Init> kInitNames[] = {{"lowest_variance", Init::kLowestVariance},
+                                                {"triangulate", Init::kTriangulate},
+                                                {"epnp", Init::kEpnp},
+                                                {"given", Init::kGiven}};
+inline constexpr EnumName<Loss> kLossNames[] = {{"none", Loss::kNone}, {"huber", Loss::kHuber}, {"cauchy", Loss::kCauchy}};
+
+// Parses an option name; throws InputError("<arg>: expected one of (...), got '<name>'").
+Weighting ParseWeighting(const std::string& name);
+Init ParseInit(const std::string& name);
+Loss ParseLoss(const std::string& name);
 
 // How argument names are spelled in error messages.
 enum class Naming : int {
@@ -73,14 +93,17 @@ struct Result {
   double cost = 0.0;                 // final cost: 0.5 * sum_i rho(|r_i|^2), r weighted; NaN if the
                                      // start pose puts a used point behind its camera
   std::vector<double> rms_px;        // (V,) plain pixel RMS over each view's valid keypoints
-  // Without a robust loss (ceres::TinySolver): LM steps tried, accepted or rejected. With one
-  // (ceres::Solve): successful + unsuccessful steps as Ceres counts them, the start included.
+  // Levenberg-Marquardt steps tried (ceres::TinySolver), accepted or rejected.
   int iterations = 0;
-  // The minimiser stopped on a convergence test (TinySolver: gradient, relative step, cost or cost
-  // change too small, not HIT_MAX_ITERATIONS; Ceres: CONVERGENCE) and every used point lies in front
-  // of its camera.
+  // The minimiser stopped on a convergence test (gradient, relative step, cost or cost change too
+  // small, not HIT_MAX_ITERATIONS) and every used point lies in front of its camera.
   bool converged = false;
   std::vector<std::uint8_t> views_used;  // (V,) 1 where the view entered the solve
+  // (V,) the view's score for choosing the best view and rejecting the worst (px^2, lower = more
+  // certain): the sum of the covariance traces of its 4 lowest-variance valid keypoints (with k < 4
+  // valid keypoints: their sum * 4 / k); inf for a view without valid keypoints, NaN for every view
+  // when no covariances are given (no score exists then).
+  std::vector<double> view_scores;
   std::string init;                  // which initialisation ran
 };
 
