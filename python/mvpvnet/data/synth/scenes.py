@@ -164,7 +164,7 @@ def _texture(texture_id: int, seed: int, size: int) -> np.ndarray:
 
 
 _PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry", "retina", "colorwheel",
-           "hubble_deep_field", "cat", "camera", "brick", "grass", "gravel", "rough_wall")
+           "hubble_deep_field", "cat", "camera", "brick", "grass", "gravel", "moon", "coins")  # all ship with the package
 
 
 def _photo_texture(rng, size: int) -> np.ndarray:
