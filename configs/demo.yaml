@@ -1,35 +1,43 @@
-# make demo: a few minutes on a laptop-class CPU. Synthesises (once, cached under data/demo) a small
-# stereo set of one object over five procedural textures at half TOD's resolution (640x360),
-# trains the MONO network on textures 3, 4, 6, 8 (clutter, colour noise, marble, bokeh) and evaluates it on the
-# held-out texture 0 (wood) twice: as Mono-18 (left view + PnP) and as Parallel-18 (the same
-# weights on each view + the stereo PnP).
+# make demo: the thesis's central claim on a CPU in minutes, with a CPU-sized network.
+# Synthesises (once, cached under data/demo) a stereo set of one glass object at half TOD's
+# resolution (640x360): every training frame has its own table (texture families 1-10, a new instance per
+# pose sequence), placement and light; the held-out texture 0 (wood) is never seen in training.
+# Trains the MONO network -- the CPU-sized variant of PVNet-ResNet18 (width 0.25, output stride 16,
+# labelled "/cpu" in every table) -- for a fixed number of optimiser steps, then evaluates the same
+# weights on the held-out texture twice: as Mono-18/cpu (left view + PnP) and as Parallel-18/cpu (each
+# view through the network, then the joint stereo PnP). fp32 throughout, so the numbers are the same
+# on CPUs with and without bf16.
 name: demo
 system: mono
 seed: 0
 model:
   backbone: resnet18
   num_keypoints: 9
+  width: 0.25           # the CPU-sized variant: ~1/16 of the thesis network's arithmetic
+  output_stride: 16
+  pretrained: null      # ImageNet weights exist for the full-width network only (and need a download)
 data:
   root: data/demo
   object: mug_0
   test_texture: 0
-  val_fraction: 0.15
-  max_val_samples: 8
+  val_fraction: 0.1
+  max_val_samples: 12
   max_test_samples: 30
   cache: true
 train:
-  epochs: 60
-  max_minutes: 11.0
+  epochs: 1000          # an upper bound: the run is sized by max_steps
+  max_steps: 1600
+  lr_schedule: onecycle
+  warmup_fraction: 0.15
+  max_minutes: null
   overwrite: true        # the demo retrains into its own run folder each time
   batch_size: 8
   optimizer: adam
-  lr: 1.0e-3
-  lr_milestones: [40, 52]
-  lr_gamma: 0.3
-  val_every: 100
+  lr: 3.0e-3
+  val_every: 25
   checkpoint_every: 5
-  log_every: 5
-  precision: auto
+  log_every: 20
+  precision: fp32
   out_dir: runs
 augment:
   enabled: true
@@ -37,13 +45,17 @@ augment:
   rotation_deg: 15.0
   blur_p: 0.2
   background_p: 0.5
-  crop_px: [128, 160]   # crops (70% around the object): 11x fewer pixels per step than 640x360 images
+  crop_px: [96, 128]    # object-centred crops (and 30% anywhere): a twentieth of a 640x360 image per step
 eval:
   priors: true
   overlays: 4
 synth:
   objects: [mug_0]
-  textures: [0, 3, 4, 6, 8]
-  poses: 2
-  frames: 24
+  textures: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
+  texture_per_pose: true
+  poses: 24             # training textures: 24 one-frame sequences each
+  frames: 1
+  test_poses: 2         # held-out texture: 2 sequences of 15 frames
+  test_frames: 15
   scale: 0.5
+  workers: 2

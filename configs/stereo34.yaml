@@ -8,6 +8,7 @@ seed: 0
 model:
   backbone: resnet34
   num_keypoints: 9
+  pretrained: imagenet   # torchvision's ImageNet weights, fetched once into the torch hub cache (offline: model.pretrained=PATH)
 data:
   root: data/tod
   object: mug_0
