@@ -19,8 +19,10 @@ back where it stopped. The rules that tie a checkpoint to images live here too:
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import random
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -31,7 +33,7 @@ import torch
 from .geometry import scale_intrinsics
 
 __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "save", "load", "build_net", "min_mask_pixels", "image_scale",
-           "ImageRescale", "training_checkpoint", "restore_training", "ResumePoint", "rng_state", "set_rng_state"]
+           "ImageRescale", "load_state", "training_checkpoint", "restore_training", "ResumePoint", "rng_state", "set_rng_state"]
 
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
@@ -40,42 +42,102 @@ TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state
 
 
 # ------------------------------------------------------------------------------------------- files
+def _free_space(folder: Path) -> str:
+    try:
+        return f"{shutil.disk_usage(folder).free / 2 ** 20:.1f} MiB free"
+    except OSError:
+        return "free space unknown"
+
+
 def save(state: dict, path: str | Path) -> None:
     """torch.save to a temporary file in the same folder, fsync, then os.replace: a kill mid-write
-    leaves the previous checkpoint intact."""
+    leaves the previous checkpoint intact. A write that fails (disk full, permissions) removes the
+    temporary file and raises OSError naming the path and the free space."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        if isinstance(exc, OSError) or (isinstance(exc, RuntimeError) and "write" in str(exc).lower()):
+            err = getattr(exc, "strerror", None) or " ".join(str(exc).split())
+            raise OSError(getattr(exc, "errno", None) or 0,
+                          f"cannot write checkpoint {path}: {err} ({_free_space(path.parent)})") from exc
+        raise
+
+
+def _describe(obj) -> str:
+    if isinstance(obj, dict):
+        return f"a dict with keys {sorted(map(str, obj))[:8]}"
+    return f"a {type(obj).__module__}.{type(obj).__name__}"
 
 
 def load(path, *, require: Sequence[str] = EVALUATION_KEYS, map_location="cpu") -> dict:
     """Read a checkpoint and check it holds the keys ``require``.
 
-    FileNotFoundError for a missing file; ValueError naming the path for a file that is not a
-    checkpoint dict, or naming the first missing key.
+    FileNotFoundError for a missing file; ValueError naming the path and saying what the file is
+    for one that is not a checkpoint (truncated or not a torch file, not a dict, a bare state_dict,
+    missing keys).
     """
     if isinstance(path, (str, os.PathLike)):
         path = Path(path)
         if not path.is_file():
+            if path.is_dir():
+                raise ValueError(f"{path}: is a folder; expected a checkpoint file (best.pt / last.pt)")
             raise FileNotFoundError(f"checkpoint not found: {path}")
-    ck = torch.load(path, map_location=map_location, weights_only=False)
+    expected = "expected a checkpoint written by mvpvnet-train"
+    try:
+        ck = torch.load(path, map_location=map_location, weights_only=False)
+    except (FileNotFoundError, PermissionError, IsADirectoryError):
+        raise
+    except Exception as exc:  # torch raises RuntimeError / UnpicklingError / EOFError / ... for a bad file
+        size = ""
+        with contextlib.suppress(OSError):
+            size = f", {Path(path).stat().st_size} bytes"
+        why = " ".join(str(exc).split())[:160] or type(exc).__name__
+        raise ValueError(f"{path}: not a readable torch file (truncated or another format{size}: "
+                         f"{type(exc).__name__}: {why}); {expected}") from None
     if not isinstance(ck, dict):
-        raise ValueError(f"{path}: not a checkpoint dict")
-    for key in require:
-        if key not in ck:
-            raise ValueError(f"{path}: checkpoint lacks {key!r}")
+        raise ValueError(f"{path}: holds {_describe(ck)}, not a checkpoint dict; {expected}")
+    missing = [key for key in require if key not in ck]
+    if missing:
+        bare = ck and all(isinstance(v, torch.Tensor) for v in ck.values())
+        what = "a bare state_dict (network weights only)" if bare else _describe(ck)
+        raise ValueError(f"{path}: checkpoint lacks {', '.join(map(repr, missing))} (it holds {what}); {expected}")
     return ck
 
 
-def build_net(ck: dict, device=None):
-    """The checkpoint's PVNet with its weights, in eval mode (on ``device`` when given)."""
+def load_state(module, state, what: str, source="checkpoint") -> None:
+    """``module.load_state_dict(state)``, a mismatch raised as ValueError saying what differs (missing
+    or unexpected keys, shapes: another architecture) instead of torch's RuntimeError."""
+    if not isinstance(state, dict):
+        raise ValueError(f"{source}: {what} is {_describe(state)}, expected a state_dict")
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, KeyError, ValueError, TypeError) as exc:
+        text = " ".join(str(exc).split())
+        raise ValueError(f"{source}: {what} does not fit (another architecture or version?): {text[:300]}") from None
+
+
+def build_net(ck: dict, device=None, source="checkpoint"):
+    """The checkpoint's PVNet with its weights, in eval mode (on ``device`` when given). ValueError
+    when ``model_config`` is not a PVNet's or ``model_state`` does not fit it."""
     from .nets import PVNet
-    net = PVNet(**ck["model_config"])
-    net.load_state_dict(ck["model_state"])
+    cfg = ck.get("model_config")
+    if not isinstance(cfg, dict):
+        raise ValueError(f"{source}: model_config is {_describe(cfg)}, expected the PVNet keyword arguments")
+    try:
+        net = PVNet(**cfg)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: model_config {cfg} does not build a PVNet: {exc}") from None
+    load_state(net, ck["model_state"], "model_state", source)
     if device is not None:
         net = net.to(device)
     return net.eval()
@@ -231,11 +293,11 @@ class ResumePoint(NamedTuple):
 
 def restore_training(ck: dict, net, optimizer, scheduler, scaler) -> ResumePoint:
     """Load the weights, optimiser, scheduler, scaler and RNG states of ``ck``; returns its counters."""
-    net.load_state_dict(ck["model_state"])
-    optimizer.load_state_dict(ck["optimizer_state"])
-    scheduler.load_state_dict(ck["scheduler_state"])
+    load_state(net, ck["model_state"], "model_state", "resume checkpoint")
+    load_state(optimizer, ck["optimizer_state"], "optimizer_state", "resume checkpoint")
+    load_state(scheduler, ck["scheduler_state"], "scheduler_state", "resume checkpoint")
     if ck.get("scaler_state"):
-        scaler.load_state_dict(ck["scaler_state"])
+        load_state(scaler, ck["scaler_state"], "scaler_state", "resume checkpoint")
     set_rng_state(ck["rng_state"])
     return ResumePoint(ck["epoch"], ck["batch_in_epoch"], ck["global_step"], ck["best_score"], ck["best_epoch"],
                        ck["history"], min_mask_pixels(ck), ck.get("train_seconds", 0.0))

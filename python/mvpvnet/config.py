@@ -10,6 +10,8 @@ key, the expected types and the value.
 from __future__ import annotations
 
 import copy
+import math
+import re
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -44,7 +46,7 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "data.root": ((str,), "data/demo", "dataset root in the TOD layout"),
     "data.object": ((str,), "mug_0", "object name (folder under data.root)"),
     "data.model_path": ((str, _NONE), None, "object .obj path; null = <root>/objects/<object>.obj"),
-    "data.keypoints": ((str,), "fps9", "keypoint set: fps9 (8 FPS + centre)"),
+    "data.keypoints": ((str,), "fps9", "keypoint set: fps9 (8 FPS + centre) | tod (the model's labelled keypoints)"),
     "data.test_texture": ((int, str), 0, "held-out texture 0..9, or 'all' for the ten splits in turn"),
     "data.val_fraction": (_NUM, 0.15, "seeded share of the training samples kept for validation"),
     "data.image_scale": (_NUM, 1.0, "resize factor applied to every loaded image (1 = as stored)"),
@@ -112,7 +114,10 @@ _CHOICES = {
     "train.precision": ("auto", "fp32", "bf16", "fp16"),
     "train.lr_schedule": ("step", "onecycle"),
     "model.output_stride": (8, 16),
+    "data.keypoints": ("fps9", "tod"),
 }
+
+_DEVICE_RE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 
 def _valid_keys_text() -> str:
@@ -210,10 +215,62 @@ def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
     if flat.get("train.lr_schedule") == "onecycle" and flat.get("train.max_steps", 1) is None:
         raise ConfigError(f"config key 'train.lr_schedule' ({source}): onecycle needs train.max_steps (the "
                           f"schedule's length in optimiser steps)")
-    for key in ("train.epochs", "train.batch_size", "train.val_every", "train.checkpoint_every", "train.log_every"):
+    for key in ("train.epochs", "train.batch_size", "train.val_every", "train.checkpoint_every", "train.log_every",
+                "train.max_steps", "train.threads", "data.max_train_samples", "data.max_val_samples",
+                "data.max_test_samples", "synth.workers"):
         v = flat.get(key)
         if v is not None and v < 1:
             raise ConfigError(f"config key {key!r} ({source}) must be >= 1, got {v}")
+    for key, low in (("data.num_workers", 0), ("eval.overlays", 0), ("model.num_keypoints", 4), ("synth.poses", 0),
+                     ("synth.frames", 0), ("synth.test_poses", 0), ("synth.test_frames", 0)):
+        v = flat.get(key)
+        if v is not None and v < low:
+            raise ConfigError(f"config key {key!r} ({source}) must be >= {low}, got {v}")
+    nk, kps = flat.get("model.num_keypoints"), flat.get("data.keypoints")
+    if kps == "fps9" and nk is not None and nk != 9:
+        raise ConfigError(f"config key 'model.num_keypoints' ({source}) must be 9 with data.keypoints=fps9 "
+                          f"(8 FPS keypoints + the centre), got {nk}")
+    for key in ("train.lr", "data.image_scale", "synth.scale"):  # > 0 and finite
+        v = flat.get(key)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"config key {key!r} ({source}) must be a finite number > 0, got {v}")
+    for key in ("train.weight_decay", "train.lr_gamma", "train.grad_clip", "train.max_minutes", "augment.brightness",
+                "augment.contrast", "augment.saturation", "augment.hue", "augment.rotation_deg"):  # >= 0, finite
+        v = flat.get(key)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"config key {key!r} ({source}) must be a finite number >= 0, got {v}")
+    gc = flat.get("train.grad_clip")
+    if gc is not None and gc <= 0:
+        raise ConfigError(f"config key 'train.grad_clip' ({source}) must be null or > 0, got {gc}")
+    ms = flat.get("train.lr_milestones")
+    if ms is not None and not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in ms):
+        raise ConfigError(f"config key 'train.lr_milestones' ({source}) must be a list of epoch numbers (ints >= 0), "
+                          f"got {ms!r}")
+    for key in ("synth.textures",):
+        v = flat.get(key)
+        if v is not None and not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in v):
+            raise ConfigError(f"config key {key!r} ({source}) must be a list of texture numbers (ints >= 0), got {v!r}")
+    dev = flat.get("train.device")
+    if dev is not None and not _DEVICE_RE.fullmatch(dev):
+        raise ConfigError(f"config key 'train.device' ({source}) must be auto, cpu, cuda or cuda:N, got {dev!r}")
+    if flat.get("train.precision") == "fp16" and dev == "cpu":
+        raise ConfigError(f"config key 'train.precision' ({source}): fp16 needs a CUDA device, but train.device is "
+                          f"cpu (use bf16 or fp32 on a CPU)")
+    for key, what in (("model.pretrained", "file"), ("augment.background_dir", "folder"),
+                      ("data.model_path", "file")):
+        v = flat.get(key)
+        if v is None or (key == "model.pretrained" and v == "imagenet"):
+            continue
+        p = Path(v).expanduser()
+        ok = p.is_file() if what == "file" else p.is_dir()
+        if not ok:
+            hint = " (or the word imagenet, or null)" if key == "model.pretrained" else " (or null)"
+            state = "is a folder, not a file" if what == "file" and p.is_dir() else (
+                "is a file, not a folder" if what == "folder" and p.is_file() else "does not exist")
+            raise ConfigError(f"config key {key!r} ({source}): {v} {state}; expected the path of a {what}{hint}")
+    out = flat.get("train.out_dir")
+    if out is not None and Path(out).expanduser().is_file():
+        raise ConfigError(f"config key 'train.out_dir' ({source}): {out} is a file; expected a folder (new or existing)")
     return _nest(flat)
 
 
@@ -265,9 +322,15 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = ()) -
         if not path.is_file():
             raise FileNotFoundError(f"config file not found: {path}")
         try:
-            loaded = yaml.safe_load(path.read_text()) or {}
+            text = path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{path}: not UTF-8 text (byte {exc.start}); save the config as UTF-8") from None
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
+        try:
+            loaded = yaml.safe_load(text) or {}
         except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+            raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
         if not isinstance(loaded, Mapping):
             raise ConfigError(f"{path}: the top level must be a mapping of keys")
         loaded = validate(loaded, str(path))

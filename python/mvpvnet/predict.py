@@ -217,9 +217,9 @@ def load_model(path, network=None, map_location="cpu"):
         try:
             ck = ckpt.load(path, require=ckpt.PREDICTION_KEYS, map_location=map_location)
         except Exception as e:  # noqa: BLE001 - a file torch cannot read is a user error here
-            raise ValueError(f"--checkpoint: {path} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:120]})") \
+            raise ValueError(f"--checkpoint: {path} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:300]})") \
                 from None
-        net = ckpt.build_net(ck)
+        net = ckpt.build_net(ck, source=f"--checkpoint: {path}")
         meta = {k: v for k, v in ck.items() if k in ("keypoints_3d", "K", "baseline", "min_mask_pixels",
                                                      "image_scale", "object_name", "config", "system")}
     for key in ("keypoints_3d", "K"):

@@ -59,6 +59,23 @@ class PosePrediction:
     error: str | None = None
 
 
+def check_device(device, name: str = "device") -> torch.device:
+    """``device`` as a torch.device, refused with a ValueError naming ``name`` when it is not a device
+    name or names a CUDA device this machine does not have."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ValueError(f"{name}: expected cpu, cuda or cuda:N, got {device!r}") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{name}: {device!r} asked for, but CUDA is not available on this machine "
+                             f"(use cpu)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"{name}: {device!r} asked for, but this machine has "
+                             f"{torch.cuda.device_count()} CUDA device(s)")
+    return dev
+
+
 def _view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """(V,) sum of the 4 smallest covariance traces among valid keypoints; inf with fewer than 4."""
     tr = np.where(valid, np.trace(cov, axis1=-2, axis2=-1), np.inf)
@@ -147,7 +164,7 @@ class Predictor:
             raise ValueError(f"min_mask_pixels: expected >= 1, got {min_mask_pixels}")
         if not float(cov_floor_px2) > 0:
             raise ValueError(f"cov_floor_px2: expected > 0, got {cov_floor_px2}")
-        self.device = torch.device(device) if device is not None else next(net.parameters()).device
+        self.device = check_device(device) if device is not None else next(net.parameters()).device
         self.net = net.to(self.device).eval()
         self.mode = mode
         self.keypoints_3d = kp3
@@ -177,8 +194,8 @@ class Predictor:
         except FileNotFoundError as e:
             raise ValueError(f"path: no such checkpoint {path!r}") from e
         except ValueError as e:
-            raise ValueError(f"path: {path} is not a checkpoint with 'model_config' and 'model_state'") from e
-        net = ckpt.build_net(ck)
+            raise ValueError(f"path: {e} (a Predictor needs 'model_config' and 'model_state')") from None
+        net = ckpt.build_net(ck, source=f"path: {path}")
         keypoints_3d = ck.get("keypoints_3d") if keypoints_3d is None else keypoints_3d
         K = ck.get("K") if K is None else K
         baseline = ck.get("baseline") if baseline is None else baseline

@@ -30,7 +30,7 @@ from torch.utils.data import DataLoader
 
 from . import checkpoint as ckpt
 from .checkpoint import save as save_checkpoint_atomic
-from .config import dump_config, validate
+from .config import ConfigError, dump_config, validate
 from .data.views import ViewSampleSet, resize_views, sample_views, split_indices, view_layout
 from .systems import network_views
 
@@ -48,7 +48,8 @@ def select_precision(requested: str, device: torch.device) -> torch.dtype | None
         return torch.bfloat16
     if requested == "fp16":
         if device.type != "cuda":
-            raise ValueError("train.precision: fp16 needs a CUDA device")
+            raise ValueError(f"config key 'train.precision': fp16 needs a CUDA device, the run is on {device.type} "
+                             f"(use bf16 or fp32)")
         return torch.float16
     if requested != "auto":
         raise ValueError(f"train.precision must be auto, fp32, bf16 or fp16, got {requested!r}")
@@ -109,6 +110,14 @@ class Trainer:
             from .data.tod import TODDataset
             dataset = TODDataset(d["root"], d["object"], model_path=d["model_path"], keypoints=d["keypoints"])
         self.dataset = dataset
+        if self.test_texture not in set(getattr(dataset, "textures", [self.test_texture])):
+            raise ConfigError(f"config key 'data.test_texture': texture {self.test_texture} is not in the data "
+                              f"({getattr(dataset, 'root', '?')}, {d['object']}); textures there: "
+                              f"{sorted(dataset.textures)}")
+        n_kp = len(getattr(dataset, "keypoints_3d", ()))
+        if n_kp and n_kp != self.cfg["model"]["num_keypoints"]:
+            raise ConfigError(f"config key 'model.num_keypoints': {self.cfg['model']['num_keypoints']}, but "
+                              f"data.keypoints={d['keypoints']} gives {n_kp} keypoints for {d['object']}")
         self.train_idx, self.val_idx, self.test_idx = split_indices(dataset, self.test_texture, d["val_fraction"],
                                                                     self.cfg["seed"])
         if d["max_train_samples"] is not None:
@@ -124,9 +133,8 @@ class Trainer:
             if torch.cuda.is_available():
                 return torch.device("cuda", self.local_rank)
             return torch.device("cpu")
-        dev = torch.device(want)
-        if dev.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError("train.device: CUDA requested but not available")
+        from .predictor import check_device
+        dev = check_device(want, "config key 'train.device'")
         if dev.type == "cuda" and self.world > 1:
             dev = torch.device("cuda", self.local_rank)
         return dev
@@ -200,7 +208,8 @@ class Trainer:
             self._restore(run)
         if self.is_main:
             (self.run_dir / "config.yaml").write_text(dump_config(self.cfg))
-        logger = _Logger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and run.step > 0)
+        logger = _Logger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and run.step > 0,
+                         resume_step=run.step)
         run.t0 = time.time()
         run.epochs_done = run.start_epoch
         try:
@@ -383,14 +392,42 @@ def _all_reduce_min(value, device) -> int | None:
     return int(v.item())
 
 
+def _truncate_log(path: Path, column: str, last: int) -> None:
+    """Keep the header and the rows of CSV ``path`` whose ``column`` is <= ``last`` (rewritten atomically)."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or column not in rows[0]:
+        return
+    col = rows[0].index(column)
+    keep = [rows[0]]
+    for row in rows[1:]:
+        try:
+            if int(row[col]) <= last:
+                keep.append(row)
+        except (IndexError, ValueError):  # a row cut short by a kill
+            continue
+    if len(keep) == len(rows):
+        return
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows(keep)
+    os.replace(tmp, path)
+
+
 class _Logger:
     """CSV logs (+ TensorBoard when installed) written by rank 0 only."""
 
-    def __init__(self, run_dir: Path, enabled: bool, tensorboard: bool, append: bool):
+    def __init__(self, run_dir: Path, enabled: bool, tensorboard: bool, append: bool, resume_step: int | None = None):
         self.enabled = enabled
         self.tb = None
         if not enabled:
             return
+        if append and resume_step is not None:
+            # rows logged after the checkpoint a resumed run starts from are logged again by it: drop them
+            _truncate_log(run_dir / "train_log.csv", "step", resume_step)
+            _truncate_log(run_dir / "val_log.csv", "step", resume_step)
         mode = "a" if append else "w"
         self._train = open(run_dir / "train_log.csv", mode, newline="")
         self._val = open(run_dir / "val_log.csv", mode, newline="")
@@ -439,10 +476,40 @@ def _init_distributed() -> bool:
     return True
 
 
+def check_out_dir(out_dir) -> None:
+    """Refuse (ConfigError naming ``train.out_dir``) an output folder that is a file or cannot be
+    written, before any work starts; creates it when it is new."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"config key 'train.out_dir': {out} is a file; expected a folder (new or existing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test.{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"config key 'train.out_dir': cannot write in {out} ({exc.strerror or exc})") from None
+
+
+def check_device_config(cfg: dict) -> None:
+    """Refuse, before any work starts, a ``train.device`` this machine does not have and fp16 without
+    CUDA (ValueError naming the key)."""
+    from .predictor import check_device
+    t = cfg["train"]
+    want = t["device"]
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if want == "auto" else \
+        check_device(want, "config key 'train.device'")
+    if t["precision"] == "fp16" and dev.type != "cuda":
+        raise ConfigError(f"config key 'train.precision': fp16 needs a CUDA device, the run is on {dev.type} "
+                          f"(use bf16 or fp32)")
+
+
 def train(cfg: dict, resume: bool = False, dataset=None) -> list[TrainResult]:
     """Train the configured system on one held-out texture or, with ``data.test_texture: all``, on each
     texture of the dataset in turn. Returns one TrainResult per split (on every rank)."""
     cfg = validate(cfg)
+    check_out_dir(cfg["train"]["out_dir"])
+    check_device_config(cfg)
     started = _init_distributed()
     try:
         d = cfg["data"]

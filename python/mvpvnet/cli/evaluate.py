@@ -9,6 +9,7 @@ import argparse
 import sys
 
 from ..systems import SYSTEMS
+from ._errors import run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,11 +28,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlays", type=int, default=4, help="frames drawn as overlay PNGs")
     p.add_argument("--no-priors", action="store_true", help="switch off the single-object priors (§3.4)")
     p.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda when available)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    return run("mvpvnet-eval", lambda: _main(args), args.debug)
+
+
+def _main(args) -> int:
     from ..eval.run import evaluate_checkpoint
     textures = args.textures
     if textures is not None:
@@ -46,21 +52,22 @@ def main(argv=None) -> int:
             try:
                 textures = [int(t) for t in textures]
             except ValueError:
-                print(f"mvpvnet-eval: --textures must be integers or 'all', got {args.textures}", file=sys.stderr)
-                return 2
-    try:
-        rep = evaluate_checkpoint(args.checkpoint, args.data, object_name=args.object, textures=textures,
-                                  modes=args.mode, out_dir=args.out, priors=not args.no_priors,
-                                  max_samples=args.max_samples, overlays=args.overlays, device=args.device,
-                                  model_path=args.model_path)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"mvpvnet-eval: {exc}", file=sys.stderr)
-        return 2
+                raise ValueError(f"--textures must be integers or 'all', got {args.textures}") from None
+    if args.max_samples is not None and args.max_samples < 1:
+        raise ValueError(f"--max-samples: expected >= 1, got {args.max_samples}")
+    if args.overlays < 0:
+        raise ValueError(f"--overlays: expected >= 0, got {args.overlays}")
+    if args.device is not None:
+        from ..predictor import check_device
+        check_device(args.device, "--device")
+    rep = evaluate_checkpoint(args.checkpoint, args.data, object_name=args.object, textures=textures,
+                              modes=args.mode, out_dir=args.out, priors=not args.no_priors,
+                              max_samples=args.max_samples, overlays=args.overlays, device=args.device,
+                              model_path=args.model_path)
     print(rep.files["summary_md"].read_text())
     print(f"outputs in {rep.out_dir}: summary.json, summary.md, report.md, summary.csv, per_sample.csv, bop/, "
           f"accuracy_curve.png, overlays/ ({len(rep.files.get('overlays', []))} PNGs)")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._errors import run
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mvpvnet-export", description=__doc__.split("\n\n")[0],
@@ -25,22 +27,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        from ..export import export_checkpoint
-        out = Path(args.out)
-        if out.exists() and not args.overwrite:
-            raise ValueError(f"--out: {out} exists; pass --overwrite to replace it")
-        if out.is_dir():
-            raise ValueError(f"--out: {out} is a folder; give a file name (net.ts / net.onnx)")
-        path = export_checkpoint(args.checkpoint, out, args.format, opset=args.opset)
-    except (ValueError, FileNotFoundError, OSError) as exc:
-        if args.debug:
-            raise
-        print(f"mvpvnet-export: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
-        return 2
+    return run("mvpvnet-export", lambda: _main(args), args.debug)
+
+
+def _main(args) -> int:
+    from ..export import export_checkpoint
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise ValueError(f"--out: {out} exists; pass --overwrite to replace it")
+    if out.is_dir():
+        raise ValueError(f"--out: {out} is a folder; give a file name (net.ts / net.onnx)")
+    path = export_checkpoint(args.checkpoint, out, args.format, opset=args.opset)
     print(f"wrote {path} ({args.format}, network only: priors, voting and PnP run in mvpvnet.Predictor)")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -13,6 +13,7 @@ import argparse
 import sys
 
 from ..systems import SYSTEMS
+from ._errors import run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,37 +53,36 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        import torch
-        from ..predict import open_source, predict_folder
-        device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
-        if args.batch < 1:
-            raise ValueError(f"--batch: expected >= 1, got {args.batch}")
-        cal, cal_right = None, None
-        if args.calibration:
-            if len(args.calibration) > 2:
-                raise ValueError("--calibration: one OpenCV file, or the left and right ROS camera_info files")
-            cal = args.calibration[0]
-            cal_right = args.calibration[1] if len(args.calibration) == 2 else None
-        mono = args.mode == "mono"
-        source = open_source(left=args.left, right=args.right, pairs=args.pairs, video=args.video, sbs=args.sbs,
-                             mono=mono)
-        run = predict_folder(args.checkpoint, source, args.out, mode=args.mode, calibration=cal,
-                             right_calibration=cal_right, calibration_units=args.calibration_units,
-                             network=args.network, device=device, batch=args.batch, overlays=args.overlays,
-                             overwrite=args.overwrite, progress=not args.quiet, priors=not args.no_priors,
-                             model_path=args.model, obj_id=args.obj_id, alpha=args.alpha)
-    except (ValueError, FileNotFoundError, OSError) as exc:
-        if args.debug:
-            raise
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        print(f"mvpvnet-predict: {msg}", file=sys.stderr)
-        return 2
-    n_ov = len(run.files.get("overlays", []))
-    print(f"{run.n_valid} of {run.n_frames} frames with a valid pose; outputs in {run.out_dir}: poses.jsonl, "
+    return run("mvpvnet-predict", lambda: _main(args), args.debug)
+
+
+def _main(args) -> int:
+    import torch
+    from ..predict import open_source, predict_folder
+    from ..predictor import check_device
+    if args.device:
+        check_device(args.device, "--device")
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.batch < 1:
+        raise ValueError(f"--batch: expected >= 1, got {args.batch}")
+    cal, cal_right = None, None
+    if args.calibration:
+        if len(args.calibration) > 2:
+            raise ValueError("--calibration: one OpenCV file, or the left and right ROS camera_info files")
+        cal = args.calibration[0]
+        cal_right = args.calibration[1] if len(args.calibration) == 2 else None
+    mono = args.mode == "mono"
+    source = open_source(left=args.left, right=args.right, pairs=args.pairs, video=args.video, sbs=args.sbs,
+                         mono=mono)
+    run_ = predict_folder(args.checkpoint, source, args.out, mode=args.mode, calibration=cal,
+                          right_calibration=cal_right, calibration_units=args.calibration_units,
+                          network=args.network, device=device, batch=args.batch, overlays=args.overlays,
+                          overwrite=args.overwrite, progress=not args.quiet, priors=not args.no_priors,
+                          model_path=args.model, obj_id=args.obj_id, alpha=args.alpha)
+    n_ov = len(run_.files.get("overlays", []))
+    print(f"{run_.n_valid} of {run_.n_frames} frames with a valid pose; outputs in {run_.out_dir}: poses.jsonl, "
           f"poses.csv, bop_results.csv, run.json" + (f", overlays/ ({n_ov} PNGs)" if args.overlays else ""))
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

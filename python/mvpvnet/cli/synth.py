@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from ..data.synth import OBJECT_NAMES, TEXTURE_NAMES, generate
+from ._errors import run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,25 +32,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--texture-per-pose", action="store_true",
                    help="a new instance of each texture family for every pose sequence (training variety)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    return run("mvpvnet-synth", lambda: _main(args), args.debug)
+
+
+def _main(args) -> int:
     if args.poses < 0 or args.frames < 0:
-        print("mvpvnet-synth: --poses and --frames must be >= 0", file=sys.stderr)
-        return 2
-    try:
-        report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
-                          seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
-                          workers=args.workers, texture_per_pose=args.texture_per_pose)
-    except ValueError as exc:
-        print(f"mvpvnet-synth: {exc}", file=sys.stderr)
-        return 2
+        raise ValueError("--poses and --frames must be >= 0")
+    if args.workers < 1:
+        raise ValueError(f"--workers: expected >= 1, got {args.workers}")
+    if args.antialias < 1:
+        raise ValueError(f"--antialias: expected >= 1, got {args.antialias}")
+    if not (math.isfinite(args.scale) and args.scale > 0):
+        raise ValueError(f"--scale: expected a finite number > 0, got {args.scale}")
+    report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
+                      seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
+                      workers=args.workers, texture_per_pose=args.texture_per_pose)
     print(f"mvpvnet-synth: wrote {report.written} frames, skipped {report.skipped} existing, "
           f"{report.seconds:.1f} s ({report.frames_per_s:.1f} stereo frames/s) -> {args.out}")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

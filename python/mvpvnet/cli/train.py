@@ -11,7 +11,8 @@ import argparse
 import os
 import sys
 
-from ..config import SCHEMA, ConfigError, load_config
+from ..config import SCHEMA, load_config
+from ._errors import run
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,33 +24,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", "-c", help="YAML config (configs/*.yaml); defaults are used for keys it omits")
     p.add_argument("--resume", action="store_true", help="continue from <run dir>/last.pt when it exists")
     p.add_argument("--print-config", action="store_true", help="print the merged config and exit")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     return p
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        cfg = load_config(args.config, args.overrides)
-    except (ConfigError, FileNotFoundError) as exc:
-        print(f"mvpvnet-train: {exc}", file=sys.stderr)
-        return 2
+    return run("mvpvnet-train", lambda: _main(args), args.debug)
+
+
+def _main(args) -> int:
+    cfg = load_config(args.config, args.overrides)
     if args.print_config:
         from ..config import dump_config
         print(dump_config(cfg))
         return 0
     from ..train import train
-    try:
-        results = train(cfg, resume=args.resume)
-    except (ConfigError, FileExistsError, FileNotFoundError) as exc:
-        print(f"mvpvnet-train: {exc}", file=sys.stderr)
-        return 2
+    results = train(cfg, resume=args.resume)
     if int(os.environ.get("RANK", "0")) == 0:
         for r in results:
             print(f"T{r.test_texture}: best {r.best_checkpoint} (epoch {r.best_epoch}, score {r.best_score:.3f}); "
                   f"{r.epochs_done} epochs, {r.steps_done} steps, {r.train_seconds:.0f} s")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())
