@@ -19,6 +19,8 @@ from typing import NamedTuple, Sequence
 import cv2
 import numpy as np
 
+from .io.images import imread
+
 __all__ = ["AugmentParams", "AugmentedViews", "sample_params", "apply_augmentation", "similarity_matrix",
            "warp_views", "color_jitter", "gaussian_blur", "replace_background", "procedural_background",
            "BackgroundBank", "Augmenter", "object_crop", "random_window"]
@@ -156,7 +158,10 @@ class BackgroundBank:
                 raise ValueError(f"augment.background_dir: not a folder: {folder}")
             files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in _IMAGE_EXT)
             for p in files:
-                bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+                try:
+                    bgr = imread(p, cv2.IMREAD_COLOR)
+                except OSError:  # unreadable (permissions): not a background
+                    bgr = None
                 if bgr is not None:
                     self.images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
             if not self.images:

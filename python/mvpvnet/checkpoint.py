@@ -123,7 +123,12 @@ def load_state(module, state, what: str, source="checkpoint") -> None:
         module.load_state_dict(state)
     except (RuntimeError, KeyError, ValueError, TypeError) as exc:
         text = " ".join(str(exc).split())
-        raise ValueError(f"{source}: {what} does not fit (another architecture or version?): {text[:300]}") from None
+        kinds = [name for key, name in (("Missing key", "missing keys"), ("Unexpected key", "unexpected keys"),
+                                        ("size mismatch", f"{text.count('size mismatch')} size mismatches"))
+                 if key in text]
+        summary = f" ({', '.join(kinds)})" if kinds else ""
+        raise ValueError(f"{source}: {what} does not fit the network{summary} - another architecture or "
+                         f"version?: {text[:300]}") from None
 
 
 def build_net(ck: dict, device=None, source="checkpoint"):

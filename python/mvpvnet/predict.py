@@ -30,6 +30,8 @@ from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
+from .io.images import imread, imwrite
+
 __all__ = ["Frame", "FrameSource", "pair_source", "folder_source", "video_source", "open_source", "load_model",
            "InputGeometry", "PredictRun", "predict_folder", "frame_record", "OUTPUT_FILES"]
 
@@ -71,7 +73,10 @@ def read_rgb(path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such image file")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        img = imread(path, cv2.IMREAD_COLOR)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
     if img is None:
         raise ValueError(f"{path}: not an image OpenCV can read")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
@@ -594,7 +599,7 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
                         native = geom.native_images(f.left, f.right if views == 2 else None)
                         for v, pic in enumerate(draw_frame(native, rec, p, geom, corners, mode)):
                             path = out_dir / "overlays" / f"{f.name}_{'LR'[v]}.png"
-                            cv2.imwrite(str(path), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+                            imwrite(path, cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
                             files["overlays"].append(path)
                     bar.update(1)
                 fj.flush()

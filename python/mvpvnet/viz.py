@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from .geometry import project
+from .io.images import imwrite
 from .systems import MULTI_VIEW_SYSTEMS, overlay_label
 
 __all__ = ["GT_RGB", "MONO_RGB", "MULTI_RGB", "MASK_RGB", "box_corners", "draw_box", "draw_crosses", "overlay_mask",
@@ -132,7 +133,7 @@ def write_overlays(out_dir: str | Path, dataset, samples: Mapping[str, Sequence]
                            multi=None if multi is None or multi.R is None else (multi.R, multi.t),
                            masks=src.masks, keypoints_px=src.keypoints_px, multi_label=label)
         path = out_dir / f"T{s.texture}_pose{s.pose}_{s.frame:06d}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
+        imwrite(path, cv2.cvtColor(pic, cv2.COLOR_RGB2BGR))
         written.append(path)
     return written
 
@@ -178,7 +179,7 @@ def line_plot_png(path: str | Path, series: Mapping[str, tuple], *, xlabel: str,
     cv2.putText(img, ylabel, (4, mt - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), img)
+    imwrite(path, img)
     return path
 
 

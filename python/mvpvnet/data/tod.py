@@ -20,6 +20,7 @@ Images are read lazily; an unreadable image or mask found at load time raises :c
 """
 from __future__ import annotations
 
+import math
 import os
 import re
 import warnings
@@ -32,6 +33,7 @@ import numpy as np
 
 from ..geometry import kabsch, project, stereo_right_transform, transform
 from ..keypoints import fps_keypoints
+from ..io.images import imread
 from ..metrics import is_symmetric
 from .tod_proto import LabelError, Target, parse_data_params, parse_key_targets
 
@@ -146,6 +148,33 @@ def read_tod_model(path) -> TODModel:
 
 
 # ------------------------------------------------------------------------------------ pose labels
+# What a label may hold; beyond these a value is a damaged file, not a camera or an object on a table.
+LABEL_LIMITS = {"focal_px": 1e6, "pixel_px": 1e6, "baseline_m": 10.0, "depth_m": 1e3, "resolution_px": 1e5}
+
+
+def _check_label_values(path, target: Target) -> None:
+    """LabelError naming the field of a non-finite or absurd intrinsic, baseline or keypoint."""
+    cam = target.camera
+    lim = LABEL_LIMITS
+    checks = [("camera.fx", cam.fx, 0, lim["focal_px"]), ("camera.fy", cam.fy, 0, lim["focal_px"]),
+              ("camera.cx", cam.cx, -lim["pixel_px"], lim["pixel_px"]),
+              ("camera.cy", cam.cy, -lim["pixel_px"], lim["pixel_px"]),
+              ("camera.baseline", cam.baseline, 0, lim["baseline_m"]),
+              ("camera.resx", cam.resx, 0, lim["resolution_px"]), ("camera.resy", cam.resy, 0, lim["resolution_px"])]
+    for name, value, lo, hi in checks:
+        v = float(value)
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise LabelError(f"{path}: {name} = {value!r} is not finite or outside [{lo:g}, {hi:g}]")
+    if not np.all(np.isfinite(target.transform)):
+        raise LabelError(f"{path}: transform holds non-finite elements")
+    for i, k in enumerate(target.keypoints):
+        for name, value, hi in (("u", k.u, lim["pixel_px"]), ("v", k.v, lim["pixel_px"]),
+                                ("x", k.x, lim["depth_m"]), ("y", k.y, lim["depth_m"]), ("z", k.z, lim["depth_m"])):
+            v = float(value)
+            if not (math.isfinite(v) and abs(v) <= hi):
+                raise LabelError(f"{path}: keypoints[{i}].{name} = {value!r} is not finite or beyond +-{hi:g}")
+
+
 def labelled_keypoints_cam(target: Target) -> np.ndarray:
     """Back-project a label's keypoints (u, v, z) into its camera: (M,3) m, NaN rows where u = v = −1."""
     cam = target.camera
@@ -260,7 +289,10 @@ def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
 # ------------------------------------------------------------------------------------------ files
 def _read_rgb(path: Path):
     """-> (H,W,3) uint8 RGB and the alpha channel (or None). Raises SampleError."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    try:
+        img = imread(path, cv2.IMREAD_UNCHANGED)
+    except OSError as exc:
+        raise SampleError(path, f"cannot read the file ({exc.strerror or exc})") from None
     if img is None:
         raise SampleError(path, "unreadable image")
     if img.dtype == np.uint16:
@@ -281,7 +313,10 @@ def _read_rgb(path: Path):
 
 
 def _read_mask(path: Path, shape) -> np.ndarray:
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    try:
+        m = imread(path, cv2.IMREAD_GRAYSCALE)
+    except OSError as exc:
+        raise SampleError(path, f"cannot read the file ({exc.strerror or exc})") from None
     if m is None:
         raise SampleError(path, "unreadable mask")
     if m.shape != tuple(shape):
@@ -297,7 +332,10 @@ def read_depth_exr(path) -> np.ndarray:
     """
     path = Path(path)
     if os.environ.get("OPENCV_IO_ENABLE_OPENEXR", "").lower() in ("1", "on", "true", "yes"):
-        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        try:
+            d = imread(path, cv2.IMREAD_UNCHANGED)
+        except OSError as exc:
+            raise SampleError(path, f"cannot read the file ({exc.strerror or exc})") from None
         if d is not None:
             return (d if d.ndim == 2 else d[:, :, 0]).astype(np.float32)
     try:
@@ -443,11 +481,18 @@ class TODDataset:
                     params = parse_data_params(folder / "data_params.pbtxt")
                 except LabelError as exc:
                     self._skip(folder / "data_params.pbtxt", f"{exc.args[0].split(': ', 1)[-1]} (using per-frame labels)")
+                except OSError as exc:
+                    self._skip(folder / "data_params.pbtxt", f"cannot read the file ({exc.strerror or exc}; "
+                                                             f"using per-frame labels)")
             files: dict[int, set] = {}
-            for f in folder.iterdir():
-                m = _FRAME_RE.match(f.name)
-                if m:
-                    files.setdefault(int(m.group(1)), set()).add(m.group(2))
+            try:
+                for f in folder.iterdir():
+                    m = _FRAME_RE.match(f.name)
+                    if m:
+                        files.setdefault(int(m.group(1)), set()).add(m.group(2))
+            except OSError as exc:  # a folder that cannot be listed (permissions, I/O): skipped like a damaged file
+                self._skip(folder, f"cannot read the folder ({exc.strerror or exc})")
+                continue
             for frame in sorted(files):
                 missing = [s for s in ("L.png", "R.png", "L.pbtxt") if s not in files[frame]]
                 if missing:
@@ -456,6 +501,9 @@ class TODDataset:
                 label_path = folder / f"{frame:06d}_L.pbtxt"
                 try:
                     label = self._label(label_path, params)
+                except OSError as exc:
+                    self._skip(label_path, f"cannot read the file ({exc.strerror or exc})")
+                    continue
                 except (LabelError, ValueError) as exc:
                     msg = str(exc)
                     self._skip(label_path, msg.split(": ", 1)[1] if msg.startswith(str(label_path)) else msg)
@@ -466,6 +514,7 @@ class TODDataset:
     def _label(self, path: Path, params) -> FrameLabel:
         target = parse_key_targets(path)
         cam = target.camera
+        _check_label_values(path, target)
         baseline = float(cam.baseline) or (float(params.camera.baseline) if params is not None else 0.0)
         if not baseline > 0:
             raise LabelError(f"{path}: camera.baseline missing or not positive")
@@ -476,6 +525,8 @@ class TODDataset:
             raise LabelError(f"{path}: {len(target.keypoints)} keypoints, the {self.object_name} model has {M}")
         kp_cam = labelled_keypoints_cam(target)
         R, t = pose_from_keypoints(self.model.keypoints, kp_cam)
+        if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and np.linalg.norm(t) <= LABEL_LIMITS["depth_m"]):
+            raise LabelError(f"{path}: the keypoints give no plausible pose (t = {np.round(t, 3).tolist()} m)")
         size = (int(cam.resx), int(cam.resy)) if cam.resx > 0 and cam.resy > 0 else (
             (int(params.resx), int(params.resy)) if params is not None else (0, 0))
         return FrameLabel(cam.K, baseline, R, t, kp_cam, size)

@@ -90,9 +90,10 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt.load(path, require=ckpt.EVALUATION_KEYS)
 
 
-def build_net(ck: dict, device):
-    """The checkpoint's network on ``device``, in eval mode."""
-    return ckpt.build_net(ck, device)
+def build_net(ck: dict, device, source="checkpoint"):
+    """The checkpoint's network on ``device``, in eval mode (ValueError naming ``source`` when its
+    weights do not fit its ``model_config``)."""
+    return ckpt.build_net(ck, device, source=source)
 
 
 def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device):
@@ -254,7 +255,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     missing = [t for t in textures if t not in dataset.textures]
     if missing:
         raise ValueError(f"textures: {missing} not in {data_root}/{object_name} (has {dataset.textures})")
-    net = build_net(ck, device)
+    net = build_net(ck, device, source=str(checkpoint))
     per_tex_idx = {}
     for t in textures:
         idx = [i for i, e in enumerate(dataset.entries) if int(e[0]) == t]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 
 import cv2
@@ -26,10 +27,20 @@ def atomic_write_bytes(path, data: bytes) -> None:
             fh.write(data)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise OSError(exc.errno, f"cannot write {path}: {exc.strerror or exc} ({free_space(folder)})") from exc
         raise
+
+
+def free_space(folder) -> str:
+    """"N MiB free" on the file system of ``folder`` (for the message of a failed write)."""
+    try:
+        return f"{shutil.disk_usage(folder).free / 2 ** 20:.1f} MiB free"
+    except OSError:
+        return "free space unknown"
 
 
 def encode_png(image: np.ndarray) -> bytes:
