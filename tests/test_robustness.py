@@ -328,3 +328,64 @@ def test_absurd_label_values_are_skipped_naming_the_field(tiny_root, tmp_path, f
     for i in range(len(ds)):
         lab = ds.label(i)
         assert np.all(np.isfinite(lab.K)) and np.linalg.norm(lab.t) < 10
+
+
+# --------------------------------------------------------------------- item 4: what the solver refuses
+def _pnp_problem():
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-0.05, 0.05, (8, 3))
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    t = np.array([0.01, -0.02, 0.6])
+    x = X + t
+    uv = (x[:, :2] / x[:, 2:]) * 500.0 + np.array([320.0, 240.0])
+    return X, uv, K
+
+
+@pytest.mark.parametrize("case,name", [
+    ("complex_points", "points"), ("bool_points", "points"), ("object_K", "K"), ("complex_X", "object_points"),
+    ("bool_baseline", "baseline"), ("iter_huge", "max_iterations"), ("iter_zero", "max_iterations"),
+    ("iter_2e31", "max_iterations"), ("iter_2e40", "max_iterations"), ("last_row", "initial_pose"),
+    ("not_rotation", "initial_pose"), ("reflection", "initial_pose"), ("threads_huge", "n_threads"),
+])
+def test_solver_refuses_input_that_makes_no_sense(case, name):
+    from mvpvnet.pnp import solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch
+    X, uv, K = _pnp_problem()
+    uvr = uv - np.array([500.0 * 0.1 / 0.6, 0.0])
+    T = np.eye(4)
+    T[2, 3] = 0.6
+    calls = {
+        "complex_points": lambda: solve_pnp(X, uv.astype(complex) + 1j, K),
+        "bool_points": lambda: solve_pnp(X, uv > 300, K),
+        "object_K": lambda: solve_pnp(X, uv, K.astype(object)),
+        "complex_X": lambda: solve_pnp(X.astype(complex), uv, K),
+        "bool_baseline": lambda: solve_stereo_pnp(X, uv, uvr, K, True),
+        "iter_huge": lambda: solve_pnp(X, uv, K, max_iterations=10 ** 6 + 1),
+        "iter_zero": lambda: solve_pnp(X, uv, K, max_iterations=0),
+        "iter_2e31": lambda: solve_pnp(X, uv, K, max_iterations=2 ** 31 - 1),
+        "iter_2e40": lambda: solve_pnp(X, uv, K, max_iterations=2 ** 40),
+        "last_row": lambda: solve_pnp(X, uv, K, initial_pose=np.vstack([T[:3], [1.0, 1, 1, 1]])),
+        "not_rotation": lambda: solve_pnp(X, uv, K, initial_pose=(np.diag([1.0, 1.0, 1.3]), T[:3, 3])),
+        "reflection": lambda: solve_pnp(X, uv, K, initial_pose=(np.diag([1.0, 1.0, -1.0]), T[:3, 3])),
+        "threads_huge": lambda: solve_stereo_pnp_batch(X, uv[None], uvr[None], K, 0.1, n_threads=2 ** 40),
+    }
+    with pytest.raises(ValueError, match=rf"^{name}"):
+        calls[case]()
+
+
+def test_solver_still_takes_integer_arrays_and_numpy_scalars():
+    from mvpvnet.pnp import solve_pnp
+    X, uv, K = _pnp_problem()
+    res = solve_pnp(X, np.round(uv).astype(np.int64), K.astype(np.float32), max_iterations=np.int64(30))
+    assert np.all(np.isfinite(res.t)) and abs(res.t[2] - 0.6) < 0.01
+
+
+def test_epnp_on_collinear_points_is_a_value_error():
+    from mvpvnet.pnp import epnp, p3p4
+    X, uv, K = _pnp_problem()
+    line = np.outer(np.linspace(-0.05, 0.05, 8), [1.0, 0.5, 0.2])
+    with pytest.raises(ValueError, match="^object_points: .*collinear"):
+        epnp(line, uv, K)
+    with pytest.raises(ValueError, match="collinear"):
+        p3p4(line[:4], uv[:4], K)
+    R, t = epnp(X, uv, K)  # a proper configuration still solves
+    assert abs(t[2] - 0.6) < 1e-3
