@@ -156,9 +156,13 @@ def test_from_checkpoint_round_trip(tmp_path):
     assert pred.mode == "stereo" and pred.min_mask_pixels == 77 and pred.baseline == BASELINE
     for a, b in zip(pred.net.state_dict().values(), net.state_dict().values()):
         assert torch.equal(a, b)
-    small = np.random.default_rng(0).integers(0, 256, (40, 56, 3), dtype=np.uint8)
-    p = pred.predict(small, small)  # an untrained net: any outcome, but a well-formed one
-    assert p.keypoints_px.shape == (2, 9, 2) and p.masks.shape == (2, 40, 56)
-    assert p.valid == bool(np.all(np.isfinite(p.t)))
+    img = np.random.default_rng(0).integers(0, 256, (H, W, 3), dtype=np.uint8)
+    p = pred.predict(img, img)  # an untrained net: any outcome, but a well-formed one
+    assert p.keypoints_px.shape == (2, 9, 2) and p.masks.shape == (2, H, W)
+    assert not p.valid or bool(np.all(np.isfinite(p.t)))
+    assert p.valid or p.error
+    small = img[:40, :56]
+    with pytest.raises(ValueError, match="56x40"):  # images that do not fit the checkpoint's K
+        pred.predict(small, small)
     with pytest.raises(ValueError, match="path"):
         Predictor.from_checkpoint(tmp_path / "nope.pt")

@@ -2,6 +2,7 @@
 accepts works, damaged files and folders are skipped and listed, values that make no sense are refused,
 a failed write leaves nothing behind, and a pose is called valid only when the evidence says so."""
 import errno
+import math
 import os
 import shutil
 import subprocess
@@ -389,3 +390,127 @@ def test_epnp_on_collinear_points_is_a_value_error():
         p3p4(line[:4], uv[:4], K)
     R, t = epnp(X, uv, K)  # a proper configuration still solves
     assert abs(t[2] - 0.6) < 1e-3
+
+
+# ------------------------------------------------------------------ item 1: no garbage pose is valid
+def _ideal():
+    import test_predictor as tp
+    return tp
+
+
+@pytest.mark.parametrize("mode", ["mono", "parallel", "stereo"])
+def test_ideal_evidence_still_gives_a_valid_pose(mode):
+    from mvpvnet.predictor import Predictor
+    tp = _ideal()
+    pred = Predictor(tp.IdealNet(2 if mode == "stereo" else 1), tp.KP3, tp.K, tp.BASELINE, mode=mode)
+    p = pred.predict(tp.LEFT, None if mode == "mono" else tp.RIGHT)
+    assert p.valid, p.error
+    assert np.linalg.norm(p.t - tp.T_GT) < 2e-3
+    assert np.all(np.isfinite(p.view_scores)) and np.array_equal(p.view_scores[p.views_used],
+                                                                 np.asarray(p.pnp.view_scores)[p.views_used])
+
+
+def test_two_left_views_in_parallel_mode_are_not_valid():
+    """An all-black pair: both views see the left image, so no pose explains both (was valid, RMS 427 px)."""
+    from mvpvnet.predictor import Predictor
+    tp = _ideal()
+    pred = Predictor(tp.IdealNet(1), tp.KP3, tp.K, tp.BASELINE, mode="parallel", pnp_kwargs={"reject_ratio": math.inf})
+    p = pred.predict(tp.LEFT, tp.LEFT)
+    assert not p.valid and p.error
+
+
+def test_keypoints_no_pose_explains_fail_the_reprojection_test():
+    """Confident votes (tight covariances) for keypoints that no rigid pose fits: converged, but the
+    whitened residuals are far beyond chi^2(2N)."""
+    from mvpvnet.losses import vector_field_target
+    from mvpvnet.predictor import Predictor
+    tp = _ideal()
+    seg, _, kp = tp.LEFT_OUT
+    bad = kp.copy()
+    bad[:4] += np.array([6.0, -5.0])  # half the keypoints moved by 8 px
+    mask = seg[1] > 0
+    field = vector_field_target(mask[None, None], torch.from_numpy(bad).float()[None, None])[0, 0]
+    pred = Predictor(_FieldNet(mask, field), tp.KP3, tp.K, None, mode="mono")
+    p = pred.predict(tp.LEFT)
+    assert p.pnp is not None and p.pnp.converged
+    assert not p.valid and "reprojection test" in p.error, p.error
+    loose = Predictor(_FieldNet(mask, field), tp.KP3, tp.K, None, mode="mono", chi2_quantile=False)
+    assert loose.predict(tp.LEFT).valid  # the test alone makes the difference
+
+
+@pytest.mark.parametrize("size", [(8, 8), (3, 3), (240, 400), (60, 100)])
+def test_images_that_do_not_fit_k_are_refused(size):
+    from mvpvnet.predictor import Predictor
+    tp = _ideal()
+    pred = Predictor(tp.IdealNet(1), tp.KP3, tp.K, tp.BASELINE, mode="mono")
+    img = np.zeros(size + (3,), np.uint8)
+    with pytest.raises(ValueError, match=f"{size[1]}x{size[0]}"):
+        pred.predict(img)
+
+
+class _FieldNet(torch.nn.Module):
+    """Fixed outputs: ``mask`` (H, W) bool and a (K, 2, H, W) field."""
+
+    def __init__(self, mask, field):
+        super().__init__()
+        self.views, self.num_keypoints, self.backbone_name = 1, field.shape[0], "fixed"
+        self.dummy = torch.nn.Parameter(torch.zeros(1))
+        seg = torch.where(mask, torch.tensor(8.0), torch.tensor(-8.0))
+        self.seg, self.field = torch.stack([-seg, seg]), field
+
+    def forward(self, x):
+        from mvpvnet.nets import PVNetOutput
+        B = x.shape[0]
+        return PVNetOutput(self.seg.expand(B, 1, *self.seg.shape).clone(), self.field.expand(B, 1, *self.field.shape).clone())
+
+
+def test_random_vector_field_is_not_a_valid_pose():
+    from mvpvnet.predictor import Predictor
+    tp = _ideal()
+    _, _, kp = tp.LEFT_OUT
+    vv, uu = np.mgrid[0:tp.H, 0:tp.W]
+    mask = torch.from_numpy((uu - kp[-1][0]) ** 2 + (vv - kp[-1][1]) ** 2 < 22.0 ** 2)
+    field = torch.randn(len(tp.KP3), 2, tp.H, tp.W, generator=torch.Generator().manual_seed(0))
+    p = Predictor(_FieldNet(mask, field), tp.KP3, tp.K, None, mode="mono").predict(tp.LEFT)
+    assert not p.valid and p.error
+
+
+def test_a_mask_over_the_whole_image_is_not_a_valid_pose():
+    from mvpvnet.predictor import Predictor
+    tp = _ideal()
+    _, field, _ = tp.LEFT_OUT
+    mask = torch.ones(tp.H, tp.W, dtype=torch.bool)
+    p = Predictor(_FieldNet(mask, field), tp.KP3, tp.K, None, mode="mono", priors=False).predict(tp.LEFT)
+    assert not p.valid and "mask covers" in p.error
+
+
+# ------------------------------------------------------------------------- items 5/6: empty batches
+def test_empty_batches_give_empty_results():
+    from mvpvnet.predictor import Predictor
+    from mvpvnet.voting import ransac_voting
+    tp = _ideal()
+    pred = Predictor(tp.IdealNet(1), tp.KP3, tp.K, tp.BASELINE, mode="parallel")
+    empty = np.zeros((0, tp.H, tp.W, 3), np.uint8)
+    assert pred.predict(empty, empty) == []
+    res = ransac_voting(torch.zeros(0, 20, 30, dtype=torch.bool), torch.zeros(0, 9, 2, 20, 30))
+    assert res.mean.shape == (0, 9, 2) and res.cov.shape == (0, 9, 2, 2) and res.valid.shape == (0, 9)
+    res = ransac_voting(torch.zeros(2, 0, 30, dtype=torch.bool), torch.zeros(2, 9, 2, 0, 30))
+    assert res.valid.shape == (2, 9) and not res.valid.any()
+
+
+def test_float_image_holding_0_255_is_refused():
+    from mvpvnet.nets import normalize_rgb
+    img = np.random.default_rng(0).uniform(0, 255, (16, 16, 3)).astype(np.float32)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        normalize_rgb(img)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        normalize_rgb(torch.from_numpy(img))
+    assert normalize_rgb(img / 255.0).shape == (1, 3, 16, 16)
+
+
+def test_predictor_device_without_cuda_is_a_value_error(monkeypatch):
+    from mvpvnet.predictor import Predictor
+    tp = _ideal()
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="device.*CUDA"):
+        Predictor(tp.IdealNet(1), tp.KP3, tp.K, None, mode="mono", device="cuda")

@@ -34,11 +34,21 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 _BACKBONE_LAYERS = {"resnet18": (2, 2, 2, 2), "resnet34": (3, 4, 6, 3)}
 
 
+_FLOAT_IMAGE_MAX = 1.5  # a float image above this holds 0-255 values, not [0, 1]
+
+
+def _check_unit_range(peak: float) -> None:
+    if peak > _FLOAT_IMAGE_MAX:
+        raise ValueError(f"images: float values must lie in [0, 1], got a maximum of {peak:g} (a 0-255 image: "
+                         f"divide it by 255, or pass it as uint8)")
+
+
 def normalize_rgb(images) -> torch.Tensor:
     """RGB images -> ImageNet-normalised float32 tensor (B, 3, H, W).
 
     images: numpy array or tensor, (B, H, W, 3) or (H, W, 3) channel-last, or a tensor (B, 3, H, W) /
-    (3, H, W) channel-first. uint8 values are divided by 255; float values must already be in [0, 1].
+    (3, H, W) channel-first. uint8 values are divided by 255; float values must already be in [0, 1]
+    (ValueError for a float image whose maximum exceeds 1.5: one holding 0-255 values).
     A tensor keeps its device. Channel-last is assumed for numpy input and for tensors whose last dim is 3
     and second dim is not 3.
     """
@@ -50,6 +60,7 @@ def normalize_rgb(images) -> torch.Tensor:
             x = images.astype(np.float32) / np.float32(255.0)
         elif np.issubdtype(images.dtype, np.floating):
             x = images.astype(np.float32, copy=False)
+            _check_unit_range(float(np.nanmax(x)) if x.size else 0.0)
         else:
             raise ValueError(f"images: expected uint8 or float values, got {images.dtype}")
         x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
@@ -74,6 +85,7 @@ def normalize_rgb(images) -> torch.Tensor:
         x = x.float() / 255.0
     elif x.is_floating_point():
         x = x.float()
+        _check_unit_range(float(x.nan_to_num(0.0).max()) if x.numel() else 0.0)
     else:
         raise ValueError(f"images: expected uint8 or float values, got {x.dtype}")
     mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)

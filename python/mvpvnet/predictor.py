@@ -7,6 +7,7 @@ two-view PnP with lowest-variance initialisation and view rejection.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -26,19 +27,37 @@ __all__ = ["PosePrediction", "Predictor", "MODES", "PRIORS"]
 MODES = SYSTEMS  # Predictor(mode=...) takes the systems of mvpvnet.systems (the config's `system`)
 PRIORS = ("detection", "unimodal")
 
+# The validity rule (Predictor docstring, "Validity"). A field of random directions gives a RANSAC
+# winner about 0.05-0.15 of the pixels (a 8 degree cone of 180); a trained network 0.4-1.
+MIN_INLIER_RATIO = 0.2
+MAX_MASK_FRACTION = 0.5  # a mask over most of the image is no single object on a table
+CHI2_QUANTILE = 0.999  # the reprojection test: 99.9 % quantile of chi^2(2N)
+PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # (cx + 0.5) / W and (cy + 0.5) / H of an image that fits its K
+
+
+def chi2_quantile(q: float, dof: int) -> float:
+    """The ``q`` quantile of chi^2(dof) (Wilson-Hilferty; relative error < 1e-3 for dof >= 4)."""
+    from statistics import NormalDist
+    k = float(dof)
+    z = NormalDist().inv_cdf(float(q))
+    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+
 
 @dataclass
 class PosePrediction:
     """Pose of the object in one image (pair).
 
     R: (3, 3), t: (3,) m, the object in the left camera (``x = R X + t``); see ``valid``.
-    valid: a converged pose was solved (False: no usable view, a degenerate or unconverged solve; R, t are
-        then NaN, or the unconverged pose for inspection, never an identity pose).
+    valid: the evidence supports the pose (see ``Predictor``, "Validity"): a converged solve whose every
+        used view has a plausible mask and enough voting support, and whose reprojection passes the
+        chi-square test against the keypoint covariances. False: R, t are NaN, or the solved pose kept
+        for inspection (never an identity pose), and ``error`` says why.
     keypoints_px: (V, K, 2) voted keypoints per view (V = 1 for mono, 2 otherwise), px.
     keypoint_cov_px2: (V, K, 2, 2) their covariances (Eq. 2.4 plus ``cov_floor_px2``), px^2.
     keypoint_valid: (V, K) bool, keypoints voting could place.
     masks: (V, H, W) bool object masks after the priors.
-    view_scores: (V,) sum of the traces of each view's 4 lowest-variance keypoints (inf with < 4).
+    view_scores: (V,) the solver's view scores (``PnPResult.view_scores``: sum of the traces of each view's
+        4 lowest-variance keypoints, px^2; inf with < 4 valid keypoints).
     views_used: (V,) bool, views the solver kept.
     pnp: the solver's ``PnPResult`` (None when it did not run).
     timings_ms: "network", "voting", "priors", "pnp", "total" (batch stages shared evenly by its images).
@@ -106,6 +125,22 @@ class Predictor:
         cov_floor_px2: added to each covariance's diagonal: ideal votes give singular covariances that
             the whitened PnP cannot invert.
         autocast_dtype: e.g. ``torch.bfloat16`` to run the network under autocast (None: float32).
+        min_inlier_ratio: least mean RANSAC inlier ratio over a used view's valid keypoints
+            (``MIN_INLIER_RATIO``).
+        max_mask_fraction: largest share of the image a used view's mask may cover
+            (``MAX_MASK_FRACTION``).
+        chi2_quantile: quantile of the reprojection test (``CHI2_QUANTILE``); None switches the test off.
+
+    Validity: a prediction is ``valid`` only when the solve converged to a finite pose and, for every
+    view the solver used, (1) the mask holds at least ``min_mask_pixels`` pixels (the detection
+    prior's N_min) and at most ``max_mask_fraction`` of the image, (2) the mean inlier ratio of its
+    voted keypoints is at least ``min_inlier_ratio``, and (3) over all used observations, the
+    whitened reprojection residuals of the solved pose, ``sum r^T Sigma^-1 r`` (Sigma = the keypoint
+    covariance, floor included), do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the
+    number of keypoint observations used: what the residuals of the true pose stay below with that
+    probability when the covariances are right. Images whose size does not fit K (principal point
+    outside the central 30-70 % of the image in u or v: a 2x or 0.5x image, an 8x8 crop) are refused
+    with a ValueError.
     """
 
     def __init__(
@@ -124,6 +159,9 @@ class Predictor:
         unimodal_kwargs: dict | None = None,
         cov_floor_px2: float = 0.25,
         autocast_dtype: torch.dtype | None = None,
+        min_inlier_ratio: float | None = None,
+        max_mask_fraction: float | None = None,
+        chi2_quantile: float | None = None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -177,6 +215,15 @@ class Predictor:
         self.unimodal_kwargs = {"seed": 0, **(unimodal_kwargs or {})}
         self.cov_floor_px2 = float(cov_floor_px2)
         self.autocast_dtype = autocast_dtype
+        self.min_inlier_ratio = MIN_INLIER_RATIO if min_inlier_ratio is None else float(min_inlier_ratio)
+        self.max_mask_fraction = MAX_MASK_FRACTION if max_mask_fraction is None else float(max_mask_fraction)
+        self.chi2_quantile = CHI2_QUANTILE if chi2_quantile is None else chi2_quantile
+        if not 0.0 <= self.min_inlier_ratio <= 1.0:
+            raise ValueError(f"min_inlier_ratio: expected in [0, 1], got {min_inlier_ratio}")
+        if not 0.0 < self.max_mask_fraction <= 1.0:
+            raise ValueError(f"max_mask_fraction: expected in (0, 1], got {max_mask_fraction}")
+        if self.chi2_quantile is not False and not 0.0 < float(self.chi2_quantile) < 1.0:
+            raise ValueError(f"chi2_quantile: expected in (0, 1) or False (no test), got {chi2_quantile}")
 
     @classmethod
     def from_checkpoint(cls, path, keypoints_3d=None, K=None, baseline=None, mode: str | None = None,
@@ -197,6 +244,7 @@ class Predictor:
             raise ValueError(f"path: {e} (a Predictor needs 'model_config' and 'model_state')") from None
         net = ckpt.build_net(ck, source=f"path: {path}")
         keypoints_3d = ck.get("keypoints_3d") if keypoints_3d is None else keypoints_3d
+        k_from_checkpoint = K is None
         K = ck.get("K") if K is None else K
         baseline = ck.get("baseline") if baseline is None else baseline
         for name, value in (("keypoints_3d", keypoints_3d), ("K", K)):
@@ -207,7 +255,9 @@ class Predictor:
         n_min = ckpt.min_mask_pixels(ck)
         if "min_mask_pixels" not in kwargs and n_min is not None:
             kwargs["min_mask_pixels"] = n_min
-        return cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
+        pred = cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
+        pred._k_source = f"the checkpoint {path}" if k_from_checkpoint else "K"
+        return pred
 
     # -- input handling -------------------------------------------------------------------------
     @staticmethod
@@ -230,6 +280,22 @@ class Predictor:
         except ValueError as e:
             raise ValueError(f"{name}: {e}") from e
         return x, batched
+
+    def _check_image_size(self, H: int, W: int) -> None:
+        """ValueError when an H x W image cannot be the image K belongs to (its principal point
+        outside the central part of the image: another resolution, a crop)."""
+        lo, hi = PRINCIPAL_POINT_RANGE
+        for v in range(self.views):
+            fu = (self.K[v, 0, 2] + 0.5) / max(W, 1)
+            fv = (self.K[v, 1, 2] + 0.5) / max(H, 1)
+            if not (lo <= fu <= hi and lo <= fv <= hi):
+                implied = (int(round(2 * self.K[v, 0, 2] + 1)), int(round(2 * self.K[v, 1, 2] + 1)))
+                source = getattr(self, "_k_source", "K")
+                hint = (" (resize the images to the size the network was trained on, or pass the K of yours; "
+                        "mvpvnet-predict rescales for you)" if source != "K" else " (pass the K of these images)")
+                raise ValueError(f"left: images of {W}x{H} px do not fit the intrinsics of {source} (principal "
+                                 f"point ({self.K[v, 0, 2]:.1f}, {self.K[v, 1, 2]:.1f}), images of about "
+                                 f"{implied[0]}x{implied[1]} px){hint}")
 
     def _sync(self):
         if self.device.type == "cuda":
@@ -256,6 +322,9 @@ class Predictor:
                 raise ValueError(f"right: shape {tuple(x_right.shape)} does not match left {tuple(x_left.shape)}")
         B, _, H, W = x_left.shape
         V = self.views
+        self._check_image_size(H, W)
+        if B == 0:
+            return []
 
         with torch.inference_mode():
             self._sync()
@@ -298,24 +367,25 @@ class Predictor:
         means = vote.mean.cpu().double().numpy().reshape(B, V, Kp, 2)
         covs = vote.cov.cpu().double().numpy().reshape(B, V, Kp, 2, 2) + self.cov_floor_px2 * np.eye(2)
         kvalid = vote.valid.cpu().numpy().reshape(B, V, Kp)
+        ratios = vote.inlier_ratio.cpu().double().numpy().reshape(B, V, Kp)
         masks = mask.cpu().numpy().reshape(B, V, H, W)
         shared = {"network": (t1 - t0) * 1e3 / B, "priors": (t2 - t1) * 1e3 / B, "voting": (t3 - t2) * 1e3 / B}
         prep_ms = (t0 - t_start) * 1e3 / B
         results = []
         for b in range(B):
             tp = time.perf_counter()
-            pred = self._solve(means[b], covs[b], kvalid[b], masks[b])
+            pred = self._solve(means[b], covs[b], kvalid[b], masks[b], ratios[b])
             pnp_ms = (time.perf_counter() - tp) * 1e3
             pred.timings_ms = dict(shared, pnp=pnp_ms)
             pred.timings_ms["total"] = prep_ms + sum(shared.values()) + pnp_ms
             results.append(pred)
         return results if batched else results[0]
 
-    def _solve(self, mean, cov, kvalid, masks) -> PosePrediction:
+    def _solve(self, mean, cov, kvalid, masks, ratios=None) -> PosePrediction:
         from .pnp import solve_multiview_pnp  # the compiled solver loads on first use
 
         V = self.views
-        scores = _view_scores(cov, kvalid)
+        scores = _view_scores(cov, kvalid)  # the fallback where the solver does not run
         usable = [v for v in range(V) if kvalid[v].sum() >= 4]
         nan_R, nan_t = np.full((3, 3), np.nan), np.full(3, np.nan)
         common = dict(keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks, view_scores=scores)
@@ -335,6 +405,11 @@ class Predictor:
         except ValueError as e:  # degenerate keypoints; the solver validates before Ceres runs
             return PosePrediction(nan_R, nan_t, False, views_used=np.zeros(V, bool), pnp=None,
                                   error=f"PnP: {e}", **common)
+        solver_scores = getattr(res, "view_scores", None)
+        if solver_scores is not None and not np.all(np.isnan(np.asarray(solver_scores, float))):
+            scores = scores.copy()
+            scores[usable] = np.asarray(solver_scores, np.float64)
+            common["view_scores"] = scores
         used = np.zeros(V, bool)
         used[usable] = np.asarray(res.views_used, bool)
         R, t = np.asarray(res.R, np.float64), np.asarray(res.t, np.float64).reshape(3)
@@ -342,9 +417,47 @@ class Predictor:
         ok = finite and bool(res.converged)
         error = None if ok else ("PnP returned a non-finite pose" if not finite else
                                  "PnP did not converge (iteration limit, or a keypoint behind a camera)")
-        # a pose that did not converge is kept for inspection but not reported as valid
+        if ok:
+            error = self._evidence_error(R, t, mean, cov, kvalid, masks, ratios, used)
+            ok = error is None
+        # a pose that did not converge or that the evidence does not support is kept for inspection
         return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,
                               error=error, **common)
+
+    def _evidence_error(self, R, t, mean, cov, kvalid, masks, ratios, used) -> str | None:
+        """Why the evidence does not support pose (R, t) (the Validity rule), or None when it does."""
+        names = ("left", "right") if self.views == 2 else ("left",)
+        stat, n_obs = 0.0, 0
+        for v in np.flatnonzero(used):
+            area = int(masks[v].sum())
+            total = masks[v].size
+            if area < self.min_mask_pixels:
+                return f"view {names[v]}: mask of {area} px, fewer than the detection prior's {self.min_mask_pixels}"
+            if area > self.max_mask_fraction * total:
+                return (f"view {names[v]}: mask covers {area / total:.0%} of the image (> "
+                        f"{self.max_mask_fraction:.0%}): no single object")
+            kv = kvalid[v].astype(bool)
+            if ratios is not None:
+                support = float(np.mean(ratios[v][kv]))
+                if support < self.min_inlier_ratio:
+                    return (f"view {names[v]}: mean voting inlier ratio {support:.2f} < {self.min_inlier_ratio:.2f} "
+                            f"(the vector field does not agree on the keypoints)")
+            x = (self.T_cam_ref[v][:3, :3] @ (self.keypoints_3d @ R.T + t).T).T + self.T_cam_ref[v][:3, 3]
+            if np.any(x[kv, 2] <= 0):
+                return f"view {names[v]}: a keypoint lies behind the camera"
+            uv = (x @ self.K[v].T)[:, :2] / (x @ self.K[v].T)[:, 2:]
+            r = (uv - mean[v])[kv]
+            try:
+                stat += float(np.einsum("ni,nij,nj->", r, np.linalg.inv(cov[v][kv]), r))
+            except np.linalg.LinAlgError:
+                return f"view {names[v]}: a singular keypoint covariance"
+            n_obs += int(kv.sum())
+        if self.chi2_quantile is not False and n_obs:
+            bound = chi2_quantile(float(self.chi2_quantile), 2 * n_obs)
+            if not stat <= bound:
+                return (f"reprojection test failed: sum of whitened squared residuals {stat:.3g} > {bound:.3g} (the "
+                        f"{float(self.chi2_quantile):.1%} quantile of chi^2({2 * n_obs}))")
+        return None
 
     def __repr__(self) -> str:
         return (f"Predictor(mode={self.mode!r}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "

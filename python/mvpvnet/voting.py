@@ -103,6 +103,13 @@ def _check_inputs(mask, vector_field, n_hypotheses, inlier_cos, max_rounds, conf
         raise ValueError(f"min_pixels: expected >= 2, got {min_pixels}")
 
 
+def _empty_result(B: int, K: int, device) -> VotingResult:
+    """The result for a batch of B images without pixels (B may be 0): every keypoint invalid."""
+    z = torch.zeros((B, K), dtype=torch.float32, device=device)
+    return VotingResult(torch.zeros((B, K, 2), device=device), torch.zeros((B, K, 2, 2), device=device), z,
+                        torch.zeros((B, K), dtype=torch.bool, device=device))
+
+
 def _generator(device, seed):
     gen = torch.Generator(device=device)
     if seed is None:
@@ -397,6 +404,8 @@ def ransac_voting(
         raise ValueError(f"topk: expected >= 1 or None, got {topk}")
     B, K = vector_field.shape[:2]
     dev = vector_field.device
+    if B == 0 or mask.shape[1] == 0 or mask.shape[2] == 0:  # nothing to vote on: empty or invalid results
+        return _empty_result(B, K, dev)
     gen = _generator(dev, seed)
     cos = float(inlier_cos)
     chunk = int(round_hypotheses)

@@ -96,11 +96,14 @@ def adds_error_m(R_est, t_est, R_gt, t_gt, points, chunk: int = 1024):
     X = check_points(points)
     est, gt = _apply(Re, te, X), _apply(Rg, tg, X)
     est, gt = np.broadcast_arrays(est, gt)
-    closest = np.empty(est.shape[:-1])
-    for s in range(0, X.shape[0], chunk):
-        d = np.linalg.norm(gt[..., s:s + chunk, None, :] - est[..., None, :, :], axis=-1)
-        closest[..., s:s + chunk] = d.min(axis=-1)
-    return _out(closest.mean(axis=-1), batched)
+    lead = est.shape[:-2]
+    est2, gt2 = est.reshape(-1, *est.shape[-2:]), gt.reshape(-1, *gt.shape[-2:])
+    closest = np.empty(est2.shape[:-1])
+    for b in range(est2.shape[0]):  # one pose at a time: memory O(chunk·N), not O(B·chunk·N)
+        for s in range(0, X.shape[0], chunk):
+            d = np.linalg.norm(gt2[b, s:s + chunk, None, :] - est2[b, None, :, :], axis=-1)
+            closest[b, s:s + chunk] = d.min(axis=-1)
+    return _out(closest.mean(axis=-1).reshape(lead), batched)
 
 
 def projection_error_px(R_est, t_est, R_gt, t_gt, points, K):
