@@ -85,8 +85,12 @@ py::object ToPython(const mvpnp::Result& r) {
     scores.mutable_data()[v] = r.view_scores[v];
     used.mutable_data()[v] = r.views_used[v] != 0;
   }
+  py::array_t<double> cov({6, 6});
+  auto Cm = cov.mutable_unchecked<2>();
+  for (int i = 0; i < 6; ++i)
+    for (int j = 0; j < 6; ++j) Cm(i, j) = r.cov(i, j);
   py::object values[kNumFields] = {R, t, py::float_(r.cost), rms, py::int_(r.iterations), py::bool_(r.converged),
-                                   used, scores, py::str(r.init)};
+                                   used, scores, py::str(r.init), cov};
   return Build(mvpnp_py::g_result, values);
 }
 
@@ -290,7 +294,7 @@ py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py
       }
   }
   py::array_t<double> R({B, py::ssize_t(3), py::ssize_t(3)}), t({B, py::ssize_t(3)}), cost(B),
-      rms({B, py::ssize_t(2)}), scores({B, py::ssize_t(2)});
+      rms({B, py::ssize_t(2)}), scores({B, py::ssize_t(2)}), covs({B, py::ssize_t(6), py::ssize_t(6)});
   py::array_t<int> iterations(B);
   py::array_t<bool> converged(B), used({B, py::ssize_t(2)});
   double* Rp = R.mutable_data();
@@ -298,6 +302,7 @@ py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py
   double* rp = rms.mutable_data();
   double* sp = scores.mutable_data();
   bool* up = used.mutable_data();
+  double* cp = covs.mutable_data();
   py::list err;
   const double nan = std::numeric_limits<double>::quiet_NaN();
   for (py::ssize_t b = 0; b < B; ++b) {
@@ -313,12 +318,13 @@ py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py
       sp[2 * b + v] = ok ? r.view_scores[v] : nan;
       up[2 * b + v] = ok && r.views_used[v] != 0;
     }
+    for (int i = 0; i < 36; ++i) cp[36 * b + i] = ok ? r.cov(i / 6, i % 6) : nan;
     iterations.mutable_data()[b] = ok ? r.iterations : 0;
     converged.mutable_data()[b] = ok && r.converged;
     err.append(py::str(errors[b]));
   }
   py::object values[kNumFields] = {R, t, cost, rms, iterations, converged, used, scores,
-                                   py::module_::import("numpy").attr("array")(err, "dtype"_a = "str")};
+                                   py::module_::import("numpy").attr("array")(err, "dtype"_a = "str"), covs};
   return Build(mvpnp_py::g_batch, values);
 }
 

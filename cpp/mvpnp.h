@@ -9,6 +9,7 @@
 #include <Eigen/Core>
 
 #include <cstdint>
+#include <limits>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -105,6 +106,13 @@ struct Result {
   // when no covariances are given (no score exists then).
   std::vector<double> view_scores;
   std::string init;                  // which initialisation ran
+  // Gauss-Newton covariance of the pose error e = (rotvec(R_hat R_true^T), t_hat - t_true): rotation
+  // (rad) perturbed on the left, in the reference frame, then translation (m); rows/cols in that
+  // order. Computed from the whitened Jacobian at the returned pose over the used observations:
+  // cov = H^-1 (sum_k J_k^T W_k Sigma_k W_k^T J_k) H^-1, H = sum_k J_k^T J_k (J_k = W_k dr/de), which is
+  // H^-1 for the Mahalanobis weighting (W Sigma W^T = I). NaN when it has no meaning: no covariances
+  // given, a robust loss, a solve that did not converge, or H rank-deficient.
+  Eigen::Matrix<double, 6, 6> cov = Eigen::Matrix<double, 6, 6>::Constant(std::numeric_limits<double>::quiet_NaN());
 };
 
 // Solves the N-view problem. object_points: (n, 3) m. Throws InputError on bad input.

@@ -15,10 +15,10 @@ namespace py = pybind11;
 // once by set_result_classes. Their fields are matched to ours by name there, so a result is built
 // straight into the class, without a Python-level conversion per solve.
 inline const char* const kResultFields[] = {"R", "t", "cost", "rms_px", "iterations", "converged", "views_used",
-                                     "view_scores", "init"};
+                                     "view_scores", "init", "cov"};
 inline const char* const kBatchFields[] = {"R", "t", "cost", "rms_px", "iterations", "converged", "views_used",
-                                    "view_scores", "error"};
-constexpr size_t kNumFields = 9;
+                                    "view_scores", "error", "cov"};
+constexpr size_t kNumFields = 10;
 
 struct ResultClass {
   py::object cls;               // a tuple subclass with _fields

@@ -3,6 +3,8 @@
 #include <ceres/rotation.h>
 #include <ceres/tiny_solver.h>
 
+#include <Eigen/Dense>
+
 #include <cmath>
 #include <limits>
 #include <string>
@@ -18,6 +20,9 @@ namespace detail {
 namespace {
 
 constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
+// The pose covariance is NaN when the Jacobi-scaled information matrix has an eigenvalue below this
+// fraction of its largest (1e-12: the float64 inverse would keep few correct digits).
+constexpr double kCovRankTolerance = 1e-12;
 
 using PoseSolver = ceres::TinySolver<PoseResiduals>;
 
@@ -114,8 +119,56 @@ Minimum Minimise(const double* X, const std::vector<View>& views, const Options&
   return m;
 }
 
-Result Finish(const double* X, const std::vector<View>& views, bool has_cov, const double pose[6],
-              const Minimum& m) {
+bool PoseCovariance(const double* X, const std::vector<View>& views, const Matrix3d& R, const Vector3d& t,
+                    Eigen::Matrix<double, 6, 6>* cov) {
+  using Mat6 = Eigen::Matrix<double, 6, 6>;
+  using Mat26 = Eigen::Matrix<double, 2, 6>;
+  Mat6 H = Mat6::Zero(), M = Mat6::Zero();
+  for (const View& view : views) {
+    if (view.rejected || view.valid_idx.empty() || view.cov == nullptr) continue;
+    for (size_t j = 0; j < view.valid_idx.size(); ++j) {
+      const int i = view.valid_idx[j];
+      const Vector3d p = R * Vector3d(X[3 * i], X[3 * i + 1], X[3 * i + 2]);
+      const Vector3d q = view.R * (p + t) + view.t;
+      const double iz = 1.0 / q(2), xn = q(0) * iz, yn = q(1) * iz;
+      const Matrix3d& K = view.K;
+      Eigen::Matrix<double, 2, 3> D;  // d pi(K q) / dq
+      D << K(0, 0) * iz, K(0, 1) * iz, -(K(0, 0) * xn + K(0, 1) * yn) * iz, 0.0, K(1, 1) * iz, -K(1, 1) * yn * iz;
+      // q(e) = R_v (exp([dtheta]) R X + t + dt) + t_v: dq/ddtheta = -R_v [R X]x, dq/ddt = R_v.
+      Matrix3d px;
+      px << 0.0, -p(2), p(1), p(2), 0.0, -p(0), -p(1), p(0), 0.0;
+      Mat26 J;
+      J.leftCols<3>() = -D * view.R * px;
+      J.rightCols<3>() = D * view.R;
+      J = view.W[j] * J;
+      const double* c = view.cov + 4 * i;
+      Eigen::Matrix2d S;
+      S << c[0], 0.5 * (c[1] + c[2]), 0.5 * (c[1] + c[2]), c[3];
+      const Eigen::Matrix2d WS = view.W[j] * S * view.W[j].transpose();  // covariance of the weighted residual
+      H.noalias() += J.transpose() * J;
+      M.noalias() += J.transpose() * WS * J;
+    }
+  }
+  // Jacobi scaling first: rotation (rad) and translation (m) columns differ by orders of magnitude.
+  const Eigen::Matrix<double, 6, 1> d = H.diagonal();
+  if (!H.allFinite() || !(d.minCoeff() > 0.0)) return false;
+  const Eigen::Matrix<double, 6, 1> s = d.cwiseSqrt().cwiseInverse();
+  const Mat6 Hs = s.asDiagonal() * H * s.asDiagonal();
+  const Eigen::SelfAdjointEigenSolver<Mat6> es(Hs);
+  if (es.info() != Eigen::Success) return false;
+  const Eigen::Matrix<double, 6, 1> ev = es.eigenvalues();
+  if (!(ev(0) > kCovRankTolerance * ev(5))) return false;
+  const Mat6 Hinv = s.asDiagonal() * es.eigenvectors() * ev.cwiseInverse().asDiagonal() *
+                    es.eigenvectors().transpose() * s.asDiagonal();
+  Mat6 C = Hinv * M * Hinv;
+  C = 0.5 * (C + C.transpose());
+  if (!C.allFinite()) return false;
+  *cov = C;
+  return true;
+}
+
+Result Finish(const double* X, const std::vector<View>& views, bool has_cov, const Options& o,
+              const double pose[6], const Minimum& m) {
   Result res;
   const int V = static_cast<int>(views.size());
   ceres::AngleAxisToRotationMatrix(pose, res.R.data());
@@ -140,6 +193,7 @@ Result Finish(const double* X, const std::vector<View>& views, bool has_cov, con
     if (!view.valid_idx.empty()) res.rms_px[v] = std::sqrt(se / view.valid_idx.size());
   }
   res.converged = m.converged && in_front && res.R.allFinite() && res.t.allFinite() && std::isfinite(res.cost);
+  if (has_cov && o.loss == Loss::kNone && res.converged) PoseCovariance(X, views, res.R, res.t, &res.cov);
   return res;
 }
 
@@ -164,7 +218,7 @@ Result Solve(const double* X, int n, const std::vector<ViewData>& data, const Op
   pose[5] = t0(2);
   const Minimum m = Minimise(X, views, o, pose);
 
-  Result res = Finish(X, views, has_cov, pose, m);
+  Result res = Finish(X, views, has_cov, o, pose, m);
   res.init = init;
   return res;
 }

@@ -24,9 +24,15 @@ struct Minimum {
 // Minimises 0.5 sum rho(|W r|^2) over pose = (angle-axis, t), in place, from its current value.
 Minimum Minimise(const double* X, const std::vector<View>& views, const Options& o, double pose[6]);
 
-// The result: pose from the parameters, per-view RMS and scores, views used, convergence.
-Result Finish(const double* X, const std::vector<View>& views, bool has_cov, const double pose[6],
-              const Minimum& m);
+// The result: pose from the parameters, per-view RMS and scores, views used, convergence, and the
+// pose covariance (see Result::cov).
+Result Finish(const double* X, const std::vector<View>& views, bool has_cov, const Options& o,
+              const double pose[6], const Minimum& m);
+
+// Result::cov at pose (R, t) over the used views' valid keypoints; false (cov untouched) when the
+// information matrix is rank-deficient.
+bool PoseCovariance(const double* X, const std::vector<View>& views, const Matrix3d& R, const Vector3d& t,
+                    Eigen::Matrix<double, 6, 6>* cov);
 
 }  // namespace detail
 }  // namespace mvpnp

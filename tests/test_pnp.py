@@ -158,7 +158,7 @@ def test_public_names_and_docs():
     for word in ("left_cov", "baseline", "px", "PnPResult"):
         assert word in doc
     assert set(mvpvnet.PnPResult._fields) == {"R", "t", "cost", "rms_px", "iterations", "converged",
-                                               "views_used", "init", "view_scores"}
+                                               "views_used", "init", "view_scores", "cov"}
 
 
 # ----------------------------------------------------------------------------- against the reference

@@ -162,3 +162,13 @@ def test_from_checkpoint_round_trip(tmp_path):
     assert p.valid == bool(np.all(np.isfinite(p.t)))
     with pytest.raises(ValueError, match="path"):
         Predictor.from_checkpoint(tmp_path / "nope.pt")
+
+
+@pytest.mark.parametrize("mode", ["mono", "stereo"])
+def test_pose_cov_comes_from_the_solver(mode):
+    p = Predictor(IdealNet(2 if mode == "stereo" else 1), KP3, K, BASELINE, mode=mode).predict(
+        LEFT, None if mode == "mono" else RIGHT)
+    assert p.valid and p.pose_cov.shape == (6, 6)
+    np.testing.assert_array_equal(p.pose_cov, p.pnp.cov)
+    assert np.all(np.linalg.eigvalsh(p.pose_cov) > 0)
+    assert Predictor(EmptyNet(1), KP3, K, BASELINE, mode="mono", priors=False).predict(LEFT).pose_cov is None

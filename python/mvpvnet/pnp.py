@@ -78,6 +78,12 @@ class PnPResult(NamedTuple):
     covariance traces of the view's 4 lowest-variance valid keypoints (with k < 4 valid keypoints,
     that sum times 4 / k); inf for a view without valid keypoints; NaN for every view when no
     covariances were given (there is no score then).
+    cov: (6, 6) float, the Gauss-Newton covariance of the pose error
+    ``e = (rotvec(R @ R_true.T), t - t_true)``: first the rotation error in rad, a perturbation on the
+    left in the reference (left camera) frame, then the translation error in m, both in the reference
+    frame; ``e @ inv(cov) @ e`` is then chi-square with 6 degrees of freedom when the keypoint noise
+    follows the given covariances. All NaN without covariances, with a robust loss, when the solve
+    did not converge, or when the problem is rank-deficient (docs/solver.md, "Pose covariance").
     """
 
     R: np.ndarray
@@ -89,15 +95,16 @@ class PnPResult(NamedTuple):
     views_used: np.ndarray
     init: str
     view_scores: np.ndarray
+    cov: np.ndarray
 
 
 class PnPBatchResult(NamedTuple):
     """Stacked results of B stereo problems (see PnPResult for the meaning of each field).
 
     R (B, 3, 3), t (B, 3), cost (B,), rms_px (B, 2), iterations (B,), converged (B,) bool,
-    views_used (B, 2) bool, view_scores (B, 2), error (B,) str: empty where the problem was solved, else the message a
-    single solve would have raised (the row's numbers are then NaN / False / 0). One bad problem
-    never stops the batch.
+    views_used (B, 2) bool, view_scores (B, 2), cov (B, 6, 6), error (B,) str: empty where the problem
+    was solved, else the message a single solve would have raised (the row's numbers are then
+    NaN / False / 0). One bad problem never stops the batch.
     """
 
     R: np.ndarray
@@ -109,6 +116,7 @@ class PnPBatchResult(NamedTuple):
     views_used: np.ndarray
     error: np.ndarray
     view_scores: np.ndarray
+    cov: np.ndarray
 
 
 # The solver returns its results in these classes, filled field by field by name.

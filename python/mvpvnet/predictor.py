@@ -43,6 +43,8 @@ class PosePrediction:
     pnp: the solver's ``PnPResult`` (None when it did not run).
     timings_ms: "network", "voting", "priors", "pnp", "total" (batch stages shared evenly by its images).
     error: why ``valid`` is False, else None.
+    pose_cov: (6, 6) the solver's pose covariance ``PnPResult.cov`` (rotation error in rad on the left in the
+        left camera frame, then translation in m; NaN where the solver gives none), None when it did not run.
     """
 
     R: np.ndarray
@@ -57,6 +59,7 @@ class PosePrediction:
     pnp: Any = None
     timings_ms: dict = field(default_factory=dict)
     error: str | None = None
+    pose_cov: np.ndarray | None = None
 
 
 def _view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -327,7 +330,7 @@ class Predictor:
                                  "PnP did not converge (iteration limit, or a keypoint behind a camera)")
         # a pose that did not converge is kept for inspection but not reported as valid
         return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,
-                              error=error, **common)
+                              error=error, pose_cov=np.asarray(res.cov, np.float64), **common)
 
     def __repr__(self) -> str:
         return (f"Predictor(mode={self.mode!r}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "
