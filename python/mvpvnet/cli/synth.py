@@ -4,7 +4,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..data.synth import OBJECT_NAMES, TEXTURE_NAMES, generate
+import warnings
+
+from ..data.synth import MATERIALS, OBJECT_NAMES, RIGS, SYMMETRIES, TEXTURE_NAMES, generate
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -14,8 +16,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "OUT/<object>/texture_<T>_pose_<P>/NNNNNN_{L,R}.png|pbtxt, masks, data_params.pbtxt, "
                     "and OUT/objects/<object>.obj. Re-running skips finished frames.")
     p.add_argument("out", help="output folder")
-    p.add_argument("--objects", nargs="+", default=["mug_0"], choices=OBJECT_NAMES, metavar="NAME",
+    p.add_argument("--objects", nargs="+", default=None, choices=OBJECT_NAMES, metavar="NAME",
                    help=f"TOD objects ({', '.join(OBJECT_NAMES)}); default mug_0")
+    p.add_argument("--model", default=None, metavar="FILE",
+                   help="instead of TOD objects, a mesh of one's own (.obj, .ply, .stl, .glb, ...), written as "
+                        "OUT/objects/<name>.obj (+ <name>.json with its symmetry)")
+    p.add_argument("--units", choices=("mm", "m"), default="m", help="units of the --model file (default m)")
+    p.add_argument("--symmetry", choices=SYMMETRIES, default="none",
+                   help="symmetry of the --model object: none (8 FPS keypoints + centre), axis (the axis ends, "
+                        "as TOD's bottles), sphere (the centre, as TOD's ball); default none")
+    p.add_argument("--material", choices=MATERIALS, default="glass", help="glass (default) or opaque (diffuse colour)")
+    p.add_argument("--name", default=None, help="object name of the --model (default: the file's stem)")
+    p.add_argument("--rig", choices=RIGS, default="stereo",
+                   help="stereo (TOD's pair, default) or trinocular (adds NNNNNN_T.png/.pbtxt/_mask_T.png: a "
+                        "camera 0.08 m above the left one, transforms in rig.json)")
     p.add_argument("--textures", nargs="+", type=int, default=list(range(10)), choices=range(len(TEXTURE_NAMES)),
                    metavar="T", help="table textures (" + ", ".join(f"{i} {n}" for i, n in enumerate(TEXTURE_NAMES))
                    + "); default TOD's ten, 0..9")
@@ -38,10 +52,17 @@ def main(argv=None) -> int:
     if args.poses < 0 or args.frames < 0:
         print("mvpvnet-synth: --poses and --frames must be >= 0", file=sys.stderr)
         return 2
+    if args.model is None and (args.name is not None or args.symmetry != "none" or args.units != "m"):
+        print("mvpvnet-synth: --name, --symmetry and --units apply to --model only", file=sys.stderr)
+        return 2
     try:
-        report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
-                          seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
-                          workers=args.workers, texture_per_pose=args.texture_per_pose)
+        with warnings.catch_warnings():  # unit and repair warnings as one line each
+            warnings.showwarning = lambda msg, *a, **k: print(f"mvpvnet-synth: warning: {msg}", file=sys.stderr)
+            report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
+                              seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
+                              workers=args.workers, texture_per_pose=args.texture_per_pose, model=args.model,
+                              units=args.units, symmetry=args.symmetry, material=args.material, name=args.name,
+                              rig=args.rig)
     except ValueError as exc:
         print(f"mvpvnet-synth: {exc}", file=sys.stderr)
         return 2

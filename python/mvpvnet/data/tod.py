@@ -363,6 +363,23 @@ def _find_model(root: Path, object_name: str) -> Path:
                             f"(pass model_path=...)")
 
 
+def _sidecar_symmetric(model_path: Path, object_name: str) -> bool:
+    """Symmetry for ADD-S: ``"symmetric"`` of the model's ``<name>.json`` sidecar (written by
+    ``mvpvnet-synth --model``) when there is one, else TOD's rule by name (ball, bottles, cups)."""
+    side = Path(model_path).with_suffix(".json")
+    if not side.is_file():
+        return is_symmetric(object_name)
+    import json
+
+    try:
+        flag = json.loads(side.read_text(encoding="utf-8")).get("symmetric")
+    except (OSError, ValueError, AttributeError) as exc:
+        raise ValueError(f"{side}: unreadable object sidecar ({exc})") from None
+    if not isinstance(flag, bool):
+        raise ValueError(f"{side}: 'symmetric' must be true or false, got {flag!r}")
+    return flag
+
+
 class TODDataset:
     """Stereo samples of one TOD object: ``TODDataset(root, "mug_0")[i] -> StereoSample``.
 
@@ -372,7 +389,8 @@ class TODDataset:
     keypoints: "fps9" (8 FPS vertices + bbox centre, the network's keypoints), "tod" (TOD's labelled
     keypoints) or a (K,3) array in the model frame.
 
-    Attributes: model (TODModel), keypoints_3d (K,3), symmetric, diameter_m, entries (list of
+    Attributes: model (TODModel), model_path, keypoints_3d (K,3), symmetric (from the model's
+    ``<object>.json`` sidecar when present, else TOD's objects by name), diameter_m, entries (list of
     (texture, pose, frame, folder)), textures (sorted ints present), skipped (list of (path, reason)),
     labelled_keypoint_permutations. Masks: left from ``_mask.png``, else the left PNG's alpha, else
     projected vertices (objects shipped without masks, e.g. ball_0); right from ``_mask_R.png`` when
@@ -390,9 +408,9 @@ class TODDataset:
             else:
                 raise FileNotFoundError(f"{obj_dir}: object folder not found")
         self.object_dir = obj_dir
-        self.model = read_tod_model(model_path if model_path is not None else
-                                    _find_model(self.root if obj_dir != self.root else self.root.parent,
-                                                self.object_name))
+        self.model_path = Path(model_path) if model_path is not None else _find_model(
+            self.root if obj_dir != self.root else self.root.parent, self.object_name)
+        self.model = read_tod_model(self.model_path)
         if len(self.model.keypoints) == 0:
             raise ValueError(f"model_path: {self.object_name} model has no 'o kp.NNN' keypoints")
         if isinstance(keypoints, str):
@@ -407,7 +425,7 @@ class TODDataset:
             if kp.ndim != 2 or kp.shape[1] != 3 or len(kp) == 0:
                 raise ValueError(f"keypoints: expected a (K,3) array, got shape {kp.shape}")
             self.keypoints_3d = kp
-        self.symmetric = is_symmetric(self.object_name)
+        self.symmetric = _sidecar_symmetric(self.model_path, self.object_name)
         self.diameter_m = self.model.diameter_m
         self.labelled_keypoint_permutations = LABELLED_KEYPOINT_PERMUTATIONS.get(
             self.object_name, (tuple(range(len(self.model.keypoints))),))

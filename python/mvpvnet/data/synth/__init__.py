@@ -2,12 +2,16 @@
 
 ``generate(out, objects, textures, poses, frames, scale=0.25, seed=0, ...)`` writes the dataset;
 ``make_object(name)`` gives the procedural glass model of a TOD object; ``render_stereo_frame``
-renders one frame in memory.
+renders one frame in memory. ``generate(..., model="my_object.stl")`` renders a mesh of one's own
+(:func:`load_object`); ``rig="trinocular"`` adds a third camera above the left one.
 """
-from .generate import TOD_CAMERA, GenerateReport, StereoFrame, frame_files, generate, render_stereo_frame, rig_camera
-from .objects import KEYPOINTS_M, OBJECT_NAMES, REAL_DIAMETER_M, SYMMETRIC, SynthObject, make_object, surface_points
+from .generate import (RIGS, TOD_CAMERA, ExtraView, GenerateReport, StereoFrame, frame_files, generate, render_stereo_frame,
+                       rig_camera, rig_transforms)
+from .objects import (KEYPOINTS_M, MATERIALS, OBJECT_NAMES, REAL_DIAMETER_M, SYMMETRIC, SYMMETRIES, ObjectSource, SynthObject,
+                      load_object, make_object, surface_points)
 from .scenes import TEXTURE_NAMES
 
 __all__ = ["generate", "GenerateReport", "render_stereo_frame", "StereoFrame", "frame_files", "rig_camera",
            "TOD_CAMERA", "make_object", "SynthObject", "surface_points", "OBJECT_NAMES", "KEYPOINTS_M",
-           "REAL_DIAMETER_M", "SYMMETRIC", "TEXTURE_NAMES"]
+           "REAL_DIAMETER_M", "SYMMETRIC", "TEXTURE_NAMES", "ObjectSource", "load_object", "SYMMETRIES", "MATERIALS",
+           "RIGS", "rig_transforms", "ExtraView"]

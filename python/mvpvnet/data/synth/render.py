@@ -130,7 +130,12 @@ class GlassScene:
     """One static scene: the glass object placed in the world, the table texture, light and environment."""
 
     def __init__(self, mesh_model: trimesh.Trimesh, seq: SequenceParams, texture_id: int, texture_seed: int = 0,
-                 max_bounces: int = 8, use_embree: bool | None = None):
+                 max_bounces: int = 8, use_embree: bool | None = None, material: str = "glass",
+                 albedo=(0.8, 0.35, 0.15)):
+        if material not in ("glass", "opaque"):
+            raise ValueError(f"material: expected 'glass' or 'opaque', got {material!r}")
+        self.opaque = material == "opaque"
+        self.albedo = np.asarray(albedo, np.float64).reshape(3)
         self.mesh = mesh_model.copy()
         self.mesh.apply_transform(seq.world_from_model)
         self.seq = seq
@@ -203,7 +208,7 @@ class GlassScene:
             idx = np.nonzero(near)[0]
             tri, t, _ = self.hit.first_hit(p[idx] + _EPS_M * L[idx], L[idx])
             blocked = (tri >= 0) & (t < dist[idx])
-            out[idx[blocked]] = 0.6
+            out[idx[blocked]] = 0.2 if self.opaque else 0.6
         return out
 
     def background(self, o: np.ndarray, d: np.ndarray, path_m: np.ndarray, pixel_rad: float,
@@ -247,6 +252,8 @@ class GlassScene:
 
         Returns colour (N,3), first object hit distance (N,) (inf where the ray misses the object).
         """
+        if self.opaque:
+            return self._trace_opaque(o, d, pixel_rad)
         n = len(o)
         colour = np.zeros((n, 3))
         first_t = np.full(n, np.inf)
@@ -314,6 +321,38 @@ class GlassScene:
             np.add.at(colour, own, w * c)
         return colour, first_t
 
+    def _trace_opaque(self, o: np.ndarray, d: np.ndarray, pixel_rad: float):
+        """A diffuse coloured object: ambient + point light (with its shadow) + a soft highlight, no refraction."""
+        n = len(o)
+        colour = np.zeros((n, 3))
+        first_t = np.full(n, np.inf)
+        tri, t, bary = self.hit.first_hit(o, d)
+        miss = tri < 0
+        if miss.any():
+            colour[miss] = self.background(o[miss], d[miss], np.zeros(int(miss.sum())), pixel_rad)
+        h = np.nonzero(~miss)[0]
+        if len(h) == 0:
+            return colour, first_t
+        first_t[h] = t[h]
+        p = o[h] + t[h, None] * d[h]
+        ng, ns = self._normals(tri[h], bary[h])
+        ns = np.where((np.einsum("ij,ij->i", ns, d[h]) > 0)[:, None], -ns, ns)  # face the viewer (open meshes)
+        lt = self.seq.lighting
+        L = lt.position_w - p
+        r2 = np.einsum("ij,ij->i", L, L)
+        L = L / np.sqrt(r2)[:, None]
+        lam = np.maximum(np.einsum("ij,ij->i", ns, L), 0.0)
+        s_tri, s_t, _ = self.hit.first_hit(p + 4 * _EPS_M * ns + _EPS_M * L, L)
+        lit = ((s_tri < 0) | (s_t ** 2 > r2)).astype(np.float64)
+        diffuse = lt.intensity * lam * lit / r2
+        hv = L - d[h]
+        hv /= np.maximum(np.linalg.norm(hv, axis=1, keepdims=True), 1e-12)
+        spec = 0.25 * lit * np.maximum(np.einsum("ij,ij->i", hv, ns), 0.0) ** 60
+        sky = 0.5 + 0.5 * np.clip(ns[:, 2], -1, 1)  # more ambient light from above
+        colour[h] = (self.albedo[None] * (lt.ambient * (0.6 + 0.6 * sky)[:, None] + diffuse[:, None] * lt.color[None])
+                     + spec[:, None] * lt.color[None])
+        return colour, first_t
+
 
 @dataclass(frozen=True)
 class ViewRender:
@@ -321,7 +360,8 @@ class ViewRender:
 
     image: (H, W, 3) float32 linear RGB (no noise). mask: (H, W) bool, pixel centre ray meets the object.
     depth_opaque_m / depth_transparent_m: (H, W) float32 camera Z of the first surface with the object
-    opaque / of the table seen through the object (0 where the ray meets neither).
+    opaque / of the table seen through the object (0 where the ray meets neither; for an opaque
+    material both are the first surface).
     """
     image: np.ndarray
     mask: np.ndarray
@@ -398,6 +438,8 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
             col, _ = scene.trace(oo, ddd, pixel_rad)
             image[sel] = col.reshape(n_aa * n_aa, len(sel), 3).mean(0)
     depth_o[~in_box] = depth_t[~in_box]
+    if scene.opaque:  # a depth camera sees an opaque object itself
+        depth_t = depth_o
     return ViewRender(image.reshape(H, W, 3).astype(np.float32), mask.reshape(H, W),
                       depth_o.reshape(H, W).astype(np.float32), depth_t.reshape(H, W).astype(np.float32))
 

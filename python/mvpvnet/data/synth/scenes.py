@@ -340,7 +340,8 @@ def camera_for_frame(seq: SequenceParams, obj: SynthObject, frame: int, baseline
                      rng: np.random.Generator) -> np.ndarray:
     """4x4 left camera <- world of frame ``frame``: on the sequence's path, aimed (jittered) at the object.
 
-    The rig's midpoint is aimed at the object so both views hold it; distance 0.45-1.0 m, elevation 25-75 deg.
+    The rig's midpoint is aimed at the object so both views hold it; distance 0.45-1.0 m (times
+    ``obj.view_distance_scale``), elevation 25-75 deg.
     """
     p = seq.path
     ph = 2 * np.pi * frame / _FRAMES_PER_TURN
@@ -348,6 +349,8 @@ def camera_for_frame(seq: SequenceParams, obj: SynthObject, frame: int, baseline
     el = np.clip(p["el_mid"] + p["el_amp"] * np.sin(1.3 * ph + p["el_phase"]) + rng.normal(0, 0.02),
                  np.radians(25), np.radians(75))
     d = np.clip(p["d_mid"] + p["d_amp"] * np.sin(0.9 * ph + p["d_phase"]) + rng.normal(0, 0.01), 0.45, 1.0)
+    if obj.view_distance_scale != 1.0:  # a large object of one's own is filmed from farther away
+        d = d * obj.view_distance_scale
     centre = seq.world_from_model[:3, :3] @ obj.mesh.bounding_box.centroid + seq.world_from_model[:3, 3]
     target = centre + rng.normal(0, 0.01, 3)
     eye = target + d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
