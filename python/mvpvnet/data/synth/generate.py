@@ -298,7 +298,7 @@ def generate(out, objects=None, textures=tuple(range(10)), poses=4, frames=80, s
                 if not dp.exists():
                     atomic_write_bytes(dp, format_data_params(
                         DataParams(int(cam.resx), int(cam.resy), n_kp, cam)).encode())
-                if rig != "stereo":
+                if rig != "stereo" and not (seq_dir / "rig.json").exists():
                     atomic_write_bytes(seq_dir / "rig.json", rig_json(rig, cam).encode())
                 jobs += [(os.fspath(out), source, name, t, p, f, float(scale), int(seed), bool(depth), int(antialias),
                           bool(texture_per_pose), rig) for f in range(int(frames))]
