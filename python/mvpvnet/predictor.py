@@ -62,6 +62,8 @@ class PosePrediction:
     pnp: the solver's ``PnPResult`` (None when it did not run).
     timings_ms: "network", "voting", "priors", "pnp", "total" (batch stages shared evenly by its images).
     error: why ``valid`` is False, else None.
+    pose_cov: (6, 6) the solver's pose covariance ``PnPResult.cov`` (rotation error in rad on the left in the
+        left camera frame, then translation in m; NaN where the solver gives none), None when it did not run.
     """
 
     R: np.ndarray
@@ -76,6 +78,7 @@ class PosePrediction:
     pnp: Any = None
     timings_ms: dict = field(default_factory=dict)
     error: str | None = None
+    pose_cov: np.ndarray | None = None
 
 
 def check_device(device, name: str = "device") -> torch.device:
@@ -422,7 +425,7 @@ class Predictor:
             ok = error is None
         # a pose that did not converge or that the evidence does not support is kept for inspection
         return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,
-                              error=error, **common)
+                              error=error, pose_cov=np.asarray(res.cov, np.float64), **common)
 
     def _evidence_error(self, R, t, mean, cov, kvalid, masks, ratios, used) -> str | None:
         """Why the evidence does not support pose (R, t) (the Validity rule), or None when it does."""

@@ -5,7 +5,9 @@ import argparse
 import math
 import sys
 
-from ..data.synth import OBJECT_NAMES, TEXTURE_NAMES, generate
+import warnings
+
+from ..data.synth import MATERIALS, OBJECT_NAMES, RIGS, SYMMETRIES, TEXTURE_NAMES, generate
 from ._errors import run
 
 
@@ -16,8 +18,20 @@ def build_parser() -> argparse.ArgumentParser:
                     "OUT/<object>/texture_<T>_pose_<P>/NNNNNN_{L,R}.png|pbtxt, masks, data_params.pbtxt, "
                     "and OUT/objects/<object>.obj. Re-running skips finished frames.")
     p.add_argument("out", help="output folder")
-    p.add_argument("--objects", nargs="+", default=["mug_0"], choices=OBJECT_NAMES, metavar="NAME",
+    p.add_argument("--objects", nargs="+", default=None, choices=OBJECT_NAMES, metavar="NAME",
                    help=f"TOD objects ({', '.join(OBJECT_NAMES)}); default mug_0")
+    p.add_argument("--model", default=None, metavar="FILE",
+                   help="instead of TOD objects, a mesh of one's own (.obj, .ply, .stl, .glb, ...), written as "
+                        "OUT/objects/<name>.obj (+ <name>.json with its symmetry)")
+    p.add_argument("--units", choices=("mm", "m"), default="m", help="units of the --model file (default m)")
+    p.add_argument("--symmetry", choices=SYMMETRIES, default="none",
+                   help="symmetry of the --model object: none (8 FPS keypoints + centre), axis (the axis ends, "
+                        "as TOD's bottles), sphere (the centre, as TOD's ball); default none")
+    p.add_argument("--material", choices=MATERIALS, default="glass", help="glass (default) or opaque (diffuse colour)")
+    p.add_argument("--name", default=None, help="object name of the --model (default: the file's stem)")
+    p.add_argument("--rig", choices=RIGS, default="stereo",
+                   help="stereo (TOD's pair, default) or trinocular (adds NNNNNN_T.png/.pbtxt/_mask_T.png: a "
+                        "camera 0.08 m above the left one, transforms in rig.json)")
     p.add_argument("--textures", nargs="+", type=int, default=list(range(10)), choices=range(len(TEXTURE_NAMES)),
                    metavar="T", help="table textures (" + ", ".join(f"{i} {n}" for i, n in enumerate(TEXTURE_NAMES))
                    + "); default TOD's ten, 0..9")
@@ -50,9 +64,15 @@ def _main(args) -> int:
         raise ValueError(f"--antialias: expected >= 1, got {args.antialias}")
     if not (math.isfinite(args.scale) and args.scale > 0):
         raise ValueError(f"--scale: expected a finite number > 0, got {args.scale}")
-    report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
-                      seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
-                      workers=args.workers, texture_per_pose=args.texture_per_pose)
+    if args.model is None and (args.name is not None or args.symmetry != "none" or args.units != "m"):
+        raise ValueError("--name, --symmetry and --units apply to --model only")
+    with warnings.catch_warnings():  # unit and repair warnings as one line each
+        warnings.showwarning = lambda msg, *a, **k: print(f"mvpvnet-synth: warning: {msg}", file=sys.stderr)
+        report = generate(args.out, args.objects, args.textures, args.poses, args.frames, scale=args.scale,
+                          seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
+                          workers=args.workers, texture_per_pose=args.texture_per_pose, model=args.model,
+                          units=args.units, symmetry=args.symmetry, material=args.material, name=args.name,
+                          rig=args.rig)
     print(f"mvpvnet-synth: wrote {report.written} frames, skipped {report.skipped} existing, "
           f"{report.seconds:.1f} s ({report.frames_per_s:.1f} stereo frames/s) -> {args.out}")
     return 0
