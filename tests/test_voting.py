@@ -143,17 +143,19 @@ def test_wrong_shapes_raise(scene):
         ransac_voting(masks, field, n_hypotheses=0)
 
 
-def _stage_inputs(seed=0):
-    masks, kps, field = _scene()
-    noisy = _rotate(field, 0.05, seed=2)
+@pytest.fixture
+def stage_inputs(scene, rotate_votes):
+    """(masks, keypoints, noisy field, sampled pixels, generator) shared by the stage tests."""
+    masks, kps, field = scene()
+    noisy = rotate_votes(field, 0.05, seed=2)
     noisy[0, 1, :, 40, 80] = 0.0  # one pixel with a zero vote
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(0)
     px = sample_pixels(masks, noisy, max_pixels=300, generator=gen)
     return masks, kps, noisy, px, gen
 
 
-def test_sample_pixels_keeps_a_random_subset_of_object_pixels():
-    masks, kps, noisy, px, _ = _stage_inputs()
+def test_sample_pixels_keeps_a_random_subset_of_object_pixels(stage_inputs):
+    masks, kps, noisy, px, _ = stage_inputs
     B, K, P = 2, 5, 300
     assert px.uv.shape == (B, P, 2) and px.direction.shape == (B, K, P, 2) and px.usable.shape == (B, K, P)
     assert torch.equal(px.count, torch.tensor([300, 300]))
@@ -176,8 +178,8 @@ def _brute_force_counts(px, points, cos):
     return ((c > cos) & px.usable[:, :, None]).sum(-1)
 
 
-def test_count_inliers_matches_the_cosine_definition():
-    masks, kps, noisy, px, gen = _stage_inputs()
+def test_count_inliers_matches_the_cosine_definition(stage_inputs):
+    masks, kps, noisy, px, gen = stage_inputs
     h, ok = draw_hypotheses(px, 200, gen)
     assert h.shape == (2, 5, 200, 2) and ok.shape == (2, 5, 200) and bool(ok.float().mean() > 0.9)
     assert bool((h[~ok] == 0).all())
@@ -196,8 +198,8 @@ def test_count_inliers_matches_the_cosine_definition():
     assert not bool((inlier_mask(px, h) & ~px.usable[:, :, None]).any())
 
 
-def test_refine_and_distribution_stages():
-    masks, kps, noisy, px, gen = _stage_inputs()
+def test_refine_and_distribution_stages(stage_inputs):
+    masks, kps, noisy, px, gen = stage_inputs
     h, ok = draw_hypotheses(px, 256, gen)
     w = count_inliers(px, h, 0.99, ok)
     best = torch.gather(h, 2, w.argmax(2)[..., None, None].expand(2, 5, 1, 2))[:, :, 0]
@@ -217,10 +219,10 @@ def test_refine_and_distribution_stages():
     assert torch.allclose(mu, ref_mu) and torch.allclose(cov, ref_cov) and torch.equal(wsum, wt.sum(2))
 
 
-def test_ransac_voting_is_built_from_the_stages():
+def test_ransac_voting_is_built_from_the_stages(stage_inputs):
     """Same seed, same draws: the stages chained by hand give ransac_voting's answer (no extra rounds
     are needed at this noise)."""
-    masks, kps, noisy, _, _ = _stage_inputs()
+    masks, kps, noisy, _, _ = stage_inputs
     res = ransac_voting(masks, noisy, seed=3, max_pixels=300, max_rounds=4)
     gen = torch.Generator().manual_seed(3)
     px = sample_pixels(masks, noisy, 300, gen)
