@@ -25,7 +25,8 @@ REQUIRED = ("model_config", "model_state", "keypoints_3d", "K", "baseline", "min
 def tiny_overrides(root, out):
     return [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
             "data.max_val_samples=2", "train.max_minutes=null", "train.threads=1", "train.log_every=1",
-            "augment.background_p=0.5", "augment.crop_px=[48, 64]"]
+            "augment.background_p=0.5", "augment.crop_px=[48, 64]", "data.val_fraction=0.15",
+            "train.lr_schedule=step", "train.max_steps=null"]
 
 
 def tiny_cfg(root, out, *extra):
@@ -77,8 +78,11 @@ def test_training_is_deterministic_for_a_seed(tiny_root, tmp_path):
     assert not _states_equal(states[0], torch.load(other.last_checkpoint, weights_only=False)["model_state"])
 
 
-def test_resume_after_sigkill_continues_exactly(tiny_root, tmp_path):
-    common = ["data.val_fraction=0", "train.checkpoint_every=1", "train.val_every=1000"]
+@pytest.mark.parametrize("schedule", ["step", "onecycle"])
+def test_resume_after_sigkill_continues_exactly(tiny_root, tmp_path, schedule):
+    common = ["data.val_fraction=0", "train.checkpoint_every=1", "train.val_every=1000", f"train.lr_schedule={schedule}"]
+    if schedule == "onecycle":  # sized in steps; the epochs end the run first
+        common.append("train.max_steps=1000")
     cfg_args = tiny_overrides(tiny_root, tmp_path) + ["name=killed", "train.epochs=100", *common]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen([sys.executable, "-m", "mvpvnet.cli.train", "--config", str(DEMO), *cfg_args],
@@ -103,7 +107,10 @@ def test_resume_after_sigkill_continues_exactly(tiny_root, tmp_path):
     b = torch.load(straight.last_checkpoint, weights_only=False)
     assert a["epoch"] == b["epoch"] == target and a["global_step"] == b["global_step"]
     assert _states_equal(a["model_state"], b["model_state"])
-    assert a["scheduler_state"]["last_epoch"] == b["scheduler_state"]["last_epoch"] == target
+    # the step schedule moves once an epoch, the one-cycle schedule once an optimiser step
+    expected = target if schedule == "step" else a["global_step"]
+    assert a["scheduler_state"]["last_epoch"] == b["scheduler_state"]["last_epoch"] == expected
+    assert a["optimizer_state"]["param_groups"][0]["lr"] == b["optimizer_state"]["param_groups"][0]["lr"]
 
 
 def _free_port():
