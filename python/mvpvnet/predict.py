@@ -20,9 +20,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
-import re
-import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,179 +27,29 @@ from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
-from .io.images import imread, imwrite
+from .io.images import imwrite
+from .predict_outputs import (
+    CSV_HEADER,
+    OUTPUT_FILES,
+    csv_row,
+    draw_frame,
+    frame_record,
+    json_clean,
+    model_box_corners,
+    prepare_out_dir,
+)
+from .predict_sources import (
+    Frame,
+    FrameSource,
+    folder_source,
+    open_source,
+    pair_source,
+    read_rgb,  # noqa: F401 - re-exported from its old path
+    video_source,
+)
 
 __all__ = ["Frame", "FrameSource", "pair_source", "folder_source", "video_source", "open_source", "load_model",
            "InputGeometry", "PredictRun", "predict_folder", "frame_record", "OUTPUT_FILES"]
-
-OUTPUT_FILES = ("poses.jsonl", "poses.csv", "bop_results.csv", "run.json", "overlays")
-_IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-
-
-# ------------------------------------------------------------------------------------------ frames
-@dataclass
-class Frame:
-    """One input frame: RGB uint8 images (right None in mono), a name for the output files, the BOP ids."""
-    index: int
-    name: str
-    left: np.ndarray
-    right: np.ndarray | None
-    scene_id: int = 0
-    im_id: int = 0
-    files: tuple = ()
-
-
-@dataclass
-class FrameSource:
-    """An iterable of :class:`Frame` with a length when known (the progress bar's total)."""
-    frames: Iterable
-    length: int | None
-    description: str
-    camera: object = None  # (K (3,3), baseline m) of the images when the source knows it (TOD data_params)
-
-    def __iter__(self) -> Iterator[Frame]:
-        return iter(self.frames)
-
-    def __len__(self) -> int:
-        return self.length or 0
-
-
-def read_rgb(path) -> np.ndarray:
-    """An image file -> (H, W, 3) uint8 RGB; ValueError naming the file when it cannot be read."""
-    import cv2
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: no such image file")
-    try:
-        img = imread(path, cv2.IMREAD_COLOR)
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
-    if img is None:
-        raise ValueError(f"{path}: not an image OpenCV can read")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def pair_source(left, right=None) -> FrameSource:
-    """One pair (or, in mono, one left image)."""
-    left = Path(left)
-    right = None if right is None else Path(right)
-    for p, name in ((left, "--left"), (right, "--right")):
-        if p is not None and not p.is_file():
-            raise ValueError(f"{name}: no such image file {p}")
-    stem = re.sub(r"_L$", "", left.stem)
-
-    def gen():
-        yield Frame(0, stem, read_rgb(left), None if right is None else read_rgb(right), 0, 0,
-                    (str(left),) + (() if right is None else (str(right),)))
-    return FrameSource(gen(), 1, f"pair {left.name}")
-
-
-def _tod_camera(folder: Path):
-    """(K, baseline) from the first data_params.pbtxt under ``folder`` (TOD layout), else None."""
-    params = sorted(folder.rglob("data_params.pbtxt"))
-    if not params:
-        return None
-    from .data.tod_proto import parse_data_params
-    try:
-        cam = parse_data_params(params[0]).camera
-    except ValueError as e:
-        raise ValueError(f"{params[0]}: {e}") from None
-    return np.asarray(cam.K, np.float64), float(cam.baseline), (int(cam.resx), int(cam.resy)), str(params[0])
-
-
-def folder_source(folder, need_right: bool = True) -> FrameSource:
-    """Every ``*_L.<ext>`` under ``folder`` (recursively, sorted by path) with its ``*_R.<ext>``: a
-    folder of pairs or a TOD-layout folder (``texture_T_pose_P/NNNNNN_L.png``). TOD folders give
-    their camera (data_params.pbtxt) and BOP ids (scene = sequence folder, image = frame number)."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ValueError(f"--pairs: no such folder {folder}")
-    lefts = sorted(p for p in folder.rglob("*_L.*") if p.suffix.lower() in _IMAGE_EXT and p.is_file())
-    if not lefts:
-        raise ValueError(f"--pairs: no *_L.png (or .jpg) images under {folder}")
-    pairs = []
-    for p in lefts:
-        r = p.with_name(p.name[: -len("_L" + p.suffix)] + "_R" + p.suffix)
-        if not r.is_file():
-            if need_right:
-                raise ValueError(f"{r}: missing right image of {p}")
-            r = None
-        pairs.append((p, r))
-    scenes: dict[Path, int] = {}
-    for p, _ in pairs:
-        scenes.setdefault(p.parent, len(scenes))
-
-    def gen():
-        for i, (lp, rp) in enumerate(pairs):
-            rel = lp.relative_to(folder)
-            stem = lp.name[: -len("_L" + lp.suffix)]
-            name = "__".join(rel.parent.parts + (stem,)) if rel.parent.parts else stem
-            im_id = int(stem) if stem.isdigit() else i
-            yield Frame(i, name, read_rgb(lp), None if rp is None else read_rgb(rp), scenes[lp.parent], im_id,
-                        (str(lp),) + (() if rp is None else (str(rp),)))
-    return FrameSource(gen(), len(pairs), f"{len(pairs)} pairs in {folder}", camera=_tod_camera(folder))
-
-
-def video_source(left, right=None, sbs: bool = False) -> FrameSource:
-    """Two synchronised videos (left, right), or one side-by-side video (``sbs``: left half | right half)."""
-    import cv2
-    paths = [Path(left)] + ([] if right is None else [Path(right)])
-    if sbs and right is not None:
-        raise ValueError("--video: give one side-by-side video with --sbs, or two videos without it")
-    if not sbs and right is None:
-        raise ValueError("--video: give the left and the right video, or one side-by-side video with --sbs")
-    caps = []
-    for p in paths:
-        if not p.is_file():
-            raise ValueError(f"--video: no such file {p}")
-        cap = cv2.VideoCapture(str(p))
-        if not cap.isOpened():
-            raise ValueError(f"{p}: not a video OpenCV can read")
-        caps.append(cap)
-    counts = [int(c.get(cv2.CAP_PROP_FRAME_COUNT)) for c in caps]
-    length = min(counts) if all(n > 0 for n in counts) else None
-
-    def gen():
-        try:
-            i = 0
-            while True:
-                imgs = []
-                for c in caps:
-                    ok, img = c.read()
-                    if not ok:
-                        return
-                    imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-                if sbs:
-                    w = imgs[0].shape[1]
-                    if w % 2:
-                        raise ValueError(f"{paths[0]}: side-by-side frames must have an even width, got {w}")
-                    imgs = [np.ascontiguousarray(imgs[0][:, : w // 2]), np.ascontiguousarray(imgs[0][:, w // 2:])]
-                yield Frame(i, f"frame_{i:06d}", imgs[0], imgs[1], 0, i, tuple(str(p) for p in paths))
-                i += 1
-        finally:
-            for c in caps:
-                c.release()
-    return FrameSource(gen(), length, f"video {', '.join(p.name for p in paths)}")
-
-
-def open_source(*, left=None, right=None, pairs=None, video=None, sbs: bool = False, mono: bool = False) -> FrameSource:
-    """The one source among ``left``/``right``, ``pairs`` and ``video`` (a path or [left, right])."""
-    given = [n for n, v in (("--left", left), ("--pairs", pairs), ("--video", video)) if v is not None]
-    if len(given) != 1:
-        raise ValueError("input: give exactly one of --left/--right, --pairs or --video"
-                         + (f" (got {', '.join(given)})" if given else ""))
-    if left is not None:
-        if right is None and not mono:
-            raise ValueError("--right: a stereo mode needs the right image too (or use --mode mono)")
-        return pair_source(left, right)
-    if right is not None:
-        raise ValueError("--right: goes with --left")
-    if pairs is not None:
-        return folder_source(pairs, need_right=not mono)
-    vids = [video] if isinstance(video, (str, Path)) else list(video)
-    if not 1 <= len(vids) <= 2:
-        raise ValueError(f"--video: expected 1 (with --sbs) or 2 videos, got {len(vids)}")
-    return video_source(vids[0], vids[1] if len(vids) == 2 else None, sbs=sbs)
 
 
 # ------------------------------------------------------------------------------------------ model
@@ -349,107 +196,6 @@ def make_predictor(net, meta: dict, geom: InputGeometry, mode: str, *, device=No
     return pred
 
 
-# ------------------------------------------------------------------------------------------ records
-def _clean(v):
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, list):
-        return [_clean(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    return v
-
-
-def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
-    """The poses.jsonl object of one frame.
-
-    Keys: index, name, files, valid, reason (None when valid), R (3x3), t (m) in the left camera
-    (raw when calibrated), R_rectified / t_rectified, keypoints_px (V,K,2) and keypoint_cov_px2
-    (V,K,2,2) in the rectified images' pixels, keypoint_valid (V,K), view_scores (V), views_used (V),
-    rms_px (the solver's reprojection RMS), timings_ms (read, rectify, network, priors, voting, pnp, total).
-    """
-    sx, sy = geom.rescale.factors
-    kp = geom.rescale.stored_px(p.keypoints_px)
-    D = np.diag([1.0 / sx, 1.0 / sy])
-    cov = D @ np.asarray(p.keypoint_cov_px2, np.float64) @ D
-    R_rect, t_rect = np.asarray(p.R, np.float64), np.asarray(p.t, np.float64).reshape(3)
-    R, t = geom.R_cam_rect @ R_rect, geom.R_cam_rect @ t_rect
-    timings = dict(extra_ms)
-    timings.update({k: float(v) for k, v in p.timings_ms.items() if k != "total"})
-    timings["total"] = float(p.timings_ms.get("total", 0.0)) + sum(extra_ms.values())
-    rec = {
-        "index": frame.index, "name": frame.name, "files": list(frame.files),
-        "valid": bool(p.valid), "reason": None if p.valid else (p.error or "invalid"),
-        "R": R.tolist(), "t": t.tolist(), "R_rectified": R_rect.tolist(), "t_rectified": t_rect.tolist(),
-        "keypoints_px": kp.tolist(), "keypoint_cov_px2": cov.tolist(),
-        "keypoint_valid": np.asarray(p.keypoint_valid, bool).tolist(),
-        "view_scores": np.asarray(p.view_scores, np.float64).tolist(),
-        "views_used": np.asarray(p.views_used, bool).tolist(),
-        "rms_px": np.asarray(p.pnp.rms_px, np.float64).tolist() if getattr(p.pnp, "rms_px", None) is not None
-        else None,
-        "timings_ms": timings,
-    }
-    return _clean(rec)
-
-
-_CSV_HEADER = (["index", "name", "valid", "reason"] + [f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)]
-               + ["tx_m", "ty_m", "tz_m", "views_used", "total_ms"])
-
-
-def _csv_row(rec: dict) -> list:
-    R = np.asarray([[np.nan if x is None else x for x in row] for row in rec["R"]], np.float64).reshape(9)
-    t = np.asarray([np.nan if x is None else x for x in rec["t"]], np.float64)
-    fmt = lambda x: "" if not np.isfinite(x) else repr(float(x))  # noqa: E731
-    return ([rec["index"], rec["name"], int(rec["valid"]), rec["reason"] or ""] + [fmt(x) for x in R]
-            + [fmt(x) for x in t] + ["".join("1" if u else "0" for u in rec["views_used"]),
-                                     f"{rec['timings_ms']['total']:.2f}"])
-
-
-# ------------------------------------------------------------------------------------------ overlays
-def _box_corners(meta: dict, model_path=None) -> np.ndarray:
-    from .viz import box_corners
-    candidates = [Path(model_path)] if model_path else []
-    cfg = meta.get("config") or {}
-    root, obj = (cfg.get("data") or {}).get("root"), meta.get("object_name")
-    if not model_path and root and obj:
-        candidates.append(Path(root) / "objects" / f"{obj}.obj")
-    for c in candidates:
-        if c.is_file():
-            from .data.tod import read_tod_model
-            return box_corners(read_tod_model(c).vertices)
-        if model_path:
-            raise ValueError(f"--model: no such file {c}")
-    return box_corners(np.asarray(meta["keypoints_3d"], np.float64))
-
-
-def draw_frame(images, rec: dict, p, geom: InputGeometry, corners: np.ndarray, mode: str) -> list[np.ndarray]:
-    """Overlay pictures (RGB) of one frame: the predicted masks, the 3D box of a valid pose and the
-    voted keypoints, on the rectified images (one per view)."""
-    import cv2
-    from .viz import MASK_RGB, MONO_RGB, MULTI_RGB, draw_box, draw_crosses, overlay_mask
-    colour = MONO_RGB if mode == "mono" else MULTI_RGB
-    R_rect = np.asarray(rec["R_rectified"], np.float64) if rec["valid"] else None
-    t_rect = np.asarray(rec["t_rectified"], np.float64) if rec["valid"] else None
-    out = []
-    for v, img in enumerate(images):
-        if img is None:
-            continue
-        pic = np.ascontiguousarray(img.copy())
-        if p.masks is not None and v < len(p.masks):
-            pic = overlay_mask(pic, geom.rescale.stored_mask(np.asarray(p.masks[v])), MASK_RGB)
-        if R_rect is not None:
-            T = geom.T_right if v == 1 else np.eye(4)
-            draw_box(pic, corners, geom.K_native, T[:3, :3] @ R_rect, T[:3, :3] @ t_rect + T[:3, 3], colour)
-        kp = np.asarray([[np.nan if x is None else x for x in uv] for uv in rec["keypoints_px"][v]], np.float64)
-        kv = np.asarray(rec["keypoint_valid"][v], bool)
-        draw_crosses(pic, kp[kv], colour)
-        text = mode if rec["valid"] else f"invalid: {rec['reason']}"
-        scale = max(0.35, pic.shape[0] / 720)
-        cv2.putText(pic, text[:80], (6, int(18 * scale) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
-                    colour if rec["valid"] else (255, 60, 60), 1, cv2.LINE_AA)
-        out.append(pic)
-    return out
-
 
 # ------------------------------------------------------------------------------------------ the run
 @dataclass
@@ -461,20 +207,6 @@ class PredictRun:
     n_valid: int
     records: list = field(default_factory=list)
 
-
-def _prepare_out(out_dir: Path, overwrite: bool) -> None:
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out: {out_dir} exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()):
-        if not overwrite:
-            raise ValueError(f"--out: {out_dir} exists and is not empty; pass --overwrite to replace its poses")
-        for name in OUTPUT_FILES:  # only what a previous run wrote
-            p = out_dir / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
-    out_dir.mkdir(parents=True, exist_ok=True)
 
 
 def _batches(source: Iterable[Frame], size: int) -> Iterator[list[Frame]]:
@@ -533,9 +265,9 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
         source = folder_source(source, need_right=views == 2)
     elif isinstance(source, (tuple, list)):
         source = pair_source(*source)
-    _prepare_out(out_dir, overwrite)
+    prepare_out_dir(out_dir, overwrite)
 
-    corners = _box_corners(meta, model_path) if overlays else None
+    corners = model_box_corners(meta, model_path) if overlays else None
     files = {"poses_jsonl": out_dir / "poses.jsonl", "poses_csv": out_dir / "poses.csv",
              "bop_csv": out_dir / "bop_results.csv", "run_json": out_dir / "run.json"}
     if overlays:
@@ -551,7 +283,7 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
     with open(files["poses_jsonl"], "w", encoding="utf-8") as fj, \
             open(files["poses_csv"], "w", newline="", encoding="utf-8") as fc:
         writer = csv.writer(fc)
-        writer.writerow(_CSV_HEADER)
+        writer.writerow(CSV_HEADER)
         it = iter(source)
         while True:
             t_read = time.perf_counter()
@@ -589,7 +321,7 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
                 for f, p in zip(group, preds):
                     rec = frame_record(f, p, geom, {"read": read_ms / len(chunk), "rectify": rect_ms})
                     fj.write(json.dumps(rec) + "\n")
-                    writer.writerow(_csv_row(rec))
+                    writer.writerow(csv_row(rec))
                     records.append(rec)
                     if rec["valid"]:
                         n_valid += 1
@@ -612,5 +344,5 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
            if rig is not None else "left camera (the input images are rectified)",
            "keypoints_frame": "pixels of the rectified images at rectified_size (K_rectified)",
            "geometry": None if first is None else first.summary()}
-    files["run_json"].write_text(json.dumps(_clean(run), indent=2) + "\n", encoding="utf-8")
+    files["run_json"].write_text(json.dumps(json_clean(run), indent=2) + "\n", encoding="utf-8")
     return PredictRun(out_dir, files, len(records), n_valid, records)

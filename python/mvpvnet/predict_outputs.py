@@ -1,0 +1,141 @@
+"""Output records of :func:`mvpvnet.predict.predict_folder`: the poses.jsonl object and poses.csv row
+of a frame, the overlay pictures, and the output folder (what a previous run wrote is replaced)."""
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .predict_sources import Frame
+
+if TYPE_CHECKING:
+    from .predict import InputGeometry
+
+__all__ = ["OUTPUT_FILES", "json_clean", "frame_record", "CSV_HEADER", "csv_row", "model_box_corners", "draw_frame",
+           "prepare_out_dir"]
+
+OUTPUT_FILES = ("poses.jsonl", "poses.csv", "bop_results.csv", "run.json", "overlays")
+
+
+# ------------------------------------------------------------------------------------------ records
+def json_clean(v):
+    """``v`` with non-finite floats replaced by None (inside lists and dicts), for JSON."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, list):
+        return [json_clean(x) for x in v]
+    if isinstance(v, dict):
+        return {k: json_clean(x) for k, x in v.items()}
+    return v
+
+
+def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
+    """The poses.jsonl object of one frame.
+
+    Keys: index, name, files, valid, reason (None when valid), R (3x3), t (m) in the left camera
+    (raw when calibrated), R_rectified / t_rectified, keypoints_px (V,K,2) and keypoint_cov_px2
+    (V,K,2,2) in the rectified images' pixels, keypoint_valid (V,K), view_scores (V), views_used (V),
+    rms_px (the solver's reprojection RMS), timings_ms (read, rectify, network, priors, voting, pnp, total).
+    """
+    sx, sy = geom.rescale.factors
+    kp = geom.rescale.stored_px(p.keypoints_px)
+    D = np.diag([1.0 / sx, 1.0 / sy])
+    cov = D @ np.asarray(p.keypoint_cov_px2, np.float64) @ D
+    R_rect, t_rect = np.asarray(p.R, np.float64), np.asarray(p.t, np.float64).reshape(3)
+    R, t = geom.R_cam_rect @ R_rect, geom.R_cam_rect @ t_rect
+    timings = dict(extra_ms)
+    timings.update({k: float(v) for k, v in p.timings_ms.items() if k != "total"})
+    timings["total"] = float(p.timings_ms.get("total", 0.0)) + sum(extra_ms.values())
+    rec = {
+        "index": frame.index, "name": frame.name, "files": list(frame.files),
+        "valid": bool(p.valid), "reason": None if p.valid else (p.error or "invalid"),
+        "R": R.tolist(), "t": t.tolist(), "R_rectified": R_rect.tolist(), "t_rectified": t_rect.tolist(),
+        "keypoints_px": kp.tolist(), "keypoint_cov_px2": cov.tolist(),
+        "keypoint_valid": np.asarray(p.keypoint_valid, bool).tolist(),
+        "view_scores": np.asarray(p.view_scores, np.float64).tolist(),
+        "views_used": np.asarray(p.views_used, bool).tolist(),
+        "rms_px": np.asarray(p.pnp.rms_px, np.float64).tolist() if getattr(p.pnp, "rms_px", None) is not None
+        else None,
+        "timings_ms": timings,
+    }
+    return json_clean(rec)
+
+
+CSV_HEADER = (["index", "name", "valid", "reason"] + [f"r{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)]
+               + ["tx_m", "ty_m", "tz_m", "views_used", "total_ms"])
+
+
+def csv_row(rec: dict) -> list:
+    R = np.asarray([[np.nan if x is None else x for x in row] for row in rec["R"]], np.float64).reshape(9)
+    t = np.asarray([np.nan if x is None else x for x in rec["t"]], np.float64)
+    fmt = lambda x: "" if not np.isfinite(x) else repr(float(x))  # noqa: E731
+    return ([rec["index"], rec["name"], int(rec["valid"]), rec["reason"] or ""] + [fmt(x) for x in R]
+            + [fmt(x) for x in t] + ["".join("1" if u else "0" for u in rec["views_used"]),
+                                     f"{rec['timings_ms']['total']:.2f}"])
+
+
+
+# ------------------------------------------------------------------------------------------ overlays
+def model_box_corners(meta: dict, model_path=None) -> np.ndarray:
+    from .viz import box_corners
+    candidates = [Path(model_path)] if model_path else []
+    cfg = meta.get("config") or {}
+    root, obj = (cfg.get("data") or {}).get("root"), meta.get("object_name")
+    if not model_path and root and obj:
+        candidates.append(Path(root) / "objects" / f"{obj}.obj")
+    for c in candidates:
+        if c.is_file():
+            from .data.tod import read_tod_model
+            return box_corners(read_tod_model(c).vertices)
+        if model_path:
+            raise ValueError(f"--model: no such file {c}")
+    return box_corners(np.asarray(meta["keypoints_3d"], np.float64))
+
+
+def draw_frame(images, rec: dict, p, geom: InputGeometry, corners: np.ndarray, mode: str) -> list[np.ndarray]:
+    """Overlay pictures (RGB) of one frame: the predicted masks, the 3D box of a valid pose and the
+    voted keypoints, on the rectified images (one per view)."""
+    import cv2
+    from .viz import MASK_RGB, MONO_RGB, MULTI_RGB, draw_box, draw_crosses, overlay_mask
+    colour = MONO_RGB if mode == "mono" else MULTI_RGB
+    R_rect = np.asarray(rec["R_rectified"], np.float64) if rec["valid"] else None
+    t_rect = np.asarray(rec["t_rectified"], np.float64) if rec["valid"] else None
+    out = []
+    for v, img in enumerate(images):
+        if img is None:
+            continue
+        pic = np.ascontiguousarray(img.copy())
+        if p.masks is not None and v < len(p.masks):
+            pic = overlay_mask(pic, geom.rescale.stored_mask(np.asarray(p.masks[v])), MASK_RGB)
+        if R_rect is not None:
+            T = geom.T_right if v == 1 else np.eye(4)
+            draw_box(pic, corners, geom.K_native, T[:3, :3] @ R_rect, T[:3, :3] @ t_rect + T[:3, 3], colour)
+        kp = np.asarray([[np.nan if x is None else x for x in uv] for uv in rec["keypoints_px"][v]], np.float64)
+        kv = np.asarray(rec["keypoint_valid"][v], bool)
+        draw_crosses(pic, kp[kv], colour)
+        text = mode if rec["valid"] else f"invalid: {rec['reason']}"
+        scale = max(0.35, pic.shape[0] / 720)
+        cv2.putText(pic, text[:80], (6, int(18 * scale) + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
+                    colour if rec["valid"] else (255, 60, 60), 1, cv2.LINE_AA)
+        out.append(pic)
+    return out
+
+
+# ------------------------------------------------------------------------------------------ output folder
+def prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out: {out_dir} exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise ValueError(f"--out: {out_dir} exists and is not empty; pass --overwrite to replace its poses")
+        for name in OUTPUT_FILES:  # only what a previous run wrote
+            p = out_dir / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    out_dir.mkdir(parents=True, exist_ok=True)
+
