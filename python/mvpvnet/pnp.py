@@ -31,7 +31,17 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from . import _mvpnp
-from .geometry import pose_to_matrix, stereo_right_transform
+from .geometry import stereo_right_transform
+from .pnp_checks import (
+    MAX_ITERATIONS_LIMIT,  # noqa: F401 - re-exported from its old path
+    as_iterations,
+    as_number,
+    check_not_collinear,
+    check_real,
+    check_real_list,
+    check_rigid,
+    pose_matrix,
+)
 
 __all__ = [
     "PnPResult",
@@ -129,124 +139,12 @@ def _check_pose_init(init, initial_pose):
         raise ValueError(f"initial_pose: only used with init='given' or init=None, not init={init!r}")
 
 
-MAX_ITERATIONS_LIMIT = 10 ** 6  # max_iterations is refused outside [1, MAX_ITERATIONS_LIMIT]
-_INT_LIMIT = 2 ** 31 - 1  # what the C++ side's int holds
-
-
-def _number(x, name: str, kind=float):
-    """A Python float / int from ``x``; ValueError naming ``name`` for a bool, a complex, a non-number
-    or (for ints) a value that is not integral or does not fit the solver's 32-bit int."""
-    if type(x) is kind:  # the common case, without the checks below (bool is not int here)
-        if kind is int and not -_INT_LIMIT <= x <= _INT_LIMIT:
-            raise ValueError(f"{name}: {x} does not fit a 32-bit integer")
-        return x
-    if isinstance(x, (bool, np.bool_)) or np.iscomplexobj(x):
-        raise ValueError(f"{name}: expected a real {kind.__name__}, got {x!r} ({type(x).__name__})")
-    try:
-        if np.ndim(x) != 0:
-            raise TypeError
-        if kind is int:
-            if int(x) != x:
-                raise TypeError
-            v = int(x)
-            if not -_INT_LIMIT <= v <= _INT_LIMIT:
-                raise ValueError(f"{name}: {x} does not fit a 32-bit integer")
-            return v
-        return float(x)
-    except (TypeError, OverflowError):
-        raise ValueError(f"{name}: expected a {kind.__name__}, got {x!r}") from None
-    except ValueError as exc:
-        if str(exc).startswith(name):
-            raise
-        raise ValueError(f"{name}: expected a {kind.__name__}, got {x!r}") from None
-
-
-def _iterations(x) -> int:
-    n = _number(x, "max_iterations", int)
-    if not 1 <= n <= MAX_ITERATIONS_LIMIT:
-        raise ValueError(f"max_iterations: expected 1..{MAX_ITERATIONS_LIMIT}, got {n}")
-    return n
-
-
-def _real(x, name: str, allow_none: bool = False):
-    """Refuse complex, bool, object and string arrays (numpy would cast them silently: the imaginary
-    part dropped, True = 1); returns ``x`` unchanged otherwise."""
-    if x is None:
-        if allow_none:
-            return x
-        raise ValueError(f"{name}: expected a numeric array, got None")
-    try:
-        dtype = np.asarray(x).dtype
-    except (ValueError, TypeError):  # ragged nesting: let the solver say what shape it expected
-        return x
-    if dtype.kind not in "iuf":
-        what = {"c": "complex", "b": "bool", "O": "object", "U": "string", "S": "bytes"}.get(dtype.kind, str(dtype))
-        raise ValueError(f"{name}: expected real numbers, got a {what} array")
-    return x
-
-
-def _real_list(xs, name: str, allow_none: bool = False):
-    if xs is None or not isinstance(xs, (list, tuple)):
-        return _real(xs, name, allow_none)
-    return [_real(x, f"{name}[{i}]", allow_none) for i, x in enumerate(xs)]
-
-
-def _pose_matrix(initial_pose):
-    """None, a (R, t) pair or a 4x4 matrix -> None or (4, 4) float64, checked to be a rigid motion."""
-    if initial_pose is None:
-        return None
-    if isinstance(initial_pose, (tuple, list)) and len(initial_pose) == 2:
-        _real(initial_pose[0], "initial_pose")
-        _real(initial_pose[1], "initial_pose")
-        R = np.asarray(initial_pose[0], np.float64)
-        t = np.asarray(initial_pose[1], np.float64).reshape(-1)
-        if R.shape != (3, 3) or t.shape != (3,):
-            raise ValueError(f"initial_pose: expected (R (3,3), t (3,)), got shapes {R.shape} and {t.shape}")
-        T = pose_to_matrix(R, t)
-    else:
-        _real(initial_pose, "initial_pose")
-        try:
-            T = np.asarray(initial_pose, np.float64)
-        except (TypeError, ValueError):
-            raise ValueError("initial_pose: expected (R, t) or a (4, 4) matrix") from None
-        if T.shape != (4, 4):
-            raise ValueError(f"initial_pose: expected (R, t) or a (4, 4) matrix, got shape {T.shape}")
-    _check_rigid(T, "initial_pose")
-    return T
-
-
-def _check_rigid(T: np.ndarray, name: str, tol: float = 1e-6) -> None:
-    """ValueError naming ``name`` unless the (..., 4, 4) ``T`` are finite rigid motions: last row
-    [0, 0, 0, 1], R orthonormal with det +1 (to ``tol``). NaN passes here (the solver names it)."""
-    if not np.all(np.isfinite(T)):
-        return
-    if np.any(np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])) > tol):
-        raise ValueError(f"{name}: not a rigid motion, the last row must be [0, 0, 0, 1]")
-    R = T[..., :3, :3]
-    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max() if R.size else 0.0
-    if err > tol or np.any(np.linalg.det(R) < 0):
-        raise ValueError(f"{name}: not a rigid motion, R must be orthonormal with det +1 "
-                         f"(|R^T R - I| = {err:.2g})")
-
-
-def _check_not_collinear(object_points, points, name="object_points") -> None:
-    """ValueError when the object points (or the image points) lie on one line: no pose follows."""
-    for arr, nm, dim in ((object_points, name, 3), (points, "points", 2)):
-        a = np.asarray(arr, np.float64)
-        if a.ndim != 2 or a.shape[1] != dim or len(a) < 3 or not np.all(np.isfinite(a)):
-            continue  # the solver names shape and finiteness problems
-        c = a - a.mean(0)
-        sv = np.linalg.svd(c, compute_uv=False)
-        if sv[0] == 0 or sv[1] <= 1e-9 * sv[0]:
-            raise ValueError(f"{nm}: the points are collinear (or coincide); no pose follows from them")
-
-
 def stereo_rig(baseline: float) -> list[np.ndarray]:
     """T_cam_ref of a rectified horizontal stereo rig: [I, [I | (-baseline, 0, 0)]], two (4, 4).
 
     baseline: m, > 0. The left camera is the reference.
     """
-    b = _number(baseline, "baseline")
+    b = as_number(baseline, "baseline")
     if not (math.isfinite(b) and b > 0.0):
         raise ValueError(f"baseline: must be finite and > 0 m, got {baseline!r}")
     return [np.eye(4), stereo_right_transform(b)]
@@ -312,12 +210,12 @@ def solve_multiview_pnp(
     if not isinstance(T_cam_ref, (list, tuple)):
         raise ValueError("T_cam_ref: expected a list of (4, 4) arrays, one per view")
     Ks = list(K) if isinstance(K, (list, tuple)) else [K] * len(points)
-    _real(object_points, "object_points")
-    _real_list(list(points), "points")
-    _real_list(Ks, "K")
-    _real_list(list(T_cam_ref), "T_cam_ref")
+    check_real(object_points, "object_points")
+    check_real_list(list(points), "points")
+    check_real_list(Ks, "K")
+    check_real_list(list(T_cam_ref), "T_cam_ref")
     if cov is not None:
-        _real_list(list(cov), "cov", allow_none=True)
+        check_real_list(list(cov), "cov", allow_none=True)
     for v, T in enumerate(T_cam_ref):
         if T is not None:
             try:
@@ -325,12 +223,12 @@ def solve_multiview_pnp(
             except (TypeError, ValueError):
                 continue
             if Tv.shape == (4, 4):
-                _check_rigid(Tv, f"T_cam_ref[{v}]")
+                check_rigid(Tv, f"T_cam_ref[{v}]")
     out = _mvpnp.solve(
         object_points, list(points), Ks, list(T_cam_ref),
         None if cov is None else list(cov), None if valid is None else list(valid),
-        weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
-        _pose_matrix(initial_pose), _iterations(max_iterations), False,
+        weighting, init, as_number(reject_ratio, "reject_ratio"), loss, as_number(loss_scale_px, "loss_scale_px"),
+        pose_matrix(initial_pose), as_iterations(max_iterations), False,
     )
     return out
 
@@ -380,14 +278,14 @@ def solve_stereo_pnp(
     _check_pose_init(init, initial_pose)
     for x, nm in ((object_points, "object_points"), (left_points, "left_points"), (right_points, "right_points"),
                   (K, "K")):
-        _real(x, nm)
-    _real(left_cov, "left_cov", allow_none=True)
-    _real(right_cov, "right_cov", allow_none=True)
+        check_real(x, nm)
+    check_real(left_cov, "left_cov", allow_none=True)
+    check_real(right_cov, "right_cov", allow_none=True)
     out = _mvpnp.solve_stereo(
-        object_points, left_points, right_points, K, _number(baseline, "baseline"),
+        object_points, left_points, right_points, K, as_number(baseline, "baseline"),
         left_cov, right_cov, left_valid, right_valid,
-        weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
-        _pose_matrix(initial_pose), _iterations(max_iterations),
+        weighting, init, as_number(reject_ratio, "reject_ratio"), loss, as_number(loss_scale_px, "loss_scale_px"),
+        pose_matrix(initial_pose), as_iterations(max_iterations),
     )
     return out
 
@@ -424,15 +322,15 @@ def solve_pnp(
         ValueError naming the argument (``points``, ``cov``, ``K``, ...).
     """
     _check_pose_init(init, initial_pose)
-    _real(object_points, "object_points")
-    _real(points, "points")
-    _real(K, "K")
-    _real(cov, "cov", allow_none=True)
+    check_real(object_points, "object_points")
+    check_real(points, "points")
+    check_real(K, "K")
+    check_real(cov, "cov", allow_none=True)
     out = _mvpnp.solve(
         object_points, [points], [K], [_EYE4], None if cov is None else [cov],
         None if valid is None else [valid],
-        weighting, init, 3.0, loss, _number(loss_scale_px, "loss_scale_px"),
-        _pose_matrix(initial_pose), _iterations(max_iterations), True,
+        weighting, init, 3.0, loss, as_number(loss_scale_px, "loss_scale_px"),
+        pose_matrix(initial_pose), as_iterations(max_iterations), True,
     )
     return out
 
@@ -480,9 +378,9 @@ def solve_stereo_pnp_batch(
     _check_pose_init(init, initial_pose)
     for x, nm in ((object_points, "object_points"), (left_points, "left_points"), (right_points, "right_points"),
                   (K, "K"), (baseline, "baseline")):
-        _real(x, nm)
-    _real(left_cov, "left_cov", allow_none=True)
-    _real(right_cov, "right_cov", allow_none=True)
+        check_real(x, nm)
+    check_real(left_cov, "left_cov", allow_none=True)
+    check_real(right_cov, "right_cov", allow_none=True)
     left = np.asarray(left_points, np.float64)
     if left.ndim != 3 or left.shape[2] != 2:
         raise ValueError(f"left_points: expected shape (B, N, 2), got {left.shape}")
@@ -493,7 +391,7 @@ def solve_stereo_pnp_batch(
     T0 = None
     if initial_pose is not None:
         if isinstance(initial_pose, (tuple, list)) and len(initial_pose) == 2 and np.shape(initial_pose[0]) == (3, 3):
-            T0 = _pose_matrix(initial_pose)
+            T0 = pose_matrix(initial_pose)
         else:
             try:
                 T0 = np.asarray(initial_pose, np.float64)
@@ -501,17 +399,17 @@ def solve_stereo_pnp_batch(
                 raise ValueError("initial_pose: expected (R, t), a (4, 4) or a (B, 4, 4) array") from None
             if T0.ndim not in (2, 3) or T0.shape[-2:] != (4, 4):
                 raise ValueError(f"initial_pose: expected (R, t), a (4, 4) or a (B, 4, 4) array, got shape {T0.shape}")
-            _real(initial_pose, "initial_pose")
-            _check_rigid(T0, "initial_pose")
+            check_real(initial_pose, "initial_pose")
+            check_rigid(T0, "initial_pose")
     if n_threads is None:
         n_threads = 0
-    n_threads = _number(n_threads, "n_threads", int)
+    n_threads = as_number(n_threads, "n_threads", int)
     if not 0 <= n_threads <= 4096:
         raise ValueError(f"n_threads: expected 0..4096 (0 or None = every core), got {n_threads}")
     out = _mvpnp.solve_stereo_batch(
         object_points, left, right_points, K, base, left_cov, right_cov, left_valid, right_valid,
-        weighting, init, _number(reject_ratio, "reject_ratio"), loss, _number(loss_scale_px, "loss_scale_px"),
-        T0, _iterations(max_iterations), n_threads,
+        weighting, init, as_number(reject_ratio, "reject_ratio"), loss, as_number(loss_scale_px, "loss_scale_px"),
+        T0, as_iterations(max_iterations), n_threads,
     )
     return out
 
@@ -523,8 +421,8 @@ def epnp(object_points, points, K) -> tuple[np.ndarray, np.ndarray]:
     Raises ValueError for N < 4, non-finite input or a degenerate configuration.
     """
     for x, nm in ((object_points, "object_points"), (points, "points"), (K, "K")):
-        _real(x, nm)
-    _check_not_collinear(object_points, points)
+        check_real(x, nm)
+    check_not_collinear(object_points, points)
     R, t = _mvpnp.epnp(object_points, points, K)
     return R, t
 
@@ -537,7 +435,7 @@ def p3p4(object_points, points, K) -> tuple[np.ndarray, np.ndarray]:
     Raises ValueError for bad shapes, non-finite input or when no solution exists.
     """
     for x, nm in ((object_points, "object_points"), (points, "points"), (K, "K")):
-        _real(x, nm)
-    _check_not_collinear(object_points, points)
+        check_real(x, nm)
+    check_not_collinear(object_points, points)
     R, t = _mvpnp.p3p4(object_points, points, K)
     return R, t
