@@ -16,7 +16,6 @@ items (:class:`ViewSampleSet`, from :mod:`mvpvnet.data.views`) are importable fr
 from __future__ import annotations
 
 import contextlib
-import csv
 import math
 import os
 import time
@@ -33,9 +32,13 @@ from .checkpoint import save as save_checkpoint_atomic
 from .config import ConfigError, dump_config, validate
 from .data.views import ViewSampleSet, resize_views, sample_views, split_indices, view_layout
 from .systems import network_views
+from .train_dist import all_reduce_min, dist_info, init_distributed
+from .train_logging import TrainLogger
 
 __all__ = ["TrainResult", "ViewSampleSet", "Trainer", "train", "select_precision", "save_checkpoint_atomic",
            "split_indices", "view_layout", "resize_views", "sample_views", "run_dir_for"]
+
+_Logger = TrainLogger  # the old name, still importable from here
 
 
 # ------------------------------------------------------------------------------------------ precision
@@ -86,10 +89,6 @@ class TrainResult:
     history: list = field(default_factory=list)
 
 
-def _dist_info() -> tuple[int, int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", 0))
-    return 0, 1, 0
 
 
 class Trainer:
@@ -101,7 +100,7 @@ class Trainer:
     def __init__(self, cfg: dict, test_texture: int, dataset=None):
         self.cfg = validate(cfg)
         self.test_texture = int(test_texture)
-        self.rank, self.world, self.local_rank = _dist_info()
+        self.rank, self.world, self.local_rank = dist_info()
         self.is_main = self.rank == 0
         self.device = self._device()
         self.autocast_dtype = select_precision(self.cfg["train"]["precision"], self.device)
@@ -208,7 +207,7 @@ class Trainer:
             self._restore(run)
         if self.is_main:
             (self.run_dir / "config.yaml").write_text(dump_config(self.cfg))
-        logger = _Logger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and run.step > 0,
+        logger = TrainLogger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and run.step > 0,
                          resume_step=run.step)
         run.t0 = time.time()
         run.epochs_done = run.start_epoch
@@ -252,7 +251,7 @@ class Trainer:
         run.min_mask = point.min_mask
         run.elapsed_before = point.train_seconds
 
-    def _train_epoch(self, run: "_Run", epoch: int, logger: "_Logger") -> tuple[int, bool]:
+    def _train_epoch(self, run: "_Run", epoch: int, logger: "TrainLogger") -> tuple[int, bool]:
         """The optimiser steps of one epoch (from the resumed batch on). Returns (batches done in this
         epoch, whether train.max_steps was reached)."""
         from tqdm.auto import tqdm
@@ -295,7 +294,7 @@ class Trainer:
         bar.close()
         return batch_in_epoch, stop
 
-    def _end_epoch(self, run: "_Run", epoch: int, batch_in_epoch: int, stop: bool, logger: "_Logger") -> bool:
+    def _end_epoch(self, run: "_Run", epoch: int, batch_in_epoch: int, stop: bool, logger: "TrainLogger") -> bool:
         """After the steps of an epoch: the scheduler step, the time limit, validation (best.pt) and
         last.pt on rank 0. Returns whether training stops here."""
         t = self.cfg["train"]
@@ -308,7 +307,7 @@ class Trainer:
         if t["max_minutes"] is not None and minutes >= t["max_minutes"]:
             stop = True
         last_epoch = epoch + 1 == t["epochs"]
-        mask_min_all = _all_reduce_min(run.min_mask, self.device)
+        mask_min_all = all_reduce_min(run.min_mask, self.device)
         validate_now = stop or last_epoch or ((epoch + 1) % t["val_every"] == 0)
         state_epoch, state_batch = (epoch + 1, 0) if epoch_done else (epoch, batch_in_epoch)
         if self.is_main:
@@ -324,7 +323,7 @@ class Trainer:
             dist.barrier()
         return stop
 
-    def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "_Logger") -> None:
+    def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "TrainLogger") -> None:
         """Validate the weights of ``ck``, log the numbers, and write best.pt when the score improved."""
         from .eval.run import validation_metrics
         metrics = validation_metrics(run.net, ck, self.dataset, self.val_idx, mode=self.cfg["system"],
@@ -383,98 +382,6 @@ def _n_batches(train_set, t, world) -> int:
     return math.ceil(per_rank / t["batch_size"])
 
 
-def _all_reduce_min(value, device) -> int | None:
-    if not (dist.is_available() and dist.is_initialized()):
-        return value
-    v = torch.tensor([value if value is not None else 2 ** 62], dtype=torch.int64,
-                     device=device if device.type == "cuda" else "cpu")
-    dist.all_reduce(v, op=dist.ReduceOp.MIN)
-    return int(v.item())
-
-
-def _truncate_log(path: Path, column: str, last: int) -> None:
-    """Keep the header and the rows of CSV ``path`` whose ``column`` is <= ``last`` (rewritten atomically)."""
-    if not path.is_file():
-        return
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows or column not in rows[0]:
-        return
-    col = rows[0].index(column)
-    keep = [rows[0]]
-    for row in rows[1:]:
-        try:
-            if int(row[col]) <= last:
-                keep.append(row)
-        except (IndexError, ValueError):  # a row cut short by a kill
-            continue
-    if len(keep) == len(rows):
-        return
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows(keep)
-    os.replace(tmp, path)
-
-
-class _Logger:
-    """CSV logs (+ TensorBoard when installed) written by rank 0 only."""
-
-    def __init__(self, run_dir: Path, enabled: bool, tensorboard: bool, append: bool, resume_step: int | None = None):
-        self.enabled = enabled
-        self.tb = None
-        if not enabled:
-            return
-        if append and resume_step is not None:
-            # rows logged after the checkpoint a resumed run starts from are logged again by it: drop them
-            _truncate_log(run_dir / "train_log.csv", "step", resume_step)
-            _truncate_log(run_dir / "val_log.csv", "step", resume_step)
-        mode = "a" if append else "w"
-        self._train = open(run_dir / "train_log.csv", mode, newline="")
-        self._val = open(run_dir / "val_log.csv", mode, newline="")
-        self.tw = csv.writer(self._train)
-        self.vw = csv.writer(self._val)
-        if not append:
-            self.tw.writerow(["step", "epoch", "loss", "loss_seg", "loss_vector_field", "lr", "wall_s"])
-            self.vw.writerow(["epoch", "step", "add_s", "mask_ap70", "mae_m", "n_failed", "score"])
-        self.t0 = time.time()
-        if tensorboard:
-            with contextlib.suppress(ImportError):  # the tensorboard package is optional
-                from torch.utils.tensorboard import SummaryWriter
-                self.tb = SummaryWriter(str(run_dir / "tb"))
-
-    def step(self, step, epoch, loss, seg, vf, lr):
-        self.tw.writerow([step, epoch, f"{loss:.6g}", f"{seg:.6g}", f"{vf:.6g}", f"{lr:.6g}", f"{time.time() - self.t0:.2f}"])
-        self._train.flush()
-        if self.tb is not None:
-            for k, v in (("loss/total", loss), ("loss/seg", seg), ("loss/vector_field", vf), ("lr", lr)):
-                self.tb.add_scalar(k, v, step)
-
-    def val(self, epoch, step, m, score):
-        self.vw.writerow([epoch, step, f"{m['add_s']:.6g}", f"{m['mask_ap70']:.6g}", f"{m['mae_m']:.6g}",
-                          m["n_failed"], f"{score:.6g}"])
-        self._val.flush()
-        if self.tb is not None:
-            for k in ("add_s", "mask_ap70", "mae_m"):
-                self.tb.add_scalar(f"val/{k}", m[k], step)
-
-    def close(self):
-        if self.enabled:
-            self._train.close()
-            self._val.close()
-            if self.tb is not None:
-                self.tb.close()
-
-
-def _init_distributed() -> bool:
-    """Join the process group when launched by torchrun (WORLD_SIZE > 1). Returns whether we did."""
-    if int(os.environ.get("WORLD_SIZE", "1")) <= 1 or (dist.is_available() and dist.is_initialized()):
-        return False
-    backend = "nccl" if torch.cuda.is_available() else "gloo"
-    if backend == "nccl":
-        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
-    dist.init_process_group(backend=backend)
-    return True
-
 
 def check_out_dir(out_dir) -> None:
     """Refuse (ConfigError naming ``train.out_dir``) an output folder that is a file or cannot be
@@ -510,7 +417,7 @@ def train(cfg: dict, resume: bool = False, dataset=None) -> list[TrainResult]:
     cfg = validate(cfg)
     check_out_dir(cfg["train"]["out_dir"])
     check_device_config(cfg)
-    started = _init_distributed()
+    started = init_distributed()
     try:
         d = cfg["data"]
         if dataset is None:
