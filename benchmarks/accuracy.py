@@ -37,6 +37,8 @@ def parse_args(argv=None):
     p.add_argument("--textures", nargs="+", type=int, default=[0, 4], help="held-out textures (one model each)")
     p.add_argument("--systems", nargs="+", default=list(SYSTEMS), choices=list(SYSTEMS))
     p.add_argument("--steps", type=int, default=None, help="optimiser steps per model (default: the demo's)")
+    p.add_argument("--train-poses", type=int, default=None,
+                   help="one-frame sequences per training texture (default: the demo's)")
     p.add_argument("--test-samples", type=int, default=30, help="frames evaluated per held-out texture")
     p.add_argument("--data", default=str(ROOT / "data" / "bench"))
     p.add_argument("--out", default=str(ROOT / "runs" / "bench"))
@@ -92,7 +94,8 @@ def main(argv=None) -> int:
         for tex in args.textures:
             root = Path(args.data) / f"{obj}_T{tex}"
             base = [f"data.root={root}", f"data.object={obj}", f"data.test_texture={tex}", f"synth.objects=[{obj}]",
-                    f"train.out_dir={out}"] + ([f"train.max_steps={args.steps}"] if args.steps else [])
+                    f"train.out_dir={out}"] + ([f"train.max_steps={args.steps}"] if args.steps else []) + \
+                   ([f"synth.poses={args.train_poses}"] if args.train_poses else [])
             t0 = time.time()
             synthesize(load_config(ROOT / "configs" / "demo.yaml", base))
             print(f"{obj} T{tex}: data in {time.time() - t0:.0f} s", flush=True)
