@@ -194,3 +194,21 @@ def test_evaluate_pose_point_sets():
     with pytest.raises(ValueError, match="mask_gt_left"):
         evaluate_pose(I3, t_gt, R_gt, t_gt, points=pts, K=K, diameter_m=0.1, symmetric=True,
                       mask_pred_left=np.zeros((4, 4)))
+
+
+def test_keypoint_pixel_errors_are_kept_without_a_pose():
+    from mvpvnet.eval.scoring import evaluate_pose, summarize
+    X = np.array([[0.0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.05]])
+    K = np.array([[300.0, 0, 160], [0, 300, 90], [0, 0, 1]])
+    gt = np.array([[10.0, 10], [20, 10], [10, 20], [30, 30]])
+    pred = gt + [[3.0, 4.0]] * 4
+    pred[3] = np.nan  # a keypoint voting could not place
+    common = dict(points=X, K=K, diameter_m=0.1, symmetric=False, keypoints_pred_left=pred, keypoints_gt_left=gt)
+    lost = evaluate_pose(None, None, np.eye(3), np.array([0, 0, 0.5]), **common)
+    kept = evaluate_pose(np.eye(3), np.array([0, 0, 0.5]), np.eye(3), np.array([0, 0, 0.5]), **common)
+    for r in (lost, kept):
+        assert np.allclose(r.keypoint_px_left[:3], 5.0) and np.isnan(r.keypoint_px_left[3])
+        assert r.keypoint_px_right is None
+    s = summarize([lost, kept])  # pooled over both, the failed one included; unplaced = infinitely far
+    assert s.n_failed == 1 and s.kp_px_median_left == pytest.approx(5.0) and s.kp_px_p90_left == float("inf")
+    assert s.kp_px_median_right is None

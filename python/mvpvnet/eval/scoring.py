@@ -165,11 +165,13 @@ def evaluate_pose(R_est, t_est, R_gt, t_gt, *, points, K, diameter_m: float, sym
 
     if (R_est is None) != (t_est is None):
         raise ValueError("R_est and t_est: give both or neither (None = failed detection)")
-    if R_est is None:
+    kp_l = keypoint_px_errors(keypoints_pred_left, keypoints_gt_left, "keypoints_pred_left")
+    kp_r = keypoint_px_errors(keypoints_pred_right, keypoints_gt_right, "keypoints_pred_right")
+    if R_est is None:  # no pose: the stages before PnP still have their own errors
         inf = float("inf")
         return PoseRecord(False, inf, inf, inf, inf, inf, float(diameter_m), bool(symmetric),
                           None if model_points is None else inf,
-                          None if lab is None else np.full(len(lab), np.inf), iou_l, iou_r)
+                          None if lab is None else np.full(len(lab), np.inf), iou_l, iou_r, kp_l, kp_r)
     Re, te = check_rotation(R_est, "R_est"), check_translation(t_est, "t_est")
     if Re.ndim != 2 or te.ndim != 1:
         raise ValueError("R_est, t_est: evaluate_pose takes one sample (3,3) and (3,)")
@@ -196,8 +198,8 @@ def evaluate_pose(R_est, t_est, R_gt, t_gt, *, points, K, diameter_m: float, sym
         labelled_errors_m=lab_err,
         mask_iou_left=iou_l,
         mask_iou_right=iou_r,
-        keypoint_px_left=keypoint_px_errors(keypoints_pred_left, keypoints_gt_left, "keypoints_pred_left"),
-        keypoint_px_right=keypoint_px_errors(keypoints_pred_right, keypoints_gt_right, "keypoints_pred_right"),
+        keypoint_px_left=kp_l,
+        keypoint_px_right=kp_r,
     )
 
 
@@ -267,8 +269,9 @@ def summarize(records: Iterable[PoseRecord], *, failure_mae_m: float = FAILURE_M
         per = [getattr(r, f"keypoint_px_{side}") for r in recs]
         if recs and all(e is not None for e in per):
             pooled = np.nan_to_num(np.concatenate(per), nan=np.inf)
-            out[f"kp_px_median_{side}"] = float(np.median(pooled)) if pooled.size else float("nan")
-            out[f"kp_px_p90_{side}"] = float(np.percentile(pooled, 90)) if pooled.size else float("nan")
+            # empirical quantiles: defined with infinitely far (unplaced) keypoints, unlike interpolation
+            q = np.quantile(pooled, [0.5, 0.9], method="inverted_cdf") if pooled.size else [float("nan")] * 2
+            out[f"kp_px_median_{side}"], out[f"kp_px_p90_{side}"] = float(q[0]), float(q[1])
     lab = optional(lambda r: r.labelled_errors_m)
     if lab is not None:
         per_image = [e[np.isfinite(e)] for e in lab]
