@@ -4,7 +4,8 @@ For one trained checkpoint (e.g. the demo's ``runs/demo/best.pt``) it evaluates 
 frames and the seed's validation frames of the training textures (seen textures), as Mono and as
 Parallel, and prints one row per (frames, system):
 
-- segmentation: mean mask IoU and Mask AP70 of the left view;
+- segmentation: mean mask IoU and Mask AP70 of the left view, over every frame (failed ones included:
+  this is the stage's own error);
 - voting: median and 90th percentile of the voted keypoints' pixel errors per view, against the
   projections of the true pose;
 - PnP: the MAE the system reached, and the MAE the same solver reaches from the true keypoints plus
@@ -101,7 +102,8 @@ def diagnose(args) -> list[dict]:
                                     args.noise_repeats)
             rows.append(dict(frames=set_name, system=system_label(mode, ck["model_config"].get("backbone", "resnet18"))
                              + variant, n=s.n, failed=s.n_failed, mask_iou=float(np.mean(ious)) if ious else None,
-                             ap70=s.mask_ap70_left, kp_px_median_left=s.kp_px_median_left,
+                             ap70=float(np.mean([v >= 0.7 for v in ious])) if ious else None,
+                             kp_px_median_left=s.kp_px_median_left,
                              kp_px_p90_left=s.kp_px_p90_left, kp_px_median_right=s.kp_px_median_right,
                              kp_px_p90_right=s.kp_px_p90_right, mae_mm=1000 * s.mae_m, auc=s.auc,
                              oracle_mae_mm=1000 * oracle))

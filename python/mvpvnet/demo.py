@@ -84,7 +84,8 @@ def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
                               overlays=cfg["eval"]["overlays"], progress=progress)
     times["evaluation_s"] = time.time() - t0
     table = rep.files["summary_md"].read_text()
-    return DemoResult(table, rep.summaries["mono"]["average"]["mae_m"], rep.summaries["parallel"]["average"]["mae_m"],
+    mae = {m: rep.summaries[m]["average"]["mae_m"] for m in ("mono", "parallel")}  # None: every frame failed
+    return DemoResult(table, *(float("nan") if mae[m] is None else float(mae[m]) for m in ("mono", "parallel")),
                       rep.out_dir, times, dict(rep.labels))
 
 
@@ -103,14 +104,16 @@ def main(argv=None) -> int:
     print()
     print(res.table)
     ratio = res.mae_mono_m / res.mae_parallel_m if res.mae_parallel_m else float("nan")
+    claim = "holds" if res.mae_parallel_m < res.mae_mono_m else "does not hold"
     print(f"MAE {res.labels['mono']} {1000 * res.mae_mono_m:.1f} mm -> {res.labels['parallel']} "
-          f"{1000 * res.mae_parallel_m:.1f} mm ({ratio:.1f}x lower with both views)")
+          f"{1000 * res.mae_parallel_m:.1f} mm ({ratio:.1f}x): the thesis's claim (both views beat one) {claim} "
+          f"on this run; MAE averages only the frames each system did not fail (see the failed counts)")
     print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, blue Mono, magenta Parallel; mask yellow) "
           f"and {res.eval_dir / 'accuracy_curve.png'}")
     print(f"numbers: {res.eval_dir / 'summary.json'}, {res.eval_dir / 'per_sample.csv'}")
     print("time: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in res.seconds.items()) +
           f", total {time.time() - start:.0f} s")
-    return 0 if res.mae_parallel_m < res.mae_mono_m else 1
+    return 0  # the job ran; the verdict above is a measurement, not an error
 
 
 if __name__ == "__main__":
