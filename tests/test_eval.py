@@ -137,3 +137,25 @@ def test_accuracy_curve_and_box_corners():
     c = box_corners(np.array([[0, 0, 0], [1, 2, 3], [0.5, 0.5, 0.5]]))
     assert c.shape == (8, 3) and np.allclose(c.min(0), 0) and np.allclose(c.max(0), [1, 2, 3])
     assert len({tuple(x) for x in c}) == 8
+
+
+def test_validation_scores_every_frame_and_breaks_ties_by_keypoint_error(trained, monkeypatch):
+    root, res = trained
+    from mvpvnet.data.tod import TODDataset
+    ds = TODDataset(root, "mug_0")
+    ck = E.load_checkpoint(res.best_checkpoint)
+    idx = list(range(len(ds)))
+    # poses 2 m off: every frame failed, yet the masks are exact and so is the segmentation score
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device: _Oracle(ds, 2, 2.0))
+    m = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="parallel", priors=True, image_scale=None,
+                             device="cpu")
+    assert m["add_s"] == 0.0 and m["n_failed"] == len(idx) and m["mask_ap70"] == 1.0
+    assert m["kp_px"] == pytest.approx(0.0, abs=1e-3)
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device: _Oracle(ds, 1))
+    good = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="mono", priors=True, image_scale=None,
+                                device="cpu")
+    assert good["add_s"] == 1.0 and good["mask_ap70"] == 1.0
+    tie = dict(add_s=0.0, mask_ap70=0.0, mae_m=float("nan"), n_failed=3)
+    assert E.validation_score({**tie, "kp_px": 5.0}) > E.validation_score({**tie, "kp_px": 50.0}) > 0
+    assert E.validation_score({**tie, "kp_px": float("inf")}) == 0.0
+    assert E.validation_score(good) == pytest.approx(2.0, abs=1e-3)

@@ -325,11 +325,11 @@ class Trainer:
 
     def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "TrainLogger") -> None:
         """Validate the weights of ``ck``, log the numbers, and write best.pt when the score improved."""
-        from .eval.run import validation_metrics
+        from .eval.run import validation_metrics, validation_score
         metrics = validation_metrics(run.net, ck, self.dataset, self.val_idx, mode=self.cfg["system"],
                                      priors=self.cfg["eval"]["priors"], image_scale=self.cfg["data"]["image_scale"],
                                      device=self.device)
-        score = metrics["add_s"] + metrics["mask_ap70"]
+        score = validation_score(metrics)
         run.history.append({"epoch": epoch + 1, "step": run.step, **metrics, "score": score})
         logger.val(epoch + 1, run.step, metrics, score)
         if score > run.best_score:

@@ -35,11 +35,11 @@ from .. import checkpoint as ckpt
 from ..checkpoint import ImageRescale
 from ..geometry import project
 from ..systems import SYSTEM_LABELS, image_views, network_variant, require_system, system_label, systems_for
-from .scoring import evaluate_pose, summarize, summary_values
+from .scoring import evaluate_pose, is_failed, summarize, summary_values
 from .tables import average_row
 
 __all__ = ["SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
-           "validation_metrics", "load_checkpoint", "build_net", "make_predictor", "systems_for", "SYSTEM_LABELS",
+           "validation_metrics", "validation_score", "load_checkpoint", "build_net", "make_predictor", "systems_for", "SYSTEM_LABELS",
            "system_label"]
 
 
@@ -192,9 +192,12 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
 
 def validation_metrics(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool,
                        image_scale: float | None, device) -> dict:
-    """What training selects its best checkpoint by: ``add_s`` (ADD(-S) share, 0 when every frame
-    failed), ``mask_ap70`` (mean of the mask AP70 of the views the system uses), ``mae_m``, ``n_failed``
-    of ``net`` run as ``mode`` over dataset frames ``indices``. The net is left in the mode it was in."""
+    """What training selects its best checkpoint by (thesis §4.3: ADD(-S) + Mask AP70), over every frame:
+    ``add_s`` (share of the frames with a pose whose ADD(-S) is under 10 % of the diameter; a failed or
+    invalid pose counts as wrong), ``mask_ap70`` (mean over the views the system uses of the share of
+    frames whose mask IoU is >= 0.7: the segmentation is scored whether or not a pose came out),
+    ``kp_px`` (median voted-keypoint error, left view, the tie-breaker), ``mae_m``, ``n_failed`` of
+    ``net`` run as ``mode`` over dataset frames ``indices``. The net is left in the mode it was in."""
     was_training = net.training
     net.eval()
     try:
@@ -203,13 +206,21 @@ def validation_metrics(net, ck: dict, dataset, indices: Sequence[int], *, mode: 
         s = summarize(records)
     finally:
         net.train(was_training)
-    ap = [x for x in (getattr(s, "mask_ap70_left", None), getattr(s, "mask_ap70_right", None))
-          if x is not None and not (isinstance(x, float) and math.isnan(x))]
-    if image_views(mode) == 1:
-        ap = ap[:1]
-    add_s = 0.0 if s.add_s is None or math.isnan(s.add_s) else float(s.add_s)  # NaN: every frame failed
+    n = max(len(records), 1)
+    add_s = sum(1 for r in records if not is_failed(r) and r.add_s_m < 0.1 * r.diameter_m) / n
+    sides = ("left",) if image_views(mode) == 1 else ("left", "right")
+    ap = [float(np.mean([iou >= 0.7 for iou in ious])) for side in sides
+          if (ious := [getattr(r, f"mask_iou_{side}") for r in records if getattr(r, f"mask_iou_{side}") is not None])]
+    kp = s.kp_px_median_left
     return {"add_s": add_s, "mask_ap70": float(np.mean(ap)) if ap else 0.0,
-            "mae_m": float(s.mae_m), "n_failed": int(s.n_failed)}
+            "kp_px": float(kp) if kp is not None else float("inf"), "mae_m": float(s.mae_m), "n_failed": int(s.n_failed)}
+
+
+def validation_score(metrics: dict) -> float:
+    """ADD(-S) + Mask AP70 (thesis §4.3), plus < 1e-3 that prefers smaller keypoint errors on a tie (e.g.
+    every frame of an early model failing)."""
+    kp = metrics.get("kp_px", float("inf"))
+    return metrics["add_s"] + metrics["mask_ap70"] + (1e-3 / (1.0 + kp) if math.isfinite(kp) else 0.0)
 
 
 def _spaced(idx: list, count: int) -> list:
