@@ -20,7 +20,6 @@ from typing import Tuple
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 __all__ = ["FORMATS", "ScriptablePVNet", "ExportedNetwork", "export_network", "export_checkpoint", "load_exported",
@@ -32,43 +31,16 @@ _META_KEYS = ("keypoints_3d", "K", "baseline", "min_mask_pixels", "image_scale",
 
 
 class ScriptablePVNet(nn.Module):
-    """The layers of a ``PVNet`` (shared, not copied) behind a forward that TorchScript and the ONNX
-    exporters accept: the same arithmetic as ``PVNet.forward`` without its Python-side checks, and
-    always padding (by zero rows when the size is a multiple of the output stride), so that the
-    image size stays dynamic."""
-
-    __constants__ = ["views", "num_keypoints", "output_stride"]
+    """A ``PVNet`` (shared, not copied) whose forward returns a plain (seg, vector_field) tuple, as the
+    TorchScript and ONNX exporters want; ``PVNet.forward`` itself is the arithmetic, scripted as is."""
 
     def __init__(self, net):
         super().__init__()
-        self.views = int(net.views)
-        self.num_keypoints = int(net.num_keypoints)
-        self.output_stride = int(net.output_stride)
-        self.backbone = net.backbone
-        self.head8s, self.conv8s, self.conv4s, self.conv2s, self.convraw = (
-            net.head8s, net.conv8s, net.conv4s, net.conv2s, net.convraw)
+        self.net = net
 
     def forward(self, x: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
-        B, H, W = x.shape[0], x.shape[2], x.shape[3]
-        m = self.output_stride
-        ph = (m - H % m) % m
-        pw = (m - W % m) % m
-        xp = F.pad(x, [0, pw, 0, ph], mode="replicate")
-        x2s, x4s, x8s, x32 = self.backbone(xp)
-        top = self.head8s(x32)
-        if m == 16:
-            top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False)
-        fm = self.conv8s(torch.cat([top, x8s], 1))
-        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
-        fm = self.conv4s(torch.cat([fm, x4s], 1))
-        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
-        fm = self.conv2s(torch.cat([fm, x2s], 1))
-        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
-        out = self.convraw(torch.cat([fm, xp], 1))[:, :, :H, :W]
-        V, K = self.views, self.num_keypoints
-        seg = out[:, : 2 * V].reshape(B, V, 2, H, W)
-        vector_field = out[:, 2 * V:].reshape(B, V, K, 2, H, W)
-        return seg, vector_field
+        out = self.net(x)
+        return out.seg, out.vector_field
 
 
 class ExportedNetwork(nn.Module):

@@ -325,25 +325,30 @@ class PVNet(nn.Module):
                 raise ValueError(f"pretrained: {path}: {k} has shape {tuple(v.shape)}, expected {tuple(own[k].shape)}")
         self.backbone.load_state_dict(state)
 
+    # TorchScript compiles forward (mvpvnet.export); the config dict stays Python-only
+    __jit_unused_properties__ = ["config"]
+
     def forward(self, x: torch.Tensor) -> PVNetOutput:
-        if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3 * self.views:
-            shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-            raise ValueError(f"x: expected (B, {3 * self.views}, H, W) tensor, got {shape}")
-        B, _, H, W = x.shape
+        if not torch.jit.is_scripting():
+            if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3 * self.views:
+                shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+                raise ValueError(f"x: expected (B, {3 * self.views}, H, W) tensor, got {shape}")
+        B, H, W = x.shape[0], x.shape[2], x.shape[3]
         m = self.output_stride
-        ph, pw = (-H) % m, (-W) % m
-        # replicate, not zeros: a zero (mean-grey) band at the border is an edge the network never saw in training
-        xp = F.pad(x, (0, pw, 0, ph), mode="replicate") if (ph or pw) else x
+        ph, pw = (m - H % m) % m, (m - W % m) % m
+        # replicate, not zeros: a zero (mean-grey) band at the border is an edge the network never saw in
+        # training; padded unconditionally (by 0 rows on a multiple) so exported graphs keep a dynamic size
+        xp = F.pad(x, [0, pw, 0, ph], mode="replicate")
         x2s, x4s, x8s, x32 = self.backbone(xp)
         top = self.head8s(x32)
         if m == 16:
-            top = F.interpolate(top, scale_factor=2, mode="bilinear", align_corners=False)
+            top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False)
         fm = self.conv8s(torch.cat([top, x8s], 1))
-        fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
+        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
         fm = self.conv4s(torch.cat([fm, x4s], 1))
-        fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
+        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
         fm = self.conv2s(torch.cat([fm, x2s], 1))
-        fm = F.interpolate(fm, scale_factor=2, mode="bilinear", align_corners=False)
+        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
         out = self.convraw(torch.cat([fm, xp], 1))[:, :, :H, :W]
         V, K = self.views, self.num_keypoints
         seg = out[:, : 2 * V].reshape(B, V, 2, H, W)
