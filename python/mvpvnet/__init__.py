@@ -3,7 +3,7 @@
 The solver (``solve_pnp``, ``solve_stereo_pnp``, ``solve_multiview_pnp``, ``solve_stereo_pnp_batch``)
 imports without PyTorch; the networks, voting and ``Predictor`` load on first use.
 """
-from importlib import import_module as _import_module
+from .lazy import lazy_getattr
 
 __version__ = "0.1.0"
 
@@ -38,13 +38,7 @@ _LAZY = {
 __all__ = sorted(_LAZY) + ["__version__"]
 
 
-def __getattr__(name):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'mvpvnet' has no attribute {name!r}")
-    value = getattr(_import_module(module), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())
 
 
 def __dir__():

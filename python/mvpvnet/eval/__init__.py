@@ -7,7 +7,7 @@
 - :mod:`.run`: :func:`evaluate_checkpoint` / :func:`evaluate_indices` (needs PyTorch; loaded on first use);
 - :mod:`.outputs`: the files an evaluation run writes.
 """
-from importlib import import_module as _import_module
+from ..lazy import lazy_getattr
 
 from .errors import (add_error_m, adds_error_m, auc, keypoint_errors_m, mask_correct, mask_iou, projection_error_px,
                      rotation_error_deg, translation_error_m)
@@ -19,10 +19,10 @@ from .tables import (ReportPaths, ThesisTable, average_row, collect_results, obj
 
 # names of the modules that import PyTorch, loaded when first asked for
 _LAZY = {
-    "SampleOutcome": "run", "IndexEvaluation": "run", "EvaluationReport": "run", "evaluate_indices": "run",
-    "evaluate_checkpoint": "run", "validation_metrics": "run", "validation_score": "run", "load_checkpoint": "run", "make_predictor": "run",
-    "build_net": "run",
-    "write_outputs": "outputs", "bop_object_id": "outputs",
+    "SampleOutcome": ".run", "IndexEvaluation": ".run", "EvaluationReport": ".run", "evaluate_indices": ".run",
+    "evaluate_checkpoint": ".run", "validation_metrics": ".run", "validation_score": ".run", "load_checkpoint": ".run", "make_predictor": ".run",
+    "build_net": ".run",
+    "write_outputs": ".outputs", "bop_object_id": ".outputs",
 }
 
 __all__ = [
@@ -36,10 +36,4 @@ __all__ = [
 ] + sorted(_LAZY)
 
 
-def __getattr__(name):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'mvpvnet.eval' has no attribute {name!r}")
-    value = getattr(_import_module(f"{__name__}.{module}"), name)
-    globals()[name] = value
-    return value
+__getattr__ = lazy_getattr(__name__, _LAZY, globals())
