@@ -256,14 +256,20 @@ def project_mask(vertices: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
 
 
 # ------------------------------------------------------------------------------------------ files
-def read_rgb(path: Path):
-    """-> (H,W,3) uint8 RGB and the alpha channel (or None). Raises SampleError."""
+def _decode(path: Path, flags: int, what: str) -> np.ndarray:
+    """imread through bytes; a file that cannot be read or decoded is a SampleError naming it."""
     try:
-        img = imread(path, cv2.IMREAD_UNCHANGED)
+        img = imread(path, flags)
     except OSError as exc:
         raise SampleError(path, f"cannot read the file ({exc.strerror or exc})") from None
     if img is None:
-        raise SampleError(path, "unreadable image")
+        raise SampleError(path, f"unreadable {what}")
+    return img
+
+
+def read_rgb(path: Path):
+    """-> (H,W,3) uint8 RGB and the alpha channel (or None). Raises SampleError."""
+    img = _decode(path, cv2.IMREAD_UNCHANGED, "image")
     if img.dtype == np.uint16:
         img = (img // 257).astype(np.uint8)
     if img.dtype != np.uint8:
@@ -282,12 +288,7 @@ def read_rgb(path: Path):
 
 
 def read_mask(path: Path, shape) -> np.ndarray:
-    try:
-        m = imread(path, cv2.IMREAD_GRAYSCALE)
-    except OSError as exc:
-        raise SampleError(path, f"cannot read the file ({exc.strerror or exc})") from None
-    if m is None:
-        raise SampleError(path, "unreadable mask")
+    m = _decode(path, cv2.IMREAD_GRAYSCALE, "mask")
     if m.shape != tuple(shape):
         raise SampleError(path, f"mask is {m.shape[1]}x{m.shape[0]}, image is {shape[1]}x{shape[0]}")
     return m > (127 if m.max() > 1 else 0)  # 0/255 as shipped; 0/1 from other writers
