@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import ConfigError, load_config
-from .systems import system_name
 
 __all__ = ["DemoResult", "run_demo", "main", "DEFAULT_CONFIG"]
 
