@@ -188,12 +188,12 @@ def make_predictor(net, meta: dict, geom: InputGeometry, mode: str, *, device=No
     n_min = meta.get("min_mask_pixels")
     if n_min and "min_mask_pixels" not in kwargs:
         kwargs["min_mask_pixels"] = int(n_min)
-    pred = Predictor(net, np.asarray(meta["keypoints_3d"], np.float64), geom.K_net,
-                     geom.baseline if image_views(mode) == 2 else None, mode=mode, priors=priors, device=device,
-                     **kwargs)
+    rig = None
     if image_views(mode) == 2 and geom.layout != "horizontal":
-        pred.T_cam_ref = [np.eye(4), np.asarray(geom.T_right, np.float64)]
-    return pred
+        rig = [np.eye(4), np.asarray(geom.T_right, np.float64)]
+    return Predictor(net, np.asarray(meta["keypoints_3d"], np.float64), geom.K_net,
+                     geom.baseline if image_views(mode) == 2 else None, mode=mode, priors=priors, device=device,
+                     T_cam_ref=rig, **kwargs)
 
 
 

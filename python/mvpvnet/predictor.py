@@ -1,9 +1,10 @@
 """End-to-end pose prediction: PVNet -> single-object priors -> RANSAC voting -> multi-view PnP.
 
 Systems (docs/conventions.md): ``mode="mono"`` runs a views=1 net on the left image and solves PnP on one
-view; ``"parallel"`` runs the same views=1 net on left and right (one batched forward); ``"stereo"``
-runs a views=2 net on the stacked pair. Both stereo modes then solve the covariance-weighted
-two-view PnP with lowest-variance initialisation and view rejection.
+view; ``"parallel"`` runs the same views=1 net on left and right (one batched forward) -- or on every
+camera of a calibrated rig of V >= 2 cameras (``T_cam_ref``); ``"stereo"`` runs a views=2 net on the
+stacked pair. The multi-view modes then solve the covariance-weighted joint PnP with lowest-variance
+initialisation and view rejection (the worst view against the best of all views).
 """
 from __future__ import annotations
 
@@ -52,7 +53,8 @@ class PosePrediction:
         used view has a plausible mask and enough voting support, and whose reprojection passes the
         chi-square test against the keypoint covariances. False: R, t are NaN, or the solved pose kept
         for inspection (never an identity pose), and ``error`` says why.
-    keypoints_px: (V, K, 2) voted keypoints per view (V = 1 for mono, 2 otherwise), px.
+    keypoints_px: (V, K, 2) voted keypoints per view (V = 1 for mono, 2 for a pair, the rig's cameras in
+        the order of ``T_cam_ref`` for "parallel" with a rig), px.
     keypoint_cov_px2: (V, K, 2, 2) their covariances (Eq. 2.4 plus ``cov_floor_px2``), px^2.
     keypoint_valid: (V, K) bool, keypoints voting could place.
     masks: (V, H, W) bool object masks after the priors.
@@ -113,8 +115,13 @@ class Predictor:
         keypoints_3d: (K, 3) model keypoints, m, in the net's keypoint order.
         K: (3, 3) intrinsics of the images given to ``predict`` (shared by both rectified views), or a
             sequence of one (3, 3) per view.
-        baseline: stereo baseline, m (> 0; ignored in "mono", may be None there).
+        baseline: stereo baseline, m (> 0; ignored in "mono", may be None there, and where ``T_cam_ref``
+            is given).
         mode: "mono", "parallel" or "stereo".
+        T_cam_ref: "parallel" with any calibrated rig: a sequence of V >= 2 (4, 4) transforms camera_v <-
+            reference camera (the first, whose frame R, t are in, is normally the identity); K is then
+            (3, 3) shared or (V, 3, 3). "stereo" takes only the transform of the right camera of a
+            horizontal pair ([I, T_right]). None: the rectified pair ``[I, right of baseline]``.
         priors: True (both single-object priors), False (none), or a collection of names from
             ``PRIORS`` ("detection", "unimodal").
         device: where the network and voting run (default: the net's device).
@@ -165,6 +172,7 @@ class Predictor:
         min_inlier_ratio: float | None = None,
         max_mask_fraction: float | None = None,
         chi2_quantile: float | None = None,
+        T_cam_ref=None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -181,12 +189,18 @@ class Predictor:
         if kp3.shape[0] < 4:
             raise ValueError(f"keypoints_3d: PnP needs >= 4 keypoints, got {kp3.shape[0]}")
         self.views = image_views(mode)
+        rig = None
+        if T_cam_ref is not None:
+            rig = self._check_rig(T_cam_ref, mode)
+            self.views = len(rig)
         Ks = np.asarray(K, np.float64)
         if Ks.shape == (3, 3):
             Ks = np.stack([Ks] * self.views)
         if Ks.shape != (self.views, 3, 3) or not np.all(np.isfinite(Ks)):
             raise ValueError(f"K: expected (3, 3) or ({self.views}, 3, 3) finite intrinsics, got shape {np.shape(K)}")
-        if self.views == 2:
+        if rig is not None:
+            self.T_cam_ref = rig
+        elif self.views == 2:
             if baseline is None or not float(baseline) > 0:
                 raise ValueError(f"baseline: mode {mode!r} needs a positive baseline (m), got {baseline!r}")
             self.T_cam_ref = [np.eye(4), stereo_right_transform(float(baseline))]
@@ -227,6 +241,33 @@ class Predictor:
             raise ValueError(f"max_mask_fraction: expected in (0, 1], got {max_mask_fraction}")
         if self.chi2_quantile is not False and not 0.0 < float(self.chi2_quantile) < 1.0:
             raise ValueError(f"chi2_quantile: expected in (0, 1) or False (no test), got {chi2_quantile}")
+
+    @staticmethod
+    def _check_rig(T_cam_ref, mode: str) -> list:
+        """``T_cam_ref`` checked: a list of (4, 4) rigid transforms, as many as ``mode`` can use."""
+        try:
+            mats = [np.asarray(T, np.float64) for T in T_cam_ref]
+        except (TypeError, ValueError):
+            raise ValueError("T_cam_ref: expected a sequence of (4, 4) camera <- reference transforms") from None
+        if mode == "mono":
+            raise ValueError("T_cam_ref: mode 'mono' uses one camera; pass T_cam_ref=None")
+        if len(mats) < 2 or (mode == "stereo" and len(mats) != 2):
+            need = "2 (the stereo network sees one pair)" if mode == "stereo" else ">= 2"
+            raise ValueError(f"T_cam_ref: mode {mode!r} takes {need} transforms, got {len(mats)}")
+        for v, T in enumerate(mats):
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise ValueError(f"T_cam_ref[{v}]: expected a finite (4, 4) matrix, got shape {T.shape}")
+            R = T[:3, :3]
+            if (np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0
+                    or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9):
+                raise ValueError(f"T_cam_ref[{v}]: not a rigid transform (rotation not orthonormal with det +1, "
+                                 f"or last row not [0, 0, 0, 1])")
+        return mats
+
+    @property
+    def view_names(self) -> tuple:
+        """Names of the views in messages: left, right, then camera 2, camera 3, ..."""
+        return ("left", "right", *(f"camera {v}" for v in range(2, self.views)))[:self.views]
 
     @classmethod
     def from_checkpoint(cls, path, keypoints_3d=None, K=None, baseline=None, mode: str | None = None,
@@ -305,25 +346,39 @@ class Predictor:
             torch.cuda.synchronize(self.device)
 
     # -- prediction -----------------------------------------------------------------------------
-    def predict(self, left, right=None):
-        """Predict the pose from ``left`` (and ``right`` for "parallel" / "stereo").
+    def predict(self, left, right=None, *more):
+        """Predict the pose from ``left`` (and ``right`` for "parallel" / "stereo"; with a rig of V > 2
+        cameras the images of cameras 2 ... V-1 follow, in the order of ``T_cam_ref``).
 
         Images: numpy uint8 RGB (H, W, 3) or (B, H, W, 3), or tensors (3, H, W) / (B, 3, H, W) (uint8,
-        or float in [0, 1]), on any device. Returns a ``PosePrediction``, or a list of them for a batch.
+        or float in [0, 1]), on any device; all views of one size. Returns a ``PosePrediction``, or a
+        list of them for a batch.
         """
+        if self.mode == "mono" and right is not None:
+            raise ValueError("right: mode 'mono' uses the left image only; pass right=None")
+        if self.views >= 2 and right is None:
+            raise ValueError(f"right: mode {self.mode!r} needs the right image")
+        images = [left] if self.views == 1 else [left, right, *more]
+        if len(images) != self.views:
+            raise ValueError(f"images: this predictor's rig has {self.views} cameras, got {len(images)} images")
+        return self.predict_views(images)
+
+    def predict_views(self, images):
+        """Predict the pose from one image (batch) per camera, in the order of the rig's views (the
+        reference camera first); the form of ``predict`` for any number of cameras."""
         t_start = time.perf_counter()
-        x_left, batched = self._as_batch(left, "left")
-        if self.mode == "mono":
-            if right is not None:
-                raise ValueError("right: mode 'mono' uses the left image only; pass right=None")
-            x = x_left
-        else:
-            if right is None:
-                raise ValueError(f"right: mode {self.mode!r} needs the right image")
-            x_right, batched_r = self._as_batch(right, "right")
-            if x_right.shape != x_left.shape or batched_r != batched:
-                raise ValueError(f"right: shape {tuple(x_right.shape)} does not match left {tuple(x_left.shape)}")
-        B, _, H, W = x_left.shape
+        if isinstance(images, (np.ndarray, torch.Tensor)) or len(images) != self.views:
+            n = "an array" if isinstance(images, (np.ndarray, torch.Tensor)) else f"{len(images)} images"
+            raise ValueError(f"images: expected a sequence of {self.views} images (one per camera), got {n}")
+        names = self.view_names
+        xs, batched = [], None
+        for v, img in enumerate(images):
+            x_v, b_v = self._as_batch(img, names[v])
+            if v and (x_v.shape != xs[0].shape or b_v != batched):
+                raise ValueError(f"{names[v]}: shape {tuple(x_v.shape)} does not match left {tuple(xs[0].shape)}")
+            xs.append(x_v)
+            batched = b_v
+        B, _, H, W = xs[0].shape
         V = self.views
         self._check_image_size(H, W)
         if B == 0:
@@ -332,22 +387,18 @@ class Predictor:
         with torch.inference_mode():
             self._sync()
             t0 = time.perf_counter()
-            x_left = x_left.to(self.device)
-            if self.mode == "parallel":
-                x = torch.cat([x_left, x_right.to(self.device)], 0)
-            elif self.mode == "stereo":
-                x = torch.cat([x_left, x_right.to(self.device)], 1)
-            else:
-                x = x_left
+            xs = [x_v.to(self.device) for x_v in xs]
+            # "parallel": every camera's images in one batch (V*B, 3, H, W); "stereo": stacked channels
+            x = torch.cat(xs, 1 if self.mode == "stereo" else 0)
             if self.autocast_dtype is not None:
                 with torch.autocast(self.device.type, dtype=self.autocast_dtype):
                     out = self.net(x)
             else:
                 out = self.net(x)
             seg, vf = out.seg.float(), out.vector_field.float()
-            if self.mode == "parallel":  # (2B,1,...) -> (B,2,...)
-                seg = torch.stack([seg[:B, 0], seg[B:, 0]], 1)
-                vf = torch.stack([vf[:B, 0], vf[B:, 0]], 1)
+            if self.mode == "parallel":  # (V*B, 1, ...) -> (B, V, ...)
+                seg = seg.reshape(V, B, *seg.shape[2:]).transpose(0, 1)
+                vf = vf.reshape(V, B, *vf.shape[2:]).transpose(0, 1)
             seg = seg.reshape(B * V, 2, H, W)
             vf = vf.reshape(B * V, -1, 2, H, W)
             self._sync()
@@ -429,7 +480,7 @@ class Predictor:
 
     def _evidence_error(self, R, t, mean, cov, kvalid, masks, ratios, used) -> str | None:
         """Why the evidence does not support pose (R, t) (the Validity rule), or None when it does."""
-        names = ("left", "right") if self.views == 2 else ("left",)
+        names = self.view_names
         stat, n_obs = 0.0, 0
         for v in np.flatnonzero(used):
             area = int(masks[v].sum())
@@ -463,5 +514,5 @@ class Predictor:
         return None
 
     def __repr__(self) -> str:
-        return (f"Predictor(mode={self.mode!r}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "
+        return (f"Predictor(mode={self.mode!r}, views={self.views}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "
                 f"priors={sorted(self.priors)}, device={str(self.device)!r})")
