@@ -159,3 +159,48 @@ def test_validation_scores_every_frame_and_breaks_ties_by_keypoint_error(trained
     assert E.validation_score({**tie, "kp_px": 5.0}) > E.validation_score({**tie, "kp_px": 50.0}) > 0
     assert E.validation_score({**tie, "kp_px": float("inf")}) == 0.0
     assert E.validation_score(good) == pytest.approx(2.0, abs=1e-3)
+
+
+def test_every_camera_of_a_trinocular_rig(trained, tmp_path, monkeypatch):
+    """cameras="all": the third camera joins Parallel; metrics stay on the left camera, its mask is scored."""
+    root, res = trained
+    from mvpvnet.data.synth import generate
+    from mvpvnet.data.tod import TODDataset
+    tri = tmp_path / "tri"
+    generate(tri, objects=["mug_0"], textures=[1], poses=1, frames=2, scale=0.1, seed=3, rig="trinocular",
+             progress=False)
+    ds = TODDataset(tri, "mug_0")
+    assert len(ds[0].extra_views) == 1
+    # the real 2-step network through the 3-camera Predictor: runs, labelled, 2 frames scored
+    rep = E.evaluate_checkpoint(res.best_checkpoint, tri, textures=[1], modes=["parallel"], out_dir=tmp_path / "r",
+                                overlays=0, progress=False, cameras="all")
+    assert rep.labels["parallel"].endswith("(3 cameras)")
+    a = rep.summaries["parallel"]["average"]
+    assert a["n"] == 2
+    with pytest.raises(ValueError, match="cameras"):
+        E.evaluate_indices(None, {}, ds, [0], mode="mono", cameras="all")
+
+    class Oracle3(_Oracle):
+        def predict(self, left, right=None, *more):
+            assert len(more) == 1 and more[0].shape == left.shape
+            s = self.truth[left.tobytes()]
+            masks = np.stack([s.mask_left, s.mask_right, s.extra_views[0].mask])
+            kp = np.stack([s.keypoints_left, s.keypoints_right, s.extra_views[0].keypoints])
+            return SimpleNamespace(R=s.R, t=s.t, valid=True, keypoints_px=kp, masks=masks)
+
+    seen = []
+
+    def fake(net, ck, K, mode, priors, device, T_cam_ref=None):
+        seen.append((np.shape(K), len(T_cam_ref)))
+        return Oracle3(ds, 3)
+
+    monkeypatch.setattr(E, "make_predictor", fake)
+    rep = E.evaluate_checkpoint(res.best_checkpoint, tri, textures=[1], modes=["parallel"], out_dir=tmp_path / "o",
+                                overlays=0, progress=False, dataset=ds, cameras="all")
+    assert seen and seen[0] == ((3, 3, 3), 3)
+    np.testing.assert_allclose(seen and ds.rig_cameras(0)[0].T_cam_left[1, 3], 0.08)
+    a = rep.summaries["parallel"]["average"]
+    assert a["mae_m"] == pytest.approx(0.0, abs=1e-9) and a["mask_ap70_left"] == 1.0
+    assert tuple(a["mask_ap70_extra"]) == (1.0,)
+    rows = list(csv.DictReader(open(tmp_path / "o" / "per_sample.csv")))
+    assert rows and all(float(r["mask_iou_extra"]) == 1.0 for r in rows)

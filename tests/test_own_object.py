@@ -105,13 +105,41 @@ def test_trinocular_rig_adds_a_view_and_keeps_the_pair(ring_set, meshes):
     np.testing.assert_allclose([[k.u, k.v] for k in lab_T.keypoints],
                                project(transform(kp, b.R, b.t) + [0, 0.08, 0], K), atol=1e-3)
     assert all(kt.v > kl.v for kt, kl in zip(lab_T.keypoints, lab_L.keypoints))
-    # the TOD reader sees only the pair
+    # the TOD reader reads the pair as always, and the third camera from rig.json
     ds = TODDataset(ring_set, "ring")
     assert len(ds) == 2 and not ds.symmetric and ds.keypoints_3d.shape == (9, 3)
     s = ds[1]
     np.testing.assert_allclose(s.R, b.R, atol=1e-4)
     np.testing.assert_allclose(s.t, b.t, atol=1e-5)
     assert _inside(s.mask_left, s.keypoints_left[:8]).all() and _inside(s.mask_right, s.keypoints_right[:8]).all()
+    assert [c.name for c in ds.rig_cameras(1)] == ["T"] and len(s.extra_views) == 1
+    top = s.extra_views[0]
+    np.testing.assert_array_equal(top.image, b.extra[0].image)
+    np.testing.assert_array_equal(top.mask, b.extra[0].mask)
+    np.testing.assert_allclose(top.T_cam_left, T)
+    # its keypoints: the network's keypoints projected into the third camera, on its mask
+    np.testing.assert_allclose(top.keypoints, project(transform(ds.keypoints_3d, b.R, b.t) + [0, 0.08, 0], K),
+                               atol=1e-3)
+    assert _inside(top.mask, top.keypoints[:8]).all()
+
+
+def test_a_broken_rig_json_names_the_file_and_field(ring_set, tmp_path):
+    import shutil
+    from mvpvnet.data.tod import SampleError
+    root = tmp_path / "copy"
+    shutil.copytree(ring_set, root)
+    rig_path = root / "ring" / "texture_0_pose_0" / "rig.json"
+    rig = json.loads(rig_path.read_text())
+    rig["views"]["T"]["K"] = [[1, 0], [0, 1]]
+    rig_path.write_text(json.dumps(rig))
+    ds = TODDataset(root, "ring")
+    with pytest.raises(ValueError, match=r"rig.json: views.T.K: expected a finite 3x3"):
+        ds.rig_cameras(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(SampleError, match="views.T.K"):
+            ds.load(0)
+    assert any("rig.json" in p for p, _ in ds.skipped)
 
 
 def test_axis_symmetric_opaque_capsule_in_mm(meshes, tmp_path):

@@ -47,6 +47,7 @@ from .tod_labels import (
     read_rgb,
     read_tod_model,
 )
+from .tod_rig import load_camera_views, read_rig_json
 from .tod_proto import LabelError, parse_data_params, parse_key_targets
 
 __all__ = [
@@ -99,7 +100,9 @@ class StereoSample:
     (the network's keypoints); keypoints_left / _right (K,2) px their projections;
     labelled_keypoints_cam (M,3) m TOD's keypoints in the left camera (NaN = unlabelled); texture,
     pose (sequence index P of texture_T_pose_P), frame (NNNNNN); path: the left image. Depth maps
-    (H,W float32, m) only when loaded with ``depth=True`` and present on disk, else None."""
+    (H,W float32, m) only when loaded with ``depth=True`` and present on disk, else None. extra_views:
+    the frame in the sequence's cameras beyond the pair (``rig.json``, :mod:`mvpvnet.data.tod_rig`), as
+    ``CameraView`` tuples; () for TOD's own pairs."""
     left: np.ndarray
     right: np.ndarray
     mask_left: np.ndarray
@@ -119,6 +122,7 @@ class StereoSample:
     path: str
     depth_transparent: np.ndarray | None = None
     depth_opaque: np.ndarray | None = None
+    extra_views: tuple = ()
 
 
 def _find_model(root: Path, object_name: str) -> Path:
@@ -200,6 +204,7 @@ class TODDataset:
         self.entries: list[tuple[int, int, int, Path]] = []
         self._labels: list[FrameLabel] = []
         self._warned_fallback = False
+        self._rigs: dict = {}
         want = None if textures is None else {int(t) for t in textures}
         self._scan(want)
         self.textures = sorted({e[0] for e in self.entries})
@@ -282,6 +287,15 @@ class TODDataset:
     def __len__(self) -> int:
         return len(self.entries)
 
+    def rig_cameras(self, index: int) -> tuple:
+        """The cameras beyond the pair of entry ``index``'s sequence (``rig.json``; () without one), as
+        ``RigCamera`` tuples. ValueError names the file and field of a malformed ``rig.json``."""
+        folder = self.entries[self._index(index)][3]
+        if folder not in self._rigs:
+            path = folder / "rig.json"
+            self._rigs[folder] = read_rig_json(path) if path.is_file() else ()
+        return self._rigs[folder]
+
     def label(self, index: int) -> FrameLabel:
         """The parsed label and ground-truth pose of entry ``index`` (no image is read)."""
         return self._labels[self._index(index)]
@@ -351,6 +365,11 @@ class TODDataset:
                 d_o = read_depth_exr(f"{stem}_Do.exr")
 
         kp3 = self.keypoints_3d
+        try:
+            cameras = self.rig_cameras(i)
+        except ValueError as exc:
+            raise SampleError(folder / "rig.json", str(exc).split(": ", 1)[-1]) from None
+        extra = load_camera_views(folder, frame, cameras, left.shape, self.model.vertices, lab.R, lab.t, kp3)
         cam_kp = transform(kp3, lab.R, lab.t)
         return StereoSample(
             left=left, right=right, mask_left=mask_left, mask_right=mask_right,
@@ -360,7 +379,7 @@ class TODDataset:
             keypoints_right=project(cam_kp + T_right[:3, 3], lab.K),
             labelled_keypoints_cam=lab.labelled_keypoints_cam.copy(),
             object_name=self.object_name, texture=tex, pose=pose, frame=frame, path=str(left_path),
-            depth_transparent=d_t, depth_opaque=d_o,
+            depth_transparent=d_t, depth_opaque=d_o, extra_views=extra,
         )
 
     def __repr__(self) -> str:

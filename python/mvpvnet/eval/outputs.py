@@ -73,7 +73,7 @@ def _write_per_sample(report, path: Path) -> Path:
         w = csv.writer(f)
         w.writerow(["system", "texture", "pose", "frame", "detected", "failed", "p2d_px", "mae_m", "add_s_m",
                     "rotation_deg", "translation_m", "model_add_s_m", "labelled_mae_m", "mask_iou_left",
-                    "mask_iou_right", "time_ms", "kp_px_median_left", "kp_px_median_right"])
+                    "mask_iou_right", "time_ms", "kp_px_median_left", "kp_px_median_right", "mask_iou_extra"])
         for m, ss in report.samples.items():
             for s in ss:
                 r = s.record
@@ -83,7 +83,8 @@ def _write_per_sample(report, path: Path) -> Path:
                 w.writerow([m, s.texture, s.pose, s.frame, int(r.detected), int(is_failed(r)),
                             *(_fmt(x) for x in (r.p2d_px, r.mae_m, r.add_s_m, r.rotation_deg, r.translation_m,
                                                 r.model_add_s_m, lab, r.mask_iou_left, r.mask_iou_right, s.time_ms,
-                                                *kp_px))])
+                                                *kp_px)),
+                            "" if r.mask_iou_extra is None else " ".join(f"{v:.6g}" for v in r.mask_iou_extra)])
     return path
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -33,7 +33,8 @@ import torch
 
 from .. import checkpoint as ckpt
 from ..checkpoint import ImageRescale
-from ..geometry import project
+from ..geometry import project, stereo_right_transform
+from .errors import mask_iou
 from ..systems import SYSTEM_LABELS, image_views, network_variant, require_system, system_label, systems_for
 from .scoring import evaluate_pose, is_failed, summarize, summary_values
 from .tables import average_row
@@ -96,11 +97,15 @@ def build_net(ck: dict, device, source="checkpoint"):
     return ckpt.build_net(ck, device, source=source)
 
 
-def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device):
-    """Predictor of ``net`` as system ``mode`` for images of intrinsics ``K_scaled`` (the checkpoint's
-    keypoints, baseline and detection-prior N_min)."""
+CAMERAS = ("pair", "all")  # evaluate_*(cameras=...): the rectified pair, or every camera of the rig
+
+
+def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device, T_cam_ref=None):
+    """Predictor of ``net`` as system ``mode`` for images of intrinsics ``K_scaled`` ((3, 3), or one per
+    camera) (the checkpoint's keypoints, baseline and detection-prior N_min); ``T_cam_ref``: a rig's
+    camera <- left transforms ("parallel" on more than the pair)."""
     from ..predictor import Predictor
-    kwargs = dict(mode=mode, priors=priors, device=device)
+    kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref)
     n_min = ckpt.min_mask_pixels(ck)
     if n_min is not None:
         kwargs["min_mask_pixels"] = n_min
@@ -109,17 +114,24 @@ def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool,
 
 def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
                      image_scale: float | None = None, device=None, progress: bool = True,
-                     keep_predictions: Sequence[int] = (), desc: str | None = None) -> IndexEvaluation:
+                     keep_predictions: Sequence[int] = (), desc: str | None = None,
+                     cameras: str = "pair") -> IndexEvaluation:
     """Run ``net`` (weights of checkpoint dict ``ck``) as system ``mode`` over dataset frames ``indices``.
 
     Images are resized by ``image_scale`` (default: the checkpoint's) before the network; metrics use the
     stored image's intrinsics, so P2D is in the dataset's pixels whatever the network's resolution.
     ``keep_predictions``: dataset indices whose masks and keypoints are kept in the outcomes (overlays).
-    Damaged frames (SampleError) are skipped and counted.
+    ``cameras="all"`` (mode "parallel"): every camera of the frame's rig (``StereoSample.extra_views``)
+    joins the solve; the pose metrics stay on the left camera, and the masks of the cameras beyond the
+    pair are scored into ``PoseRecord.mask_iou_extra``. Damaged frames (SampleError) are skipped and counted.
     """
     from tqdm.auto import tqdm
     from ..data.tod import SampleError
     require_system(mode, "mode")
+    if cameras not in CAMERAS:
+        raise ValueError(f"cameras: expected one of {CAMERAS}, got {cameras!r}")
+    if cameras == "all" and mode != "parallel":
+        raise ValueError(f"cameras: 'all' needs mode 'parallel' (one network per camera), got mode {mode!r}")
     if device is None:
         device = next(net.parameters()).device
     scale = ckpt.image_scale(ck, image_scale)
@@ -144,15 +156,21 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             K = np.asarray(s.K, np.float64)
             rescale = ImageRescale.of(s.left.shape, scale)
             Ks = rescale.intrinsics(K)
-            key = Ks.tobytes() + np.float64(s.baseline).tobytes()
+            extra = tuple(s.extra_views) if cameras == "all" else ()
+            rig = None
+            if extra:
+                rig = [np.eye(4), stereo_right_transform(float(s.baseline))] + [np.asarray(c.T_cam_left) for c in extra]
+                Ks = np.stack([Ks, Ks] + [rescale.intrinsics(np.asarray(c.K, np.float64)) for c in extra])
+            key = Ks.tobytes() + np.float64(s.baseline).tobytes() + b"".join(T.tobytes() for T in rig or ())
             if key not in predictors:
                 ck_view = dict(ck, baseline=float(s.baseline))
-                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device)
+                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device, **({'T_cam_ref': rig} if rig else {}))
             pred = predictors[key]
-            left = rescale.image(s.left)
-            right = rescale.image(s.right) if image_views(mode) == 2 else None
+            images = [rescale.image(s.left)]
+            if image_views(mode) == 2:
+                images += [rescale.image(s.right)] + [rescale.image(c.image) for c in extra]
             t0 = time.perf_counter()
-            p = pred.predict(left, right) if right is not None else pred.predict(left)
+            p = pred.predict(*images)
             ms = (time.perf_counter() - t0) * 1e3
             ok = bool(p.valid) and p.R is not None and np.all(np.isfinite(p.R)) and np.all(np.isfinite(p.t))
             R_est, t_est = (np.asarray(p.R, np.float64), np.asarray(p.t, np.float64).reshape(3)) if ok else (None, None)
@@ -177,6 +195,9 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                 labelled_permutations=perms, model_points=model_points,
                 mask_pred_left=m_left, mask_gt_left=s.mask_left if m_left is not None else None,
                 mask_pred_right=m_right, mask_gt_right=s.mask_right if m_right is not None else None)
+            if extra and masks is not None:
+                rec = replace(rec, mask_iou_extra=tuple(mask_iou(rescale.stored_mask(masks[2 + c]), cam.mask)
+                                                        for c, cam in enumerate(extra)))
             records.append(rec)
             kp = None
             if i in keep and p.keypoints_px is not None:
@@ -232,14 +253,18 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
                         textures: Sequence[int] | None = None, modes: Sequence[str] | None = None,
                         out_dir: str | Path | None = None, priors: bool = True, max_samples: int | None = None,
                         overlays: int = 4, device=None, model_path=None, progress: bool = True,
-                        dataset=None) -> EvaluationReport:
+                        dataset=None, cameras: str = "pair") -> EvaluationReport:
     """Evaluate ``checkpoint`` on ``textures`` (default: the checkpoint's held-out texture) of
     ``object_name`` (default: the checkpoint's) under ``data_root`` (default: the training root).
 
     modes: systems to run (default: all the network supports: mono+parallel for a mono net, stereo for
-    a stereo net). max_samples: cap per texture (evenly spaced frames). Returns the numbers and writes
-    the files listed in the module docstring into ``out_dir`` (default ``<checkpoint dir>/eval``).
+    a stereo net). max_samples: cap per texture (evenly spaced frames). cameras: "pair", or "all" to run
+    "parallel" on every camera of the data's rig (``rig.json``; its label then says how many cameras).
+    Returns the numbers and writes the files listed in the module docstring into ``out_dir`` (default
+    ``<checkpoint dir>/eval``).
     """
+    if cameras not in CAMERAS:
+        raise ValueError(f"cameras: expected one of {CAMERAS}, got {cameras!r}")
     ck = load_checkpoint(checkpoint)
     cfg = ck.get("config", {})
     object_name = object_name or ck.get("object_name") or cfg.get("data", {}).get("object")
@@ -286,13 +311,18 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     skipped = 0
     variant = network_variant(ck["model_config"])
     labels = {m: system_label(m, ck["model_config"].get("backbone", "resnet18")) + variant for m in modes}
+    if cameras == "all" and "parallel" in modes:
+        first = next((per_tex_idx[t][0] for t in textures if per_tex_idx[t]), None)
+        n_cams = 2 + (len(dataset.rig_cameras(first)) if first is not None else 0)
+        if n_cams > 2:
+            labels["parallel"] += f" ({n_cams} cameras)"
     for mode in modes:
         per_texture = {}
         samples[mode] = []
         for t in textures:
             res = evaluate_indices(net, ck, dataset, per_tex_idx[t], mode=mode, priors=priors, device=device,
                                    progress=progress, keep_predictions=overlay_idx,
-                                   desc=f"{labels[mode]} T{t}")
+                                   desc=f"{labels[mode]} T{t}", cameras=cameras if mode == "parallel" else "pair")
             per_texture[t] = summary_objs[(object_name, labels[mode], t)] = summarize(res.records)
             samples[mode] += res.samples
             skipped += res.skipped

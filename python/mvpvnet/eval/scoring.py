@@ -55,6 +55,7 @@ class PoseRecord:
     (NaN where unlabelled). mask_iou_*: IoU of predicted and true masks (None when not given).
     keypoint_px_*: (K,) image distance of each voted keypoint from the true projection, px of the
     dataset's image (NaN where voting placed none; None when not given) -- the voting stage's own error.
+    mask_iou_extra: IoU per camera beyond the pair (a rig's third camera on), None when not evaluated.
     """
     detected: bool
     p2d_px: float
@@ -70,6 +71,7 @@ class PoseRecord:
     mask_iou_right: float | None = None
     keypoint_px_left: np.ndarray | None = None
     keypoint_px_right: np.ndarray | None = None
+    mask_iou_extra: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -84,7 +86,7 @@ class Summary:
     per-image share of keypoints < 2 cm averaged over images, AUC over all keypoint errors.
     kp_px_median_* / kp_px_p90_*: median and 90th percentile of the voted keypoints' pixel errors per view,
     pooled over every sample, failed ones included (a stage diagnostic; a keypoint voting could not place
-    counts as infinitely far).
+    counts as infinitely far). mask_ap70_extra: the same per camera beyond the pair (None without them).
     """
     n: int
     n_failed: int
@@ -104,6 +106,7 @@ class Summary:
     kp_px_p90_left: float | None = None
     kp_px_median_right: float | None = None
     kp_px_p90_right: float | None = None
+    mask_ap70_extra: tuple | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -262,6 +265,9 @@ def summarize(records: Iterable[PoseRecord], *, failure_mae_m: float = FAILURE_M
     iou_r = optional(lambda r: r.mask_iou_right)
     out["mask_ap70_left"] = None if iou_l is None else _share([v >= mask_min_iou for v in iou_l])
     out["mask_ap70_right"] = None if iou_r is None else _share([v >= mask_min_iou for v in iou_r])
+    extra = optional(lambda r: r.mask_iou_extra)
+    if extra is not None and len({len(e) for e in extra}) == 1:
+        out["mask_ap70_extra"] = tuple(_share([e[c] >= mask_min_iou for e in extra]) for c in range(len(extra[0])))
     model = optional(lambda r: r.model_add_s_m)
     out["model_add_s"] = None if model is None else _share(
         [v < add_fraction * r.diameter_m for v, r in zip(model, kept)])

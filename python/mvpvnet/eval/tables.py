@@ -90,6 +90,8 @@ def average_row(by_texture: Mapping[int, Summary]) -> dict:
         vals = [r[key] for r in rows if r[key] is not None]
         if key in ("n", "n_failed"):
             out[key] = int(sum(vals))
+        elif vals and isinstance(vals[0], (tuple, list)):  # per-camera numbers: mean per camera
+            out[key] = [float(v) for v in np.mean(vals, axis=0)] if len({len(v) for v in vals}) == 1 else None
         else:
             out[key] = float(np.mean(vals)) if vals else None
     return out
