@@ -144,14 +144,20 @@ def _texture(texture_id: int, seed: int, size: int) -> np.ndarray:
             grout[..., None] * 0.3
     elif texture_id == 8:  # photo-like blobs of colour with some hard edges
         img = np.zeros((size, size, 3), np.float32) + _palette(rng, 1)[0]
-        gy, gx = np.mgrid[0:size, 0:size].astype(np.float32)
         for _ in range(60):
             cx_, cy_ = rng.random(2) * size
             r = rng.uniform(0.02, 0.15) * size
-            col = _palette(rng, 1)[0]
-            d2 = ((gx - cx_) ** 2 + (gy - cy_) ** 2) / r ** 2
-            a = np.exp(-d2) if rng.random() < 0.6 else (d2 < 1).astype(np.float32)
-            img = img * (1 - a[..., None]) + col * a[..., None]
+            col = _palette(rng, 1)[0].astype(np.float32)
+            soft = rng.random() < 0.6
+            # only the blob's box: beyond 3.5 radii a soft blob's weight is < 5e-6
+            reach = 3.5 * r if soft else r + 1
+            y0, y1 = max(0, int(cy_ - reach)), min(size, int(cy_ + reach) + 1)
+            x0, x1 = max(0, int(cx_ - reach)), min(size, int(cx_ + reach) + 1)
+            gy, gx = np.ogrid[y0:y1, x0:x1]
+            d2 = ((gx.astype(np.float32) - cx_) ** 2 + (gy.astype(np.float32) - cy_) ** 2) / np.float32(r * r)
+            a = (np.exp(-d2) if soft else (d2 < 1).astype(np.float32))[..., None]
+            box = img[y0:y1, x0:x1]
+            box += a * (col - box)
         img = cv2.GaussianBlur(img, (0, 0), 2.0)
     elif texture_id == 9:  # plain
         c = _palette(rng, 1, (0.0, 0.5), (0.3, 0.9))[0]
