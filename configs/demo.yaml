@@ -15,6 +15,7 @@ model:
   num_keypoints: 9
   width: 0.25           # the CPU-sized variant: ~1/16 of the thesis network's arithmetic
   output_stride: 16
+  head_stride: 2        # the decoder's last 3x3 convolution at 1/2 resolution: half the cost of a training step
   pretrained: null      # ImageNet weights exist for the full-width network only (and need a download)
 data:
   root: data/demo

@@ -15,7 +15,7 @@ KP3 = np.random.default_rng(0).uniform(-0.03, 0.03, (9, 3))
 
 def _checkpoint(path, views):
     torch.manual_seed(views)
-    net = PVNet(num_keypoints=9, views=views, width=0.125, output_stride=16).eval()
+    net = PVNet(num_keypoints=9, views=views, width=0.125, output_stride=16, head_stride=views).eval()  # both heads
     with torch.no_grad():  # non-trivial batch-norm statistics
         for m in net.modules():
             if isinstance(m, torch.nn.BatchNorm2d):

@@ -161,3 +161,29 @@ def test_cpu_variant_width_and_output_stride():
         PVNet(output_stride=32)
     with pytest.raises(ValueError, match="width"):
         PVNet(width=0)
+
+
+def test_head_stride_2_runs_the_last_convolution_at_half_resolution():
+    torch.manual_seed(0)
+    net = PVNet(num_keypoints=3, views=1, width=0.25, output_stride=16, head_stride=2).eval()
+    assert net.config["head_stride"] == 2 and PVNet(**net.config).head_stride == 2
+    assert "head_stride" not in PVNet(3).config  # the thesis network's config is unchanged
+    full = PVNet(num_keypoints=3, views=1, width=0.25, output_stride=16).eval()
+    assert count_parameters(full) == count_parameters(net)  # the same layers, run at another resolution
+    full.load_state_dict(net.state_dict())
+    x = torch.randn(2, 3, 37, 51)
+    with torch.no_grad():
+        out = net(x)
+        # the reference: the decoder up to conv2s as the thesis head runs it, then convraw at 1/2 by hand
+        xp = torch.nn.functional.pad(x, [0, 13, 0, 11], mode="replicate")
+        x2s, x4s, x8s, x32 = full.backbone(xp)
+        up = lambda t: torch.nn.functional.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)  # noqa: E731
+        fm = full.conv8s(torch.cat([up(full.head8s(x32)), x8s], 1))
+        fm = full.conv4s(torch.cat([up(fm), x4s], 1))
+        fm = full.conv2s(torch.cat([up(fm), x2s], 1))
+        ref = up(full.convraw(torch.cat([fm, torch.nn.functional.avg_pool2d(xp, 2)], 1)))[:, :, :37, :51]
+    assert out.seg.shape == (2, 1, 2, 37, 51) and out.vector_field.shape == (2, 1, 3, 2, 37, 51)
+    torch.testing.assert_close(out.seg.reshape(2, 2, 37, 51), ref[:, :2], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(out.vector_field.reshape(2, 6, 37, 51), ref[:, 2:], atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="head_stride"):
+        PVNet(head_stride=4)

@@ -258,7 +258,7 @@ def training_checkpoint(*, net, keypoints_3d, K, baseline: float, min_mask: int 
     """The checkpoint dict of a training run at (epoch, batch_in_epoch); the RNG states are taken now."""
     return {
         "model_config": dict(net.config),
-        "model_state": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+        "model_state": {k: v.detach().cpu().contiguous().clone() for k, v in net.state_dict().items()},
         "keypoints_3d": np.asarray(keypoints_3d, np.float64),
         "K": np.asarray(K, np.float64),
         "baseline": float(baseline),

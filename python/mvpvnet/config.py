@@ -42,6 +42,8 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
                                              "torchvision-layout ResNet state_dict, or null (from scratch)"),
     "model.width": (_NUM, 1.0, "channel multiplier (1 = the thesis network; < 1 = the CPU-sized variant)"),
     "model.output_stride": ((int,), 8, "8 (the thesis network) | 16 (the CPU-sized variant)"),
+    "model.head_stride": ((int,), 1, "1 (the thesis network: the last 3x3 convolution at full resolution) | 2 "
+                                     "(the CPU-sized variant: at 1/2, outputs upsampled)"),
     # data
     "data.root": ((str,), "data/demo", "dataset root in the TOD layout"),
     "data.object": ((str,), "mug_0", "object name (folder under data.root)"),
@@ -70,6 +72,8 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
                                           "decay over train.max_steps, per optimiser step)"),
     "train.warmup_fraction": (_NUM, 0.15, "onecycle: share of the steps spent warming up"),
     "train.grad_clip": (_NUM + (_NONE,), None, "max gradient norm (null = no clipping)"),
+    "train.channels_last": ((bool,), True, "channels-last memory layout for the network (faster convolutions on "
+                                           "CPU and CUDA; the same arithmetic)"),
     "train.precision": ((str,), "auto", "auto (bf16 on capable CPUs, fp16 AMP on CUDA) | fp32 | bf16 | fp16"),
     "train.device": ((str,), "auto", "auto | cpu | cuda | cuda:N"),
     "train.val_every": ((int,), 5, "validate every N epochs (and after the last)"),
@@ -114,6 +118,7 @@ _CHOICES = {
     "train.precision": ("auto", "fp32", "bf16", "fp16"),
     "train.lr_schedule": ("step", "onecycle"),
     "model.output_stride": (8, 16),
+    "model.head_stride": (1, 2),
     "data.keypoints": ("fps9", "tod"),
 }
 

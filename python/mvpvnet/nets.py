@@ -240,13 +240,16 @@ class PVNet(nn.Module):
             for the CPU-sized variant, which then trains from scratch).
         output_stride: 8 (the thesis network: layer3/layer4 dilated) or 16 (layer3 strided: the CPU-sized
             variant; the decoder upsamples once more).
+        head_stride: 1 (the thesis network: the decoder's last 3x3 convolution at full resolution) or 2
+            (that convolution at 1/2 resolution and its outputs upsampled: the CPU-sized variant's
+            lighter head, about half of the arithmetic of a small training crop).
 
     ``forward(x)``: x float32 (B, 3*views, H, W) ImageNet-normalised RGB, any H, W (padded to a multiple of
     the output stride and cropped back). Returns ``PVNetOutput(seg (B,V,2,H,W), vector_field (B,V,K,2,H,W))``.
     """
 
     def __init__(self, num_keypoints: int = 9, backbone: str = "resnet18", views: int = 1, pretrained=None,
-                 width: float = 1.0, output_stride: int = 8):
+                 width: float = 1.0, output_stride: int = 8, head_stride: int = 1):
         super().__init__()
         if not isinstance(num_keypoints, int) or num_keypoints < 1:
             raise ValueError(f"num_keypoints: expected a positive int, got {num_keypoints!r}")
@@ -261,6 +264,9 @@ class PVNet(nn.Module):
         self.backbone_name = backbone
         self.width = float(width)
         self.output_stride = int(output_stride)
+        if head_stride not in (1, 2):
+            raise ValueError(f"head_stride: expected 1 or 2, got {head_stride!r}")
+        self.head_stride = int(head_stride)
         cin = 3 * views
         self.backbone = ResNetBackbone(_BACKBONE_LAYERS[backbone], in_channels=cin, width=self.width,
                                        output_stride=self.output_stride)
@@ -288,6 +294,8 @@ class PVNet(nn.Module):
             cfg["width"] = self.width
         if self.output_stride != 8:
             cfg["output_stride"] = self.output_stride
+        if self.head_stride != 1:
+            cfg["head_stride"] = self.head_stride
         return cfg
 
     def load_backbone(self, path) -> None:
@@ -348,8 +356,15 @@ class PVNet(nn.Module):
         fm = self.conv4s(torch.cat([fm, x4s], 1))
         fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
         fm = self.conv2s(torch.cat([fm, x2s], 1))
-        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
-        out = self.convraw(torch.cat([fm, xp], 1))[:, :, :H, :W]
+        if self.head_stride == 1:
+            fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
+            out = self.convraw(torch.cat([fm, xp], 1))
+        else:
+            # the full-resolution 3x3 convolution is over half of a CPU training step: run it at 1/2 and
+            # upsample its 2 + 2K outputs instead of its 32 input channels
+            out = self.convraw(torch.cat([fm, F.avg_pool2d(xp, 2)], 1))
+            out = F.interpolate(out, scale_factor=2.0, mode="bilinear", align_corners=False)
+        out = out[:, :, :H, :W]
         V, K = self.views, self.num_keypoints
         seg = out[:, : 2 * V].reshape(B, V, 2, H, W)
         vector_field = out[:, 2 * V :].reshape(B, V, K, 2, H, W)

@@ -70,7 +70,8 @@ def network_variant(model_config: dict | None) -> str:
     """Suffix naming a network that is not the thesis's: ``"/cpu"`` for the CPU-sized variant (width < 1 or
     output stride 16), ``""`` otherwise. Every table names the variant, e.g. ``Pr-18/cpu``."""
     cfg = model_config or {}
-    return "/cpu" if float(cfg.get("width", 1.0)) != 1.0 or int(cfg.get("output_stride", 8)) != 8 else ""
+    return "/cpu" if (float(cfg.get("width", 1.0)) != 1.0 or int(cfg.get("output_stride", 8)) != 8
+                      or int(cfg.get("head_stride", 1)) != 1) else ""
 
 
 def system_name(mode: str, backbone: str = "resnet18") -> str:

@@ -146,8 +146,11 @@ class Trainer:
         torch.manual_seed(cfg["seed"])
         views = network_views(cfg["system"])
         net = PVNet(num_keypoints=m["num_keypoints"], backbone=m["backbone"], views=views, pretrained=m["pretrained"],
-                    width=m["width"], output_stride=m["output_stride"])
+                    width=m["width"], output_stride=m["output_stride"],
+                    head_stride=m["head_stride"])
         net.to(self.device)
+        if cfg["train"]["channels_last"]:
+            net.to(memory_format=torch.channels_last)
         t = cfg["train"]
         params = net.parameters()
         if t["optimizer"] in ("adam", "adamw"):
@@ -266,6 +269,8 @@ class Trainer:
         stop = False
         for batch in bar:
             image = batch["image"].to(self.device, non_blocking=True)
+            if t["channels_last"]:
+                image = image.contiguous(memory_format=torch.channels_last)
             mask = batch["mask"].to(self.device, non_blocking=True)
             kp = batch["keypoints"].to(self.device, non_blocking=True)
             mm = int(batch["mask_pixels"].min())
