@@ -6,8 +6,11 @@
 The networks are untrained (speed does not depend on the weights), so the priors, voting and PnP stages
 run on the ideal outputs of a synthetic object (a disc covering ~7% of the image, 9 keypoints, one
 outside the image) while the real network runs in front of them: every stage does its real work.
-bf16 autocast is used on CPUs that support it (AVX512-BF16 / AMX) and on CUDA. Each figure is the best of
-the repeats: on a shared machine the least disturbed run is the closest to the code's own cost.
+Each system runs twice in the same run, back to back: "eager" (the network as trained, fp32) and
+"fused" (``Predictor(optimize=True)``, the default: batch norms folded into the convolutions,
+channels-last, fp32), and on CPUs with AVX512-BF16 / AMX (and on CUDA) a third time with bf16 autocast.
+Each figure is the best of the repeats: on a shared machine the least disturbed run is the closest to
+the code's own cost. The goals column gives the per-pair targets (2 CPU cores, fp32).
 """
 from __future__ import annotations
 
@@ -18,6 +21,10 @@ import time
 import numpy as np
 import torch
 
+sys.path.insert(0, __import__("os").path.dirname(__import__("os").path.abspath(__file__)))
+from machine import machine_line  # noqa: E402
+
+from mvpvnet.fuse import inference_copy
 from mvpvnet.geometry import project
 from mvpvnet.losses import vector_field_target
 from mvpvnet.nets import PVNet, PVNetOutput, count_parameters
@@ -27,6 +34,8 @@ from mvpvnet.voting import ransac_voting, ransac_voting_naive
 SYSTEMS = [("Mono-18", "mono", "resnet18", 1), ("Parallel-18", "parallel", "resnet18", 1),
            ("Stereo-18", "stereo", "resnet18", 2), ("Stereo-34", "stereo", "resnet34", 2)]
 BASELINE = 0.06
+# per-pair goals on 2 CPU cores in fp32 (mvpvnet-eval's per-frame cost at 640x360 and Parallel's rate at 320x180)
+GOALS = {("parallel", 320): ">= 8 pairs/s", ("parallel", 640): "<= 700 ms", ("mono", 640): "<= 350 ms"}
 
 
 def _cpu_bf16() -> bool:
@@ -40,13 +49,14 @@ def _cpu_bf16() -> bool:
 class _RealNetIdealOutputs(torch.nn.Module):
     """Runs the real network (for its cost), then returns ideal outputs of the synthetic object."""
 
-    def __init__(self, net, outputs):
+    def __init__(self, net, outputs, channels_last=False):
         super().__init__()
         self.net, self.outputs = net, outputs  # outputs[view] = (seg (2,H,W), field (K,2,H,W))
         self.views, self.num_keypoints, self.backbone_name = net.views, net.num_keypoints, net.backbone_name
+        self.channels_last = channels_last
 
     def forward(self, x):
-        out = self.net(x)
+        out = self.net(x.contiguous(memory_format=torch.channels_last) if self.channels_last else x)
         B = x.shape[0]
         dev = out.seg.device
         if self.views == 2:
@@ -99,7 +109,8 @@ def run(device: str = "cpu", threads: int = 2, quick: bool = False):
     sizes = [(180, 320), (360, 640)] + ([(720, 1280)] if dev.type == "cuda" else [])
     repeats = 3 if quick else 7
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"{platform.processor() or 'CPU'}, {threads} threads"
-    print(f"# mvpvnet inference, {name}, torch {torch.__version__}, autocast {'bf16' if bf16 else 'off (fp32)'}\n")
+    print(f"# mvpvnet inference, {name}, torch {torch.__version__}, bf16 rows {'yes' if bf16 else 'no (fp32 only)'}")
+    print(f"# machine: {machine_line(threads) if dev.type == 'cpu' else name}\n")
 
     print("| system | params | backbone | input |")
     print("| --- | ---: | --- | --- |")
@@ -108,29 +119,35 @@ def run(device: str = "cpu", threads: int = 2, quick: bool = False):
         print(f"| {label} | {count_parameters(n) / 1e6:.2f} M | {bb} | {3 * views} ch |")
     print()
 
-    print("| system | size | network ms | priors ms | voting ms | PnP ms | total ms / pair | pairs/s |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    print("| system | size | network | network ms | priors ms | voting ms | PnP ms | total ms / pair | pairs/s | goal |")
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for H, W in sizes:
         K, kp3, outs = _scene(H, W)
         left = np.random.default_rng(0).integers(0, 256, (H, W, 3), dtype=np.uint8)
         right = np.roll(left, -8, axis=1)
         for label, mode, bb, views in SYSTEMS:
-            net = _RealNetIdealOutputs(PVNet(9, bb, views).to(dev).eval(), outs)
-            pred = Predictor(net, kp3, K, BASELINE, mode=mode, device=dev,
-                             autocast_dtype=torch.bfloat16 if bf16 else None)
-            args = (left,) if mode == "mono" else (left, right)
-            stages = {k: [] for k in ("network", "priors", "voting", "pnp", "total")}
-            for i in range(repeats + 2):
-                p = pred.predict(*args)
-                if i >= 2:
-                    for k in stages:
-                        stages[k].append(p.timings_ms[k])
-            assert p.valid, p.error
-            med = {k: min(v) for k, v in stages.items()}
-            # timings are per image; a "pair" for mono is one left image (the system sees no right)
-            print(f"| {label} | {W}x{H} | {med['network']:.1f} | {med['priors']:.1f} | {med['voting']:.1f} | "
-                  f"{med['pnp']:.2f} | {med['total']:.1f} | {1e3 / med['total']:.1f} |")
-            sys.stdout.flush()
+            torch.manual_seed(0)
+            plain = PVNet(9, bb, views).to(dev).eval()
+            variants = [("eager fp32", _RealNetIdealOutputs(plain, outs), None),
+                        ("fused fp32", _RealNetIdealOutputs(inference_copy(plain), outs, True), None)]
+            if bf16:
+                variants.append(("fused bf16", _RealNetIdealOutputs(inference_copy(plain), outs, True), torch.bfloat16))
+            for vname, net, dtype in variants:
+                pred = Predictor(net, kp3, K, BASELINE, mode=mode, device=dev, autocast_dtype=dtype)
+                args = (left,) if mode == "mono" else (left, right)
+                stages = {k: [] for k in ("network", "priors", "voting", "pnp", "total")}
+                for i in range(repeats + 2):
+                    p = pred.predict(*args)
+                    if i >= 2:
+                        for k in stages:
+                            stages[k].append(p.timings_ms[k])
+                assert p.valid, p.error
+                med = {k: min(v) for k, v in stages.items()}
+                goal = GOALS.get((mode, W), "")
+                # timings are per image; a "pair" for mono is one left image (the system sees no right)
+                print(f"| {label} | {W}x{H} | {vname} | {med['network']:.1f} | {med['priors']:.1f} | {med['voting']:.1f} | "
+                      f"{med['pnp']:.2f} | {med['total']:.1f} | {1e3 / med['total']:.1f} | {goal} |")
+                sys.stdout.flush()
     print()
 
     print("| voting (one view, 9 keypoints) | size | object px | ms |")

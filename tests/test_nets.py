@@ -187,3 +187,29 @@ def test_head_stride_2_runs_the_last_convolution_at_half_resolution():
     torch.testing.assert_close(out.vector_field.reshape(2, 6, 37, 51), ref[:, 2:], atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="head_stride"):
         PVNet(head_stride=4)
+
+
+@pytest.mark.parametrize("kwargs", [dict(backbone="resnet18", views=1, width=0.25, output_stride=16, head_stride=2),
+                                    dict(backbone="resnet34", views=2, width=0.125)])
+def test_folded_batch_norm_copy_equals_the_network(kwargs):
+    from mvpvnet.fuse import fuse_conv_bn, inference_copy
+    torch.manual_seed(3)
+    net = PVNet(num_keypoints=5, **kwargs).eval()
+    with torch.no_grad():  # non-trivial statistics and affine parameters
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.3, 0.3)
+                m.running_var.uniform_(0.4, 1.6)
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    fused, n = fuse_conv_bn(net)
+    n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    assert n == n_bn and not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # the original is untouched
+    fast = inference_copy(net)
+    x = torch.randn(2, 3 * kwargs["views"], 45, 70)
+    with torch.no_grad():
+        ref = net(x)
+        for out in (fused(x), fast(x.contiguous(memory_format=torch.channels_last))):
+            torch.testing.assert_close(out.seg, ref.seg, atol=2e-4, rtol=1e-4)
+            torch.testing.assert_close(out.vector_field, ref.vector_field, atol=2e-4, rtol=1e-4)

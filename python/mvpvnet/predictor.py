@@ -140,6 +140,9 @@ class Predictor:
         max_mask_fraction: largest share of the image a used view's mask may cover
             (``MAX_MASK_FRACTION``).
         chi2_quantile: quantile of the reprojection test (``CHI2_QUANTILE``); None switches the test off.
+        optimize: run a ``PVNet`` as an inference copy (``mvpvnet.fuse.inference_copy``: batch norms
+            folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
+            need a new Predictor. False runs ``net`` as given.
 
     Validity: a prediction is ``valid`` only when the solve converged to a finite pose and, for every
     view the solver used, (1) the mask holds at least ``min_mask_pixels`` pixels (the detection
@@ -173,6 +176,7 @@ class Predictor:
         max_mask_fraction: float | None = None,
         chi2_quantile: float | None = None,
         T_cam_ref=None,
+        optimize: bool = True,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -221,6 +225,12 @@ class Predictor:
             raise ValueError(f"cov_floor_px2: expected > 0, got {cov_floor_px2}")
         self.device = check_device(device) if device is not None else next(net.parameters()).device
         self.net = net.to(self.device).eval()
+        self.optimized = bool(optimize) and isinstance(net, PVNet)
+        if self.optimized:
+            from .fuse import inference_copy
+            self._forward_net = inference_copy(self.net)
+        else:
+            self._forward_net = self.net
         self.mode = mode
         self.keypoints_3d = kp3
         self.K = Ks
@@ -390,11 +400,13 @@ class Predictor:
             xs = [x_v.to(self.device) for x_v in xs]
             # "parallel": every camera's images in one batch (V*B, 3, H, W); "stereo": stacked channels
             x = torch.cat(xs, 1 if self.mode == "stereo" else 0)
+            if self.optimized:
+                x = x.contiguous(memory_format=torch.channels_last)
             if self.autocast_dtype is not None:
                 with torch.autocast(self.device.type, dtype=self.autocast_dtype):
-                    out = self.net(x)
+                    out = self._forward_net(x)
             else:
-                out = self.net(x)
+                out = self._forward_net(x)
             seg, vf = out.seg.float(), out.vector_field.float()
             if self.mode == "parallel":  # (V*B, 1, ...) -> (B, V, ...)
                 seg = seg.reshape(V, B, *seg.shape[2:]).transpose(0, 1)
