@@ -55,6 +55,10 @@ def test_two_steps_write_a_usable_checkpoint(tiny_root, tmp_path):
     assert rows[0].startswith("step,") and len(rows) == 3
     val = (run / "val_log.csv").read_text().strip().splitlines()
     assert len(val) == 2  # header + the validation at the stop
+    # the validation measured the voting covariances' scale and the best checkpoint carries it
+    best = torch.load(res.best_checkpoint, weights_only=False)
+    scale = res.history[-1]["keypoint_cov_scale"]
+    assert scale is None or (1.0 <= scale <= 1e4 and best["keypoint_cov_scale"] == scale)
     # no temporary files left behind by the atomic writes
     assert not [p for p in run.iterdir() if ".tmp" in p.name]
 

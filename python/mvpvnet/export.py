@@ -27,7 +27,8 @@ __all__ = ["FORMATS", "ScriptablePVNet", "ExportedNetwork", "export_network", "e
 
 FORMATS = ("torchscript", "onnx")
 META_NAME = "mvpvnet.json"
-_META_KEYS = ("keypoints_3d", "K", "baseline", "min_mask_pixels", "image_scale", "object_name", "system")
+_META_KEYS = ("keypoints_3d", "K", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
+              "keypoint_cov_scale")
 
 
 class ScriptablePVNet(nn.Module):

@@ -73,7 +73,8 @@ def load_model(path, network=None, map_location="cpu"):
                 from None
         net = ckpt.build_net(ck, source=f"--checkpoint: {path}")
         meta = {k: v for k, v in ck.items() if k in ("keypoints_3d", "K", "baseline", "min_mask_pixels",
-                                                     "image_scale", "object_name", "config", "system")}
+                                                     "image_scale", "object_name", "config", "system",
+                                                     "keypoint_cov_scale")}
     for key in ("keypoints_3d", "K"):
         if meta.get(key) is None:
             raise ValueError(f"--checkpoint: {path} lacks {key!r}, which prediction needs")
@@ -188,6 +189,8 @@ def make_predictor(net, meta: dict, geom: InputGeometry, mode: str, *, device=No
     n_min = meta.get("min_mask_pixels")
     if n_min and "min_mask_pixels" not in kwargs:
         kwargs["min_mask_pixels"] = int(n_min)
+    if meta.get("keypoint_cov_scale") is not None and "keypoint_cov_scale" not in kwargs:
+        kwargs["keypoint_cov_scale"] = float(meta["keypoint_cov_scale"])
     rig = None
     if image_views(mode) == 2 and geom.layout != "horizontal":
         rig = [np.eye(4), np.asarray(geom.T_right, np.float64)]

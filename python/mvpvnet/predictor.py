@@ -55,7 +55,8 @@ class PosePrediction:
         for inspection (never an identity pose), and ``error`` says why.
     keypoints_px: (V, K, 2) voted keypoints per view (V = 1 for mono, 2 for a pair, the rig's cameras in
         the order of ``T_cam_ref`` for "parallel" with a rig), px.
-    keypoint_cov_px2: (V, K, 2, 2) their covariances (Eq. 2.4 plus ``cov_floor_px2``), px^2.
+    keypoint_cov_px2: (V, K, 2, 2) their covariances (Eq. 2.4 plus ``cov_floor_px2``, times
+        ``keypoint_cov_scale``), px^2.
     keypoint_valid: (V, K) bool, keypoints voting could place.
     masks: (V, H, W) bool object masks after the priors.
     view_scores: (V,) the solver's view scores (``PnPResult.view_scores``: sum of the traces of each view's
@@ -140,6 +141,11 @@ class Predictor:
         max_mask_fraction: largest share of the image a used view's mask may cover
             (``MAX_MASK_FRACTION``).
         chi2_quantile: quantile of the reprojection test (``CHI2_QUANTILE``); None switches the test off.
+        keypoint_cov_scale: factor on every keypoint covariance (floor included): the voting covariance
+            of a trained network is over-confident by a factor its validation frames measure
+            (``mvpvnet.eval.calibration``; stored in training checkpoints, read by ``from_checkpoint``).
+            It weighs no view against another, so the pose is unchanged; the reprojection test and
+            ``pose_cov`` use the calibrated covariances.
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
@@ -177,6 +183,7 @@ class Predictor:
         chi2_quantile: float | None = None,
         T_cam_ref=None,
         optimize: bool = True,
+        keypoint_cov_scale: float = 1.0,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -223,6 +230,9 @@ class Predictor:
             raise ValueError(f"min_mask_pixels: expected >= 1, got {min_mask_pixels}")
         if not float(cov_floor_px2) > 0:
             raise ValueError(f"cov_floor_px2: expected > 0, got {cov_floor_px2}")
+        if not (math.isfinite(float(keypoint_cov_scale)) and float(keypoint_cov_scale) > 0):
+            raise ValueError(f"keypoint_cov_scale: expected a finite number > 0, got {keypoint_cov_scale}")
+        self.keypoint_cov_scale = float(keypoint_cov_scale)
         self.device = check_device(device) if device is not None else next(net.parameters()).device
         self.net = net.to(self.device).eval()
         self.optimized = bool(optimize) and isinstance(net, PVNet)
@@ -283,7 +293,8 @@ class Predictor:
     def from_checkpoint(cls, path, keypoints_3d=None, K=None, baseline=None, mode: str | None = None,
                         map_location="cpu", **kwargs) -> "Predictor":
         """Build from a checkpoint dict with ``model_config`` and ``model_state`` (and optionally
-        ``keypoints_3d``, ``K``, ``baseline``, ``min_mask_pixels``); arguments given here win.
+        ``keypoints_3d``, ``K``, ``baseline``, ``min_mask_pixels``, ``keypoint_cov_scale``); arguments given
+        here win.
 
         ``mode`` defaults to "stereo" for a views=2 net and "mono" otherwise. The checkpoint's ``K``
         is that of the images the network was trained on (after ``data.image_scale``, stored as
@@ -309,6 +320,8 @@ class Predictor:
         n_min = ckpt.min_mask_pixels(ck)
         if "min_mask_pixels" not in kwargs and n_min is not None:
             kwargs["min_mask_pixels"] = n_min
+        if "keypoint_cov_scale" not in kwargs and ck.get("keypoint_cov_scale") is not None:
+            kwargs["keypoint_cov_scale"] = float(ck["keypoint_cov_scale"])
         pred = cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
         pred._k_source = f"the checkpoint {path}" if k_from_checkpoint else "K"
         return pred
@@ -431,7 +444,8 @@ class Predictor:
 
         Kp = vf.shape[1]
         means = vote.mean.cpu().double().numpy().reshape(B, V, Kp, 2)
-        covs = vote.cov.cpu().double().numpy().reshape(B, V, Kp, 2, 2) + self.cov_floor_px2 * np.eye(2)
+        covs = (vote.cov.cpu().double().numpy().reshape(B, V, Kp, 2, 2) + self.cov_floor_px2 * np.eye(2)) \
+            * self.keypoint_cov_scale
         kvalid = vote.valid.cpu().numpy().reshape(B, V, Kp)
         ratios = vote.inlier_ratio.cpu().double().numpy().reshape(B, V, Kp)
         masks = mask.cpu().numpy().reshape(B, V, H, W)

@@ -330,12 +330,18 @@ class Trainer:
 
     def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "TrainLogger") -> None:
         """Validate the weights of ``ck``, log the numbers, and write best.pt when the score improved."""
+        from .eval.calibration import keypoint_cov_scale
         from .eval.run import validation_metrics, validation_score
-        metrics = validation_metrics(run.net, ck, self.dataset, self.val_idx, mode=self.cfg["system"],
-                                     priors=self.cfg["eval"]["priors"], image_scale=self.cfg["data"]["image_scale"],
-                                     device=self.device)
+        common = dict(mode=self.cfg["system"], priors=self.cfg["eval"]["priors"],
+                      image_scale=self.cfg["data"]["image_scale"], device=self.device)
+        # the validity rule judges poses against the keypoint covariances: calibrate them first
+        scale = keypoint_cov_scale(run.net, ck, self.dataset, self.val_idx, **common)
+        if scale is not None:
+            ck["keypoint_cov_scale"] = scale
+        metrics = validation_metrics(run.net, ck, self.dataset, self.val_idx, **common)
         score = validation_score(metrics)
-        run.history.append({"epoch": epoch + 1, "step": run.step, **metrics, "score": score})
+        run.history.append({"epoch": epoch + 1, "step": run.step, **metrics, "score": score,
+                            "keypoint_cov_scale": scale})
         logger.val(epoch + 1, run.step, metrics, score)
         if score > run.best_score:
             run.best_score, run.best_epoch = score, epoch + 1

@@ -109,6 +109,8 @@ def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool,
     n_min = ckpt.min_mask_pixels(ck)
     if n_min is not None:
         kwargs["min_mask_pixels"] = n_min
+    if ck.get("keypoint_cov_scale") is not None:
+        kwargs["keypoint_cov_scale"] = float(ck["keypoint_cov_scale"])
     return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
 
 

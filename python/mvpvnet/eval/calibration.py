@@ -1,0 +1,86 @@
+"""How over-confident a trained network's voting covariances are: the keypoint covariance scale.
+
+RANSAC voting's covariance (thesis Eq. 2.4) measures how the hypotheses spread, not how far the winner
+is from the truth: a network whose votes agree on a slightly wrong place reports a tight covariance.
+``keypoint_cov_scale`` measures the gap on frames with known keypoints: with r the voted keypoint's
+error and Sigma its covariance (floor included), r^T Sigma^-1 r follows chi-square(2) when Sigma is
+right, so the scale is median(r^T Sigma^-1 r) / median(chi2(2)) (= 2 ln 2). Training measures it on
+its validation frames at every validation and stores it in the checkpoint (``keypoint_cov_scale``),
+where ``Predictor`` multiplies every covariance by it: the reprojection test of the validity rule and
+``pose_cov`` then describe the network's real keypoint errors, not the votes' spread. Validation frames
+show seen textures; on unseen ones the errors are larger still (benchmarks/pose_cov_coverage.py).
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .. import checkpoint as ckpt
+from ..checkpoint import ImageRescale
+from ..systems import image_views
+
+__all__ = ["whitened_keypoint_errors", "keypoint_cov_scale", "MEDIAN_CHI2_2", "SCALE_RANGE"]
+
+MEDIAN_CHI2_2 = 2.0 * math.log(2.0)
+SCALE_RANGE = (1.0, 1.0e4)  # never more confident than voting says; beyond 1e4 the votes mean nothing
+
+
+def whitened_keypoint_errors(pred_px, cov_px2, true_px, valid=None) -> np.ndarray:
+    """r^T Sigma^-1 r of every keypoint whose prediction, covariance and truth are finite.
+
+    pred_px, true_px: (..., K, 2) px; cov_px2: (..., K, 2, 2); valid: (..., K) bool or None. Returns (M,).
+    """
+    p, t, c = (np.asarray(a, np.float64) for a in (pred_px, true_px, cov_px2))
+    if p.shape != t.shape or p.shape[-1] != 2 or c.shape != p.shape + (2,):
+        raise ValueError(f"pred_px, cov_px2, true_px: expected (..., K, 2), (..., K, 2, 2), (..., K, 2), got "
+                         f"{p.shape}, {c.shape}, {t.shape}")
+    r = (p - t).reshape(-1, 2)
+    c = c.reshape(-1, 2, 2)
+    ok = np.isfinite(r).all(1) & np.isfinite(c).all((1, 2)) & (np.linalg.det(c) > 0)
+    if valid is not None:
+        ok &= np.asarray(valid, bool).reshape(-1)
+    r, c = r[ok], c[ok]
+    return np.einsum("ni,nij,nj->n", r, np.linalg.inv(c), r) if len(r) else np.zeros(0)
+
+
+def keypoint_cov_scale(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
+                       image_scale: float | None = None, device=None) -> float | None:
+    """The covariance scale (module docstring) of ``net`` run as ``mode`` over dataset frames ``indices``,
+    clipped to ``SCALE_RANGE``; None without a usable keypoint. The net is left in the mode it was in."""
+    from ..data.tod import SampleError
+    from .run import make_predictor
+    if device is None:
+        device = next(net.parameters()).device
+    scale = ckpt.image_scale(ck, image_scale)
+    ck1 = {k: v for k, v in ck.items() if k != "keypoint_cov_scale"}  # measure the raw voting covariances
+    was_training = net.training
+    net.eval()
+    d2, predictors = [], {}
+    try:
+        with torch.no_grad():
+            for i in indices:
+                try:
+                    s = dataset[i]
+                except SampleError:
+                    continue
+                rescale = ImageRescale.of(s.left.shape, scale)
+                Ks = rescale.intrinsics(np.asarray(s.K, np.float64))
+                key = Ks.tobytes() + np.float64(s.baseline).tobytes()
+                if key not in predictors:
+                    predictors[key] = make_predictor(net, dict(ck1, baseline=float(s.baseline)), Ks, mode, priors,
+                                                     device)
+                two = image_views(mode) == 2
+                images = [rescale.image(s.left)] + ([rescale.image(s.right)] if two else [])
+                p = predictors[key].predict(*images)
+                truth = [s.keypoints_left] + ([s.keypoints_right] if two else [])
+                true_px = np.stack([rescale.network_px(np.asarray(k, np.float64)) for k in truth])
+                d2.append(whitened_keypoint_errors(p.keypoints_px, p.keypoint_cov_px2, true_px, p.keypoint_valid))
+    finally:
+        net.train(was_training)
+    d2 = np.concatenate(d2) if d2 else np.zeros(0)
+    if d2.size == 0:
+        return None
+    return float(np.clip(np.median(d2) / MEDIAN_CHI2_2, *SCALE_RANGE))
