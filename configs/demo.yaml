@@ -1,10 +1,12 @@
 # make demo: the thesis's central claim on a CPU in minutes, with a CPU-sized network.
-# Synthesises (once, cached under data/demo) a stereo set of one glass object at half TOD's
-# resolution (640x360): every training frame has its own table (texture families 1-10, a new instance per
-# pose sequence), placement and light; the held-out texture 0 (wood) is never seen in training.
-# Trains the MONO network -- the CPU-sized variant of PVNet-ResNet18 (width 0.25, output stride 16,
-# labelled "/cpu" in every table) -- for a fixed number of optimiser steps, then evaluates the same
-# weights on the held-out texture twice: as Mono-18/cpu (left view + PnP) and as Parallel-18/cpu (each
+# Synthesises (once, cached under data/demo) a stereo set of one glass object -- TOD's bottle_0 -- at half
+# TOD's resolution (640x360): every training frame has its own table (texture families 1-10, a new
+# instance per pose sequence), placement and light; the held-out texture 0 (wood) is never seen in
+# training. bottle_0 because its pose is fixed by its silhouette and refraction; mug_0, whose azimuth
+# only its glass handle shows, is the harder case (benchmarks/RESULTS.md: the same recipe leaves its
+# keypoints ~20 px off). Trains the MONO network -- the CPU-sized variant of PVNet-ResNet18 (width 0.25,
+# output stride 16, the light head; labelled "/cpu" in every table) -- for a fixed number of optimiser
+# steps, then evaluates the same weights on the held-out texture twice: as Mono-18/cpu (left view + PnP) and as Parallel-18/cpu (each
 # view through the network, then the joint stereo PnP). fp32 throughout, so the numbers are the same
 # on CPUs with and without bf16.
 name: demo
@@ -19,7 +21,7 @@ model:
   pretrained: null      # ImageNet weights exist for the full-width network only (and need a download)
 data:
   root: data/demo
-  object: mug_0
+  object: bottle_0
   test_texture: 0
   val_fraction: 0.1
   max_val_samples: 12
@@ -51,7 +53,7 @@ eval:
   priors: true
   overlays: 4
 synth:
-  objects: [mug_0]
+  objects: [bottle_0]
   textures: [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10]
   texture_per_pose: true
   poses: 24             # training textures: 24 one-frame sequences each

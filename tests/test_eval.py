@@ -20,7 +20,7 @@ METRICS = ("p2d", "add_s", "lt_2cm", "cm5_deg5", "mae_m", "auc", "mask_ap70_left
 def trained(tiny_root, demo_config, tmp_path_factory):
     root = tiny_root
     out = tmp_path_factory.mktemp("runs")
-    cfg = load_config(demo_config, [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
+    cfg = load_config(demo_config, [f"data.root={root}", "data.object=mug_0", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
                              "train.max_steps=2", "data.val_fraction=0", "train.threads=1", "name=e",
                              "augment.crop_px=null"])
     return root, train(cfg)[0]

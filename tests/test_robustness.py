@@ -77,7 +77,7 @@ def test_config_fuzz_never_a_traceback(tiny_root, tmp_path, capsys, monkeypatch)
     rng = np.random.default_rng(0)
     junk = ["-1", "0", "2", "nan", "-.inf", "1e400", "[a]", "[]", "banana", "null", "true", "[1, -2]", "3.5"]
     keys = sorted(k for k in SCHEMA if not k.startswith(("synth.", "eval.")) and k not in ("train.out_dir", "data.root"))
-    base = ["--config", str(DEMO), f"data.root={tiny_root}", f"train.out_dir={tmp_path}", "data.test_texture=1",
+    base = ["--config", str(DEMO), f"data.root={tiny_root}", "data.object=mug_0", f"train.out_dir={tmp_path}", "data.test_texture=1",
             "train.device=cpu", "model.width=0.125", "model.output_stride=16", "train.max_steps=1",
             "augment.crop_px=[48, 64]"]
     for _ in range(40):
@@ -127,7 +127,7 @@ def test_missing_cuda_and_fp16_on_cpu_are_one_line(tmp_path, capsys, monkeypatch
 
 def test_test_texture_not_in_the_data(tiny_root, tmp_path, capsys):
     from mvpvnet.cli.train import main
-    rc = main(["--config", str(DEMO), f"data.root={tiny_root}", f"train.out_dir={tmp_path}", "data.test_texture=7",
+    rc = main(["--config", str(DEMO), f"data.root={tiny_root}", "data.object=mug_0", f"train.out_dir={tmp_path}", "data.test_texture=7",
                "train.max_steps=1"])
     _one_line_2(capsys, rc, "data.test_texture", "[0, 1]")
 
@@ -222,7 +222,7 @@ def test_resume_from_a_damaged_last_pt(tiny_root, tmp_path, capsys, good_ckpt):
     run = tmp_path / "r"
     run.mkdir()
     (run / "last.pt").write_bytes(good_ckpt.read_bytes()[:1000])
-    rc = main(["--config", str(DEMO), f"data.root={tiny_root}", f"train.out_dir={tmp_path}", "name=r",
+    rc = main(["--config", str(DEMO), f"data.root={tiny_root}", "data.object=mug_0", f"train.out_dir={tmp_path}", "name=r",
                "data.test_texture=1", "train.max_steps=1", "train.device=cpu", "--resume"])
     _one_line_2(capsys, rc, "last.pt", "truncated")
 

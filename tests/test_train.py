@@ -23,7 +23,7 @@ REQUIRED = ("model_config", "model_state", "keypoints_3d", "K", "baseline", "min
 
 
 def tiny_overrides(root, out):
-    return [f"data.root={root}", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
+    return [f"data.root={root}", "data.object=mug_0", f"train.out_dir={out}", "data.test_texture=1", "train.batch_size=2",
             "data.max_val_samples=2", "train.max_minutes=null", "train.threads=1", "train.log_every=1",
             "augment.background_p=0.5", "augment.crop_px=[48, 64]", "data.val_fraction=0.15",
             "train.lr_schedule=step", "train.max_steps=null"]
