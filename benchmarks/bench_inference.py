@@ -110,7 +110,7 @@ def run(device: str = "cpu", threads: int = 2, quick: bool = False):
     repeats = 3 if quick else 7
     name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"{platform.processor() or 'CPU'}, {threads} threads"
     print(f"# mvpvnet inference, {name}, torch {torch.__version__}, bf16 rows {'yes' if bf16 else 'no (fp32 only)'}")
-    print(f"# machine: {machine_line(threads) if dev.type == 'cpu' else name}\n")
+    print((machine_line(threads) if dev.type == 'cpu' else f"# machine: {name}") + "\n")
 
     print("| system | params | backbone | input |")
     print("| --- | ---: | --- | --- |")

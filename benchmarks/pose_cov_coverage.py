@@ -101,7 +101,7 @@ def main(argv=None) -> int:
             err_t.append(1000 * np.linalg.norm(e[3:]))
         label = system_label(mode, ck["model_config"].get("backbone", "resnet18")) + variant
         rows.append((label, len(idx), coverage(d2_all), coverage(d2_valid), sig_rot, sig_t, err_rot, err_t))
-    print(f"# machine: {machine_line()}")
+    print(machine_line())
     print(f"# {obj}, texture {texture}, {len(idx)} frames of {root}; weights {args.checkpoint}")
     print("| system | frames | with cov | in 50 % ellipsoid | in 95 % ellipsoid | k (all) | valid poses | in 95 % (valid) "
           "| k (valid) | median predicted sigma rot deg / t mm | median real error rot deg / t mm |")

@@ -62,7 +62,7 @@ def main(argv=None) -> int:
             aps = [a.get("mask_ap70_left")] + ([a.get("mask_ap70_right")] if m == "parallel" else [])
             aps += list(a.get("mask_ap70_extra") or [])
             rows.append((rep.labels[m], len(aps), a, aps))
-    print(f"# machine: {machine_line()}")
+    print(machine_line())
     print(f"# {obj}, texture {texture}, {args.poses} x {args.frames} frames at scale {scale}; "
           f"synthesis {synth_s:.0f} s; weights {args.checkpoint}")
     print("| system | cameras | AUC % | <2cm % | MAE mm (kept frames) | failed | Mask AP70 per camera | "
