@@ -57,6 +57,11 @@ def test_one_pair_writes_every_output(tmp_path, ckpt, capsys):
         assert key in r
     assert np.asarray(r["keypoints_px"]).shape == (2, 9, 2) and np.asarray(r["keypoint_cov_px2"]).shape == (2, 9, 2, 2)
     assert r["valid"] == (r["reason"] is None)
+    assert r["pose_cov"] is not None or r["reason"]
+    if r["pose_cov"] is not None:  # no calibration file: raw and rectified frames are one
+        C = np.asarray(r["pose_cov"])
+        assert C.shape == (6, 6) and np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+        np.testing.assert_allclose(C, r["pose_cov_rectified"])
     assert {"network", "voting", "pnp", "total", "rectify"} <= set(r["timings_ms"])
     rows = list(csv.reader(open(out / "poses.csv")))
     assert rows[0][:4] == ["index", "name", "valid", "reason"] and len(rows) == 2

@@ -38,7 +38,10 @@ def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
     Keys: index, name, files, valid, reason (None when valid), R (3x3), t (m) in the left camera
     (raw when calibrated), R_rectified / t_rectified, keypoints_px (V,K,2) and keypoint_cov_px2
     (V,K,2,2) in the rectified images' pixels, keypoint_valid (V,K), view_scores (V), views_used (V),
-    rms_px (the solver's reprojection RMS), timings_ms (read, rectify, network, priors, voting, pnp, total).
+    rms_px (the solver's reprojection RMS), pose_cov / pose_cov_rectified (6x6, the pose covariance of
+    ``PosePrediction.pose_cov``: rotation error in rad, then translation in m, in the frame of R, t / of
+    R_rectified, t_rectified; None where the solver gives none), timings_ms (read, rectify, network,
+    priors, voting, pnp, total).
     """
     sx, sy = geom.rescale.factors
     kp = geom.rescale.stored_px(p.keypoints_px)
@@ -46,6 +49,11 @@ def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
     cov = D @ np.asarray(p.keypoint_cov_px2, np.float64) @ D
     R_rect, t_rect = np.asarray(p.R, np.float64), np.asarray(p.t, np.float64).reshape(3)
     R, t = geom.R_cam_rect @ R_rect, geom.R_cam_rect @ t_rect
+    cov_rect = cov_raw = None
+    if p.pose_cov is not None and np.all(np.isfinite(p.pose_cov)):
+        cov_rect = np.asarray(p.pose_cov, np.float64)
+        B = np.kron(np.eye(2), geom.R_cam_rect)  # both error vectors turn with the frame
+        cov_raw = B @ cov_rect @ B.T
     timings = dict(extra_ms)
     timings.update({k: float(v) for k, v in p.timings_ms.items() if k != "total"})
     timings["total"] = float(p.timings_ms.get("total", 0.0)) + sum(extra_ms.values())
@@ -59,6 +67,8 @@ def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
         "views_used": np.asarray(p.views_used, bool).tolist(),
         "rms_px": np.asarray(p.pnp.rms_px, np.float64).tolist() if getattr(p.pnp, "rms_px", None) is not None
         else None,
+        "pose_cov": None if cov_raw is None else cov_raw.tolist(),
+        "pose_cov_rectified": None if cov_rect is None else cov_rect.tolist(),
         "timings_ms": timings,
     }
     return json_clean(rec)
