@@ -49,7 +49,8 @@ def test_torchscript_equals_eager_and_runs_in_the_predictor(tmp_path, views, cap
     _compare(net, exported, views)
     mode = "stereo" if views == 2 else "parallel"
     img = np.random.default_rng(2).integers(0, 256, (48, 64, 3), dtype=np.uint8)
-    p_eager = Predictor(net, KP3, K, 0.1, mode=mode).predict(img, img[::-1].copy())
+    # the eager network as it is (not the fused inference copy, whose float rounding differs at 1e-5)
+    p_eager = Predictor(net, KP3, K, 0.1, mode=mode, optimize=False).predict(img, img[::-1].copy())
     p_ts = Predictor(exported, KP3, K, 0.1, mode=mode).predict(img, img[::-1].copy())
     assert np.array_equal(p_eager.masks, p_ts.masks)
     np.testing.assert_allclose(p_eager.keypoints_px, p_ts.keypoints_px, atol=1e-3)
