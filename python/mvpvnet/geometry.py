@@ -13,6 +13,7 @@ __all__ = [
     "project",
     "transform",
     "stereo_right_transform",
+    "check_rigid_transform",
     "kabsch",
     "pose_to_matrix",
     "scale_intrinsics",
@@ -46,6 +47,23 @@ def stereo_right_transform(baseline_m: float) -> np.ndarray:
     T = np.eye(4)
     T[0, 3] = -float(baseline_m)
     return T
+
+
+def check_rigid_transform(T, where: str, tol: float = 1e-6) -> np.ndarray:
+    """``T`` as a float64 (4, 4) rigid transform (rotation orthonormal to ``tol`` with determinant +1, last
+    row [0, 0, 0, 1]), else ValueError naming ``where``."""
+    try:
+        M = np.asarray(T, np.float64)
+    except (TypeError, ValueError):
+        M = np.zeros(0)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        raise ValueError(f"{where}: expected a finite (4, 4) matrix, got shape {M.shape}")
+    R = M[:3, :3]
+    if (np.abs(R @ R.T - np.eye(3)).max() > tol or np.linalg.det(R) < 0
+            or np.abs(M[3] - [0, 0, 0, 1]).max() > 1e-9):
+        raise ValueError(f"{where}: not a rigid transform (rotation not orthonormal with det +1, "
+                         f"or last row not [0, 0, 0, 1])")
+    return M
 
 
 def pose_to_matrix(R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from . import checkpoint as ckpt
-from .geometry import stereo_right_transform
+from .geometry import check_rigid_transform, stereo_right_transform
 from .nets import PVNet, normalize_rgb
 from .priors import enforce_detection, unimodal_mask
 from .systems import SYSTEMS, default_system, image_views, network_views
@@ -274,15 +274,7 @@ class Predictor:
         if len(mats) < 2 or (mode == "stereo" and len(mats) != 2):
             need = "2 (the stereo network sees one pair)" if mode == "stereo" else ">= 2"
             raise ValueError(f"T_cam_ref: mode {mode!r} takes {need} transforms, got {len(mats)}")
-        for v, T in enumerate(mats):
-            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-                raise ValueError(f"T_cam_ref[{v}]: expected a finite (4, 4) matrix, got shape {T.shape}")
-            R = T[:3, :3]
-            if (np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0
-                    or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-9):
-                raise ValueError(f"T_cam_ref[{v}]: not a rigid transform (rotation not orthonormal with det +1, "
-                                 f"or last row not [0, 0, 0, 1])")
-        return mats
+        return [check_rigid_transform(T, f"T_cam_ref[{v}]") for v, T in enumerate(mats)]
 
     @property
     def view_names(self) -> tuple:

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..geometry import project
+from ..geometry import check_rigid_transform, project
 from .tod_labels import SampleError, project_mask, read_mask, read_rgb
 
 __all__ = ["RigCamera", "CameraView", "read_rig_json", "load_camera_views", "PAIR_NAMES"]
@@ -77,10 +77,7 @@ def read_rig_json(path) -> tuple[RigCamera, ...]:
         if mask is not None and (not isinstance(mask, str) or "NNNNNN" not in mask):
             raise ValueError(f"{where}.mask: expected a file pattern with NNNNNN or null")
         K = _matrix(v.get("K"), (3, 3), f"{where}.K")
-        T = _matrix(v.get("T_cam_left"), (4, 4), f"{where}.T_cam_left")
-        R = T[:3, :3]
-        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-            raise ValueError(f"{where}.T_cam_left: the rotation is not orthonormal with determinant +1")
+        T = check_rigid_transform(v.get("T_cam_left"), f"{where}.T_cam_left")
         out.append(RigCamera(str(name), v["image"], mask, K, T))
     return tuple(out)
 
