@@ -72,7 +72,8 @@ class _Oracle:
         masks = np.stack([s.mask_left, s.mask_right][: self.views])
         kp = np.stack([s.keypoints_left, s.keypoints_right][: self.views]) + self.kp_shift
         t = s.t + np.array([0.0, 0.0, self.shift])
-        return SimpleNamespace(R=s.R, t=t, valid=True, keypoints_px=kp, masks=masks)
+        cov = np.tile(4.0 * np.eye(2), kp.shape[:2] + (1, 1))  # 2 px standard deviation
+        return SimpleNamespace(R=s.R, t=t, valid=True, keypoints_px=kp, masks=masks, keypoint_cov_px2=cov)
 
 
 def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
@@ -80,7 +81,7 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     from mvpvnet.data.tod import TODDataset
     ds = TODDataset(root, "mug_0")
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1 if mode == "mono" else 2))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "o", overlays=0, progress=False,
                                 dataset=ds)
     for system in ("mono", "parallel"):
@@ -95,7 +96,7 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     assert rep.summaries["parallel"]["average"]["kp_px_p90_right"] == pytest.approx(0.0, abs=1e-3)
     # keypoints 5 px off (3, 4) in both views, pose exact: the stage error is 5 px, the pose metrics unchanged
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "k", overlays=0, progress=False,
                                 dataset=ds, modes=["parallel"])
     a = rep.summaries["parallel"]["average"]
@@ -105,13 +106,13 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     assert rows and all(float(r["kp_px_median_left"]) == pytest.approx(5.0, abs=1e-3) for r in rows)
     # a pose 2 m too far is a failed detection (MAE > 1 m): counted, excluded
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "f", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
     assert rep.summaries["mono"]["average"]["n_failed"] == 4
     # 3 cm too far: MAE is exactly 0.03 m for every frame
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device: _Oracle(ds, 1, 0.03))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1, 0.03))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "g", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
     a = rep.summaries["mono"]["average"]
@@ -146,12 +147,12 @@ def test_validation_scores_every_frame_and_breaks_ties_by_keypoint_error(trained
     ck = E.load_checkpoint(res.best_checkpoint)
     idx = list(range(len(ds)))
     # poses 2 m off: every frame failed, yet the masks are exact and so is the segmentation score
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device: _Oracle(ds, 2, 2.0))
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 2, 2.0))
     m = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="parallel", priors=True, image_scale=None,
                              device="cpu")
     assert m["add_s"] == 0.0 and m["n_failed"] == len(idx) and m["mask_ap70"] == 1.0
     assert m["kp_px"] == pytest.approx(0.0, abs=1e-3)
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device: _Oracle(ds, 1))
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1))
     good = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="mono", priors=True, image_scale=None,
                                 device="cpu")
     assert good["add_s"] == 1.0 and good["mask_ap70"] == 1.0
@@ -204,3 +205,17 @@ def test_every_camera_of_a_trinocular_rig(trained, tmp_path, monkeypatch):
     assert tuple(a["mask_ap70_extra"]) == (1.0,)
     rows = list(csv.DictReader(open(tmp_path / "o" / "per_sample.csv")))
     assert rows and all(float(r["mask_iou_extra"]) == 1.0 for r in rows)
+
+
+def test_whitened_keypoint_errors_of_an_evaluation(trained, monkeypatch):
+    """Keypoints 5 px off under a 2 px standard deviation: r^T Sigma^-1 r = 25 / 4 for each of them."""
+    root, res = trained
+    from mvpvnet.data.tod import TODDataset
+    ds = TODDataset(root, "mug_0")
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None:
+                        _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
+    ck = E.load_checkpoint(res.best_checkpoint)
+    ev = E.evaluate_indices(None, ck, ds, [0, 1, 2], mode="parallel", device="cpu", progress=False,
+                            image_scale=1.0)
+    assert ev.whitened_keypoint_errors.shape == (3 * 2 * 9,)
+    np.testing.assert_allclose(ev.whitened_keypoint_errors, 25.0 / 4.0, rtol=1e-3)

@@ -16,11 +16,6 @@ import math
 from typing import Sequence
 
 import numpy as np
-import torch
-
-from .. import checkpoint as ckpt
-from ..checkpoint import ImageRescale
-from ..systems import image_views
 
 __all__ = ["whitened_keypoint_errors", "keypoint_cov_scale", "MEDIAN_CHI2_2", "SCALE_RANGE"]
 
@@ -50,37 +45,15 @@ def keypoint_cov_scale(net, ck: dict, dataset, indices: Sequence[int], *, mode: 
                        image_scale: float | None = None, device=None) -> float | None:
     """The covariance scale (module docstring) of ``net`` run as ``mode`` over dataset frames ``indices``,
     clipped to ``SCALE_RANGE``; None without a usable keypoint. The net is left in the mode it was in."""
-    from ..data.tod import SampleError
-    from .run import make_predictor
-    if device is None:
-        device = next(net.parameters()).device
-    scale = ckpt.image_scale(ck, image_scale)
+    from .run import evaluate_indices
     ck1 = {k: v for k, v in ck.items() if k != "keypoint_cov_scale"}  # measure the raw voting covariances
     was_training = net.training
     net.eval()
-    d2, predictors = [], {}
     try:
-        with torch.no_grad():
-            for i in indices:
-                try:
-                    s = dataset[i]
-                except SampleError:
-                    continue
-                rescale = ImageRescale.of(s.left.shape, scale)
-                Ks = rescale.intrinsics(np.asarray(s.K, np.float64))
-                key = Ks.tobytes() + np.float64(s.baseline).tobytes()
-                if key not in predictors:
-                    predictors[key] = make_predictor(net, dict(ck1, baseline=float(s.baseline)), Ks, mode, priors,
-                                                     device)
-                two = image_views(mode) == 2
-                images = [rescale.image(s.left)] + ([rescale.image(s.right)] if two else [])
-                p = predictors[key].predict(*images)
-                truth = [s.keypoints_left] + ([s.keypoints_right] if two else [])
-                true_px = np.stack([rescale.network_px(np.asarray(k, np.float64)) for k in truth])
-                d2.append(whitened_keypoint_errors(p.keypoints_px, p.keypoint_cov_px2, true_px, p.keypoint_valid))
+        d2 = evaluate_indices(net, ck1, dataset, indices, mode=mode, priors=priors, image_scale=image_scale,
+                              device=device, progress=False).whitened_keypoint_errors
     finally:
         net.train(was_training)
-    d2 = np.concatenate(d2) if d2 else np.zeros(0)
     if d2.size == 0:
         return None
     return float(np.clip(np.median(d2) / MEDIAN_CHI2_2, *SCALE_RANGE))

@@ -34,6 +34,7 @@ import torch
 from .. import checkpoint as ckpt
 from ..checkpoint import ImageRescale
 from ..geometry import project, stereo_right_transform
+from .calibration import whitened_keypoint_errors
 from .errors import mask_iou
 from ..systems import SYSTEM_LABELS, image_views, network_variant, require_system, system_label, systems_for
 from .scoring import evaluate_pose, is_failed, summarize, summary_values
@@ -61,9 +62,13 @@ class SampleOutcome:
 
 @dataclass
 class IndexEvaluation:
+    """records: PoseRecord per frame; samples: SampleOutcome per frame; skipped: damaged frames;
+    whitened_keypoint_errors: (M,) r^T Sigma^-1 r of every voted keypoint of the pair's views against its
+    true projection, in the network's pixels (``mvpvnet.eval.calibration``)."""
     records: list
     samples: list
     skipped: int = 0
+    whitened_keypoint_errors: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass
@@ -139,7 +144,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
     scale = ckpt.image_scale(ck, image_scale)
     keep = set(int(i) for i in keep_predictions)
     predictors: dict[bytes, Any] = {}
-    records, samples, skipped = [], [], 0
+    records, samples, skipped, whitened = [], [], 0, []
     points = np.asarray(ck["keypoints_3d"], np.float64)
     model_points = getattr(getattr(dataset, "model", None), "vertices", None)
     lab_points = getattr(getattr(dataset, "model", None), "keypoints", None)
@@ -166,7 +171,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             key = Ks.tobytes() + np.float64(s.baseline).tobytes() + b"".join(T.tobytes() for T in rig or ())
             if key not in predictors:
                 ck_view = dict(ck, baseline=float(s.baseline))
-                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device, **({'T_cam_ref': rig} if rig else {}))
+                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig)
             pred = predictors[key]
             images = [rescale.image(s.left)]
             if image_views(mode) == 2:
@@ -188,6 +193,13 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                 kp_pred[:len(kp_all)] = list(kp_all[:2])
             # true projections of the network's keypoints: left camera, and the right one b to its right
             kp_true = (project(points, K, s.R, s.t), project(points, K, s.R, np.asarray(s.t) - [s.baseline, 0, 0]))
+            kp_cov = getattr(p, "keypoint_cov_px2", None)
+            if p.keypoints_px is not None and kp_cov is not None:
+                n = min(len(p.keypoints_px), 2)
+                voted = getattr(p, "keypoint_valid", None)
+                whitened.append(whitened_keypoint_errors(
+                    p.keypoints_px[:n], kp_cov[:n], np.stack([rescale.network_px(k) for k in kp_true[:n]]),
+                    None if voted is None else np.asarray(voted)[:n]))
             rec = evaluate_pose(
                 R_est, t_est, s.R, s.t, points=points, K=K, diameter_m=diameter, symmetric=symmetric,
                 keypoints_pred_left=kp_pred[0], keypoints_gt_left=kp_true[0] if kp_pred[0] is not None else None,
@@ -210,7 +222,8 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             samples.append(SampleOutcome(int(i), int(s.texture), int(s.pose), int(s.frame), rec, R_est, t_est,
                                          kp, kept_masks, ms))
     bar.close()
-    return IndexEvaluation(records, samples, skipped)
+    return IndexEvaluation(records, samples, skipped,
+                           np.concatenate(whitened) if whitened else np.zeros(0))
 
 
 def validation_metrics(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool,
