@@ -61,7 +61,7 @@ class _Oracle:
     def __init__(self, dataset, views, scale_shift_m=0.0, keypoint_shift_px=(0.0, 0.0)):
         self.truth = {}
         for i in range(len(dataset)):
-            s = dataset[i]
+            s = dataset.load(i, extra_views=True)
             self.truth[s.left.tobytes()] = s
         self.views = views
         self.shift = scale_shift_m
@@ -171,7 +171,7 @@ def test_every_camera_of_a_trinocular_rig(trained, tmp_path, monkeypatch):
     generate(tri, objects=["mug_0"], textures=[1], poses=1, frames=2, scale=0.1, seed=3, rig="trinocular",
              progress=False)
     ds = TODDataset(tri, "mug_0")
-    assert len(ds[0].extra_views) == 1
+    assert len(ds.load(0, extra_views=True).extra_views) == 1
     # the real 2-step network through the 3-camera Predictor: runs, labelled, 2 frames scored
     rep = E.evaluate_checkpoint(res.best_checkpoint, tri, textures=[1], modes=["parallel"], out_dir=tmp_path / "r",
                                 overlays=0, progress=False, cameras="all")

@@ -108,7 +108,8 @@ def test_trinocular_rig_adds_a_view_and_keeps_the_pair(ring_set, meshes):
     # the TOD reader reads the pair as always, and the third camera from rig.json
     ds = TODDataset(ring_set, "ring")
     assert len(ds) == 2 and not ds.symmetric and ds.keypoints_3d.shape == (9, 3)
-    s = ds[1]
+    assert ds[1].extra_views == ()  # the pair only, unless asked for
+    s = ds.load(1, extra_views=True)
     np.testing.assert_allclose(s.R, b.R, atol=1e-4)
     np.testing.assert_allclose(s.t, b.t, atol=1e-5)
     assert _inside(s.mask_left, s.keypoints_left[:8]).all() and _inside(s.mask_right, s.keypoints_right[:8]).all()
@@ -138,7 +139,7 @@ def test_a_broken_rig_json_names_the_file_and_field(ring_set, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with pytest.raises(SampleError, match="views.T.K"):
-            ds.load(0)
+            ds.load(0, extra_views=True)
     assert any("rig.json" in p for p, _ in ds.skipped)
 
 

@@ -102,7 +102,7 @@ class StereoSample:
     pose (sequence index P of texture_T_pose_P), frame (NNNNNN); path: the left image. Depth maps
     (H,W float32, m) only when loaded with ``depth=True`` and present on disk, else None. extra_views:
     the frame in the sequence's cameras beyond the pair (``rig.json``, :mod:`mvpvnet.data.tod_rig`), as
-    ``CameraView`` tuples; () for TOD's own pairs."""
+    ``CameraView`` tuples, when loaded with ``extra_views=True``; () otherwise and for TOD's own pairs."""
     left: np.ndarray
     right: np.ndarray
     mask_left: np.ndarray
@@ -315,19 +315,21 @@ class TODDataset:
         for i in range(len(self)):
             yield self.load(i)
 
-    def load(self, index: int, depth: bool = False) -> StereoSample:
-        """Read entry ``index``; depth=True also reads ``_Dt.exr`` / ``_Do.exr`` where present.
+    def load(self, index: int, depth: bool = False, extra_views: bool = False) -> StereoSample:
+        """Read entry ``index``; depth=True also reads ``_Dt.exr`` / ``_Do.exr`` where present;
+        extra_views=True also the frame in the cameras of the sequence's ``rig.json`` beyond the pair
+        (``StereoSample.extra_views``; training and the pair's evaluation do without them).
 
         Raises SampleError (and records it in ``skipped``) when a file of the frame is damaged.
         """
         i = self._index(index)
         try:
-            return self._load(i, depth)
+            return self._load(i, depth, extra_views)
         except SampleError as exc:
             self._skip(exc.path, exc.reason)
             raise
 
-    def _load(self, i, depth):
+    def _load(self, i, depth, extra_views):
         tex, pose, frame, folder = self.entries[i]
         lab = self._labels[i]
         stem = folder / f"{frame:06d}"
@@ -365,11 +367,13 @@ class TODDataset:
                 d_o = read_depth_exr(f"{stem}_Do.exr")
 
         kp3 = self.keypoints_3d
-        try:
-            cameras = self.rig_cameras(i)
-        except ValueError as exc:
-            raise SampleError(folder / "rig.json", str(exc).split(": ", 1)[-1]) from None
-        extra = load_camera_views(folder, frame, cameras, left.shape, self.model.vertices, lab.R, lab.t, kp3)
+        extra = ()
+        if extra_views:
+            try:
+                cameras = self.rig_cameras(i)
+            except ValueError as exc:
+                raise SampleError(folder / "rig.json", str(exc).split(": ", 1)[-1]) from None
+            extra = load_camera_views(folder, frame, cameras, left.shape, self.model.vertices, lab.R, lab.t, kp3)
         cam_kp = transform(kp3, lab.R, lab.t)
         return StereoSample(
             left=left, right=right, mask_left=mask_left, mask_right=mask_right,

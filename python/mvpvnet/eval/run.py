@@ -156,7 +156,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
     with torch.no_grad():
         for i in bar:
             try:
-                s = dataset[i]
+                s = dataset.load(i, extra_views=True) if cameras == "all" else dataset[i]
             except SampleError:
                 skipped += 1
                 continue
