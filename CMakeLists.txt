@@ -25,11 +25,19 @@ add_library(mvpnp STATIC cpp/validate.cpp cpp/init.cpp cpp/solver.cpp cpp/batch.
 target_link_libraries(mvpnp PUBLIC mvpnp_minimal Ceres::ceres Eigen3::Eigen)
 target_compile_options(mvpnp PRIVATE -O3)
 
+# The voting kernels: plain C++ loops (one build per SIMD level, chosen at run time).
+add_library(mvpnp_voting STATIC cpp/voting.cpp)
+target_include_directories(mvpnp_voting PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/cpp)
+# no FMA contraction: the stages round like PyTorch's elementwise float32 operations
+target_compile_options(mvpnp_voting PRIVATE -O3 -ffp-contract=off)
+find_package(Threads REQUIRED)
+target_link_libraries(mvpnp_voting PUBLIC Threads::Threads)
+
 if(MVPNP_BUILD_PYTHON)
   find_package(Python 3.9 REQUIRED COMPONENTS Interpreter Development.Module)
   find_package(pybind11 CONFIG REQUIRED)
-  pybind11_add_module(_mvpnp cpp/bindings.cpp)
-  target_link_libraries(_mvpnp PRIVATE mvpnp)
+  pybind11_add_module(_mvpnp cpp/bindings.cpp cpp/voting_bindings.cpp)
+  target_link_libraries(_mvpnp PRIVATE mvpnp mvpnp_voting)
   install(TARGETS _mvpnp LIBRARY DESTINATION mvpvnet)
 endif()
 

@@ -2,7 +2,8 @@
 
 For each object and held-out texture it synthesises a set like the demo's (configs/demo.yaml: every
 training frame its own table, placement and light; the held-out texture in two 15-frame sequences, never
-trained on), trains Mono-18, Parallel-18 (the mono network on left and right views), Stereo-18 and
+trained on), trains Mono-18 (whose network Parallel-18 runs on left and right views; ``--parallel-weights own``
+trains Parallel-18 its own on both views instead), Stereo-18 and
 Stereo-34 with the demo's recipe -- the CPU-sized variants (width 0.25, output stride 16; ResNet34 layers
 for St-34), the same optimiser steps, crops and augmentation for all four, so the comparison is fair --
 evaluates each on the held-out texture and prints the thesis's summary layout beside the published rows.
@@ -39,6 +40,9 @@ def parse_args(argv=None):
     p.add_argument("--steps", type=int, default=None, help="optimiser steps per model (default: the demo's)")
     p.add_argument("--train-poses", type=int, default=None,
                    help="one-frame sequences per training texture (default: the demo's)")
+    p.add_argument("--parallel-weights", choices=["mono", "own"], default="mono",
+                   help="Pr-18 runs Mono's network on both views (mono, the thesis's Parallel) or trains its "
+                        "own on left and right views (own)")
     p.add_argument("--test-samples", type=int, default=30, help="frames evaluated per held-out texture")
     p.add_argument("--data", default=str(ROOT / "data" / "bench"))
     p.add_argument("--out", default=str(ROOT / "runs" / "bench"))
@@ -99,27 +103,32 @@ def main(argv=None) -> int:
             t0 = time.time()
             synthesize(load_config(ROOT / "configs" / "demo.yaml", base))
             print(f"{obj} T{tex}: data in {time.time() - t0:.0f} s", flush=True)
+            trained = {}  # label -> (TrainResult, seconds): Pr-18 may reuse Mono's network
             for label in args.systems:
                 _, system, backbone, modes = SYSTEMS[label]
-                name = f"{label.replace('-', '').lower()}_{obj}_T{tex}"
-                cfg = load_config(ROOT / "configs" / "demo.yaml", base + [f"system={system}", f"model.backbone={backbone}",
-                                                                          f"name={name}"])
-                t0 = time.time()
-                res = train(cfg)[0]
-                train_s = time.time() - t0
+                reuse = label == "Pr-18" and args.parallel_weights == "mono"
+                source = "Mono" if reuse else label
+                if source not in trained:
+                    sys_name = "mono" if reuse else system
+                    name = f"{source.replace('-', '').lower()}_{obj}_T{tex}"
+                    cfg = load_config(ROOT / "configs" / "demo.yaml",
+                                      base + [f"system={sys_name}", f"model.backbone={backbone}", f"name={name}"])
+                    t0 = time.time()
+                    trained[source] = (train(cfg)[0], time.time() - t0)
+                res, train_s = trained[source]
                 rep = evaluate_checkpoint(res.best_checkpoint, root, object_name=obj, textures=[tex], modes=modes,
-                                          out_dir=res.run_dir / "eval", max_samples=args.test_samples, overlays=2,
-                                          progress=False)
+                                          out_dir=res.run_dir / f"eval_{modes[0]}", max_samples=args.test_samples,
+                                          overlays=2, progress=False)
                 for (o, _sys, t), summary in rep.summary_objects.items():
                     results[(o, label, t)] = summary
                 avg = rep.summaries[modes[0]]["average"]
                 records.append({"object": obj, "texture": tex, "system": label, "label": rep.labels[modes[0]],
-                                "train_s": train_s, "steps": res.steps_done, **avg})
+                                "weights": source, "train_s": train_s, "steps": res.steps_done, **avg})
                 mae = "-" if avg["mae_m"] is None else f"{1000 * avg['mae_m']:.1f} mm"  # None: every frame failed
                 print(f"{obj} T{tex} {rep.labels[modes[0]]}: MAE {mae}, <2cm {_fmt(avg['lt_2cm'], '.2f')}, "
                       f"AUC {_fmt(avg['auc'], '.3f')}, AP70 {_fmt(avg['mask_ap70_left'], '.2f')}, kp px "
-                      f"{_fmt(avg['kp_px_median_left'], '.1f')}, failed {avg['n_failed']}/{avg['n']}, trained "
-                      f"{train_s:.0f} s ({res.steps_done} steps)", flush=True)
+                      f"{_fmt(avg['kp_px_median_left'], '.1f')}, failed {avg['n_failed']}/{avg['n']}, "
+                      f"{source}'s network trained {train_s:.0f} s ({res.steps_done} steps)", flush=True)
                 (out / "accuracy.json").write_text(json.dumps(records, indent=1, default=float))
     paths = write_report(out, results, title="mvpvnet synthetic leave-one-texture-out benchmark (CPU-sized networks)")
     print()

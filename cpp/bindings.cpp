@@ -361,6 +361,10 @@ py::tuple ClassicPnP(py::handle object_points, py::handle points, py::handle K, 
 
 }  // namespace
 
+namespace mvpnp_py {
+void BindVoting(py::module_& m);  // voting_bindings.cpp
+}
+
 PYBIND11_MODULE(_mvpnp, m) {
   m.doc() = "Ceres multi-view PnP solver (use the wrappers in mvpvnet.pnp).";
   py::register_exception_translator([](std::exception_ptr p) {
@@ -386,4 +390,6 @@ PYBIND11_MODULE(_mvpnp, m) {
   m.def("solve_stereo_batch", &SolveStereoBatch);
   m.def("epnp", [](py::handle X, py::handle p, py::handle K) { return ClassicPnP(X, p, K, false); });
   m.def("p3p4", [](py::handle X, py::handle p, py::handle K) { return ClassicPnP(X, p, K, true); });
+  py::module_ voting = m.def_submodule("voting", "CPU kernels of RANSAC voting (cpp/voting.h).");
+  mvpnp_py::BindVoting(voting);
 }

@@ -35,23 +35,28 @@ import numpy as np
 import torch
 
 from .voting_stages import (
+    BACKENDS,
     FAR_PX,
     GN_ITERS,
     PARALLEL_SIN,
     VotePixels,
+    check_backend,
     chunk_size,
     cone_planes,
     count_inliers,
     count_with_planes,
+    count_with_planes_cpp,
     draw_hypotheses,
     hypothesis_distribution,
     inlier_mask,
     refine_keypoints,
     refine_with_planes,
+    refine_with_planes_cpp,
     sample_pixels,
 )
 
 __all__ = [
+    "BACKENDS",
     "VotePixels",
     "VotingResult",
     "check_mask_and_field",
@@ -142,6 +147,7 @@ def ransac_voting(
     max_pixels: int = 1024,
     min_pixels: int = 5,
     seed: int | None = None,
+    backend: str = "torch",
 ) -> VotingResult:
     """Vote K keypoints with covariance from an object mask and a vector field (see module docstring).
 
@@ -157,6 +163,9 @@ def ransac_voting(
         max_pixels: object pixels kept per image (a random subset when there are more).
         min_pixels: fewer object pixels than this gives ``valid=False``.
         seed: seeds the random draws (same seed, device and input -> same result); None draws fresh.
+        backend: "torch" (plain PyTorch, any device) or "cpp" (CPU tensors: the extension's kernels
+            count the inliers and refine the winners; the same pixels and hypotheses for the same seed,
+            counts equal but for pixels within float32 rounding of a cone's edge).
 
     Returns ``VotingResult`` float32 tensors on ``vector_field``'s device.
     """
@@ -167,6 +176,7 @@ def ransac_voting(
         raise ValueError(f"topk: expected >= 1 or None, got {topk}")
     B, K = vector_field.shape[:2]
     dev = vector_field.device
+    use_cpp = check_backend(backend, dev) == "cpp"
     if B == 0 or mask.shape[1] == 0 or mask.shape[2] == 0:  # nothing to vote on: empty or invalid results
         return _empty_result(B, K, dev)
     gen = _generator(dev, seed)
@@ -174,13 +184,14 @@ def ransac_voting(
     chunk = int(round_hypotheses)
 
     with torch.no_grad():
-        px = sample_pixels(mask, vector_field, int(max_pixels), gen)
-        planes = cone_planes(px, cos)
+        px = sample_pixels(mask, vector_field, int(max_pixels), gen, backend)
+        planes = cone_planes(px, cos, backend)
         count_chunk = chunk_size(px, max(int(n_hypotheses), chunk))
 
         def draw_and_count(n):
-            h, ok = draw_hypotheses(px, n, gen)
-            return h, count_with_planes(planes, h, count_chunk).long() * ok
+            h, ok = draw_hypotheses(px, n, gen, backend)
+            counts = count_with_planes_cpp(planes, h) if use_cpp else count_with_planes(planes, h, count_chunk)
+            return h, counts.long() * ok
 
         h, w = draw_and_count(int(n_hypotheses))  # (B,K,N) Eq. 2.2 weights
         best_w, best_i = w.max(dim=2)
@@ -209,7 +220,8 @@ def ransac_voting(
             rounds += 1
             done = done_mask()
 
-        mean = refine_with_planes(px, planes, best_h.double(), GN_ITERS)
+        refine = refine_with_planes_cpp if use_cpp else refine_with_planes
+        mean = refine(px, planes, best_h.double(), GN_ITERS)
         _, cov, wsum = hypothesis_distribution(h, w, topk)
 
         valid = enough & (best_w >= 2) & (wsum > 0) & torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(2).all(-1)

@@ -28,6 +28,8 @@ __all__ = [
     "refine_keypoints",
     "refine_with_planes",
     "hypothesis_distribution",
+    "BACKENDS",
+    "check_backend",
     "PARALLEL_SIN",
     "FAR_PX",
     "GN_ITERS",
@@ -38,6 +40,11 @@ PARALLEL_SIN = 1e-3
 # Hypotheses farther than this from the object pixels (px) are treated as points at infinity.
 FAR_PX = 1e5
 GN_ITERS = 3
+# "torch": plain PyTorch on any device; "cpp": the CPU kernels of the extension (cpp/voting.h) for the
+# two inner loops (counting, refinement), everything else as "torch", so the same seed draws the same
+# pixels and hypotheses. The kernels evaluate the same float32 half-plane test; a pixel within rounding
+# of a cone's edge may count either way, and the refinement sums in float64 instead of float32.
+BACKENDS = ("torch", "cpp")
 # pixel-hypothesis pairs per chunk and CPU thread of the inlier counting (2 floats each: 1 MiB)
 _CHUNK_PAIRS = 1 << 17
 
@@ -63,7 +70,8 @@ class VotePixels(NamedTuple):
 
 
 def sample_pixels(
-    mask: torch.Tensor, vector_field: torch.Tensor, max_pixels: int = 1024, generator: torch.Generator | None = None
+    mask: torch.Tensor, vector_field: torch.Tensor, max_pixels: int = 1024, generator: torch.Generator | None = None,
+    backend: str = "torch",
 ) -> VotePixels:
     """Object pixels of each image (a random subset of ``max_pixels`` where there are more) and their votes.
 
@@ -72,6 +80,7 @@ def sample_pixels(
         vector_field: (B, K, 2, H, W) votes (dx, dy) of every pixel for K keypoints, any length.
         max_pixels: most pixels kept per image.
         generator: random source of the subset (on ``vector_field``'s device).
+        backend: one of ``BACKENDS``; the same subset and values either way.
 
     Returns ``VotePixels`` with P = min(max object pixels over the batch, ``max_pixels``) (at least 1).
     """
@@ -89,6 +98,13 @@ def sample_pixels(
         # background pixels were drawn too; topk does not order ties: make the first `count` the object ones
         order = torch.argsort((~torch.gather(flat, 1, idx)).to(torch.int8), dim=1, stable=True)
         idx = torch.gather(idx, 1, order)
+    if check_backend(backend, dev) == "cpp":
+        field = vector_field.detach()
+        field = field if field.dtype == torch.float32 else field.float()
+        uv, centre, direction, usable = _kernels().gather_votes(idx.numpy(), count.numpy(), field.numpy())
+        uv, direction = torch.from_numpy(uv), torch.from_numpy(direction)
+        return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), torch.from_numpy(usable).view(torch.bool),
+                          count, torch.from_numpy(centre))
     uv = torch.stack([idx % W, idx // W], dim=1).float()  # (B,2,P)
     w_obj = is_obj.float()
     centre = (uv * w_obj[:, None]).sum(-1) / w_obj.sum(1).clamp_min(1)[:, None]  # integer sums: exact
@@ -100,17 +116,21 @@ def sample_pixels(
     return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), usable, count, centre)
 
 
-def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | None = None):
+def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | None = None, backend: str = "torch"):
     """``n`` keypoint hypotheses per image and keypoint: intersections of the vote lines of random pixel pairs.
 
     Returns (points, ok): points (B, K, n, 2) in ``pixels``' centred coordinates (component-major like
     ``VotePixels.uv``), zero where ok (B, K, n) is False (a pixel paired with itself, an unusable vote,
-    nearly parallel lines or a point farther than 1e5 px).
+    nearly parallel lines or a point farther than 1e5 px). ``backend``: one of ``BACKENDS`` (the same
+    points either way).
     """
     B, K, P, _ = pixels.direction.shape
     dev = pixels.uv.device
-    c = pixels.count.clamp_min(1).float()[:, None, None, None]
     r = torch.rand((B, K, n, 2), generator=generator, device=dev)
+    if check_backend(backend, dev) == "cpp":
+        pts, ok = _kernels().draw_hypotheses(*_pixel_arrays(pixels), r.reshape(B * K, n, 2).numpy(), PARALLEL_SIN, FAR_PX)
+        return torch.from_numpy(pts).reshape(B, K, 2, n).transpose(2, 3), torch.from_numpy(ok).view(torch.bool).reshape(B, K, n)
+    c = pixels.count.clamp_min(1).float()[:, None, None, None]
     ij = torch.minimum((r * c).long(), (c - 1).long()).transpose(2, 3).reshape(B, K, 1, 2 * n)  # i's, then j's
     uv = pixels.uv.transpose(1, 2)[:, None].expand(B, K, 2, P)
     table = torch.cat([uv, pixels.direction.transpose(2, 3), pixels.usable[:, :, None].to(uv.dtype)], 2)  # (B,K,5,P)
@@ -126,18 +146,21 @@ def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | Non
     return h.transpose(2, 3), ok
 
 
-def cone_planes(pixels: VotePixels, inlier_cos: float) -> torch.Tensor:
+def cone_planes(pixels: VotePixels, inlier_cos: float, backend: str = "torch") -> torch.Tensor:
     """(B*K, 3, 2P): the two half-planes whose intersection is pixel p's inlier cone.
 
     cos(vote v, h - p) > c  <=>  |v x (h - p)| < t v . (h - p) with t = tan(arccos c)  <=>
     b1 = (w - t v) . (h - p) < 0 and b2 = (-w - t v) . (h - p) < 0, w = v rotated by +90 degrees. Column
     p (p + P) holds (m, -m . p) of b1 (b2), so [h, 1] @ planes gives both. Negative, not positive: an
     exact zero (h on the cone's edge or at p) sums to +0 in IEEE arithmetic, whose sign bit is clear,
-    so "both sign bits set" is the strict test. Unusable pixels get b1 = 1.
+    so "both sign bits set" is the strict test. Unusable pixels get b1 = 1. ``backend``: one of
+    ``BACKENDS`` (the same values either way).
     """
     B, K, P, _ = pixels.direction.shape
     c = float(inlier_cos)
     t = math.sqrt(max(1.0 - c * c, 0.0)) / c
+    if check_backend(backend, pixels.uv.device) == "cpp":
+        return torch.from_numpy(_kernels().cone_planes(*_pixel_arrays(pixels), t))
     v = pixels.direction.transpose(2, 3)  # (B,K,2,P)
     tv = t * v
     w = torch.stack([-v[:, :, 1], v[:, :, 0]], 2)
@@ -154,6 +177,45 @@ def chunk_size(pixels: VotePixels, n: int) -> int:
     cpu = pixels.uv.device.type == "cpu"
     pairs = _CHUNK_PAIRS * min(max(torch.get_num_threads(), 1), 8) if cpu else 64 * _CHUNK_PAIRS
     return max(1, min(n, pairs // max(B * K * P, 1)))
+
+
+def check_backend(backend, device) -> str:
+    """``backend`` if it is one of ``BACKENDS`` usable on ``device``, else ValueError naming it."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "cpp" and torch.device(device).type != "cpu":
+        raise ValueError(f"backend: 'cpp' runs on CPU tensors, got tensors on {device}; use backend='torch'")
+    return backend
+
+
+def _kernels():
+    from . import _mvpnp
+    return _mvpnp.voting
+
+
+def _pixel_arrays(pixels: VotePixels):
+    """(uv (B, 2, P), direction (B, K, 2, P), usable (B, K, P) uint8, count (B,) int64) numpy views for the kernels."""
+    uv = pixels.uv.transpose(1, 2).float().contiguous()
+    d = pixels.direction.transpose(2, 3).float().contiguous()
+    return uv.numpy(), d.numpy(), pixels.usable.contiguous().view(torch.uint8).numpy(), pixels.count.long().numpy()
+
+
+def count_with_planes_cpp(planes: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """``count_with_planes`` by the extension's kernel (CPU tensors): (B, K, N) int32."""
+    B, K, N, _ = points.shape
+    pts = points.transpose(2, 3).float().contiguous().reshape(B * K, 2, N)
+    counts = _kernels().count_inliers(planes.contiguous().numpy(), pts.numpy(), max(torch.get_num_threads(), 1))
+    return torch.from_numpy(counts).reshape(B, K, N)
+
+
+def refine_with_planes_cpp(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:
+    """``refine_with_planes`` by the extension's kernel (CPU tensors, sums in float64): (B, K, 2) float64."""
+    B, K = x.shape[:2]
+    uv = pixels.uv.transpose(1, 2).float().contiguous().numpy()
+    d = pixels.direction.transpose(2, 3).float().contiguous().numpy()
+    out = _kernels().refine_keypoints(uv, d, planes.contiguous().numpy(), x.double().reshape(B * K, 2).numpy(),
+                                      int(iterations), max(torch.get_num_threads(), 1))
+    return torch.from_numpy(out).reshape(B, K, 2)
 
 
 def _homogeneous(points: torch.Tensor) -> torch.Tensor:
@@ -182,7 +244,8 @@ def count_with_planes(planes: torch.Tensor, points: torch.Tensor, chunk: int) ->
 
 
 def count_inliers(
-    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, ok: torch.Tensor | None = None
+    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, ok: torch.Tensor | None = None,
+    backend: str = "torch",
 ) -> torch.Tensor:
     """Eq. 2.2 support of each point: the number of pixels whose vote has cosine > ``inlier_cos`` with
     the direction from the pixel to the point.
@@ -195,10 +258,14 @@ def count_inliers(
 
     Returns (B, K, N) int64. No square roots and no (N, P, 2) differences: the test is one small matrix
     product per keypoint (see ``cone_planes``), evaluated in chunks of hypotheses (float32: a point
-    within rounding of a cone's edge may count either way).
+    within rounding of a cone's edge may count either way). ``backend``: one of ``BACKENDS``.
     """
     N = points.shape[2]
-    counts = count_with_planes(cone_planes(pixels, inlier_cos), points, chunk_size(pixels, N)).long()
+    planes = cone_planes(pixels, inlier_cos)
+    if check_backend(backend, points.device) == "cpp":
+        counts = count_with_planes_cpp(planes, points).long()
+    else:
+        counts = count_with_planes(planes, points, chunk_size(pixels, N)).long()
     return counts if ok is None else counts * ok
 
 
@@ -227,7 +294,8 @@ def _solve2(S: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
 
 
 def refine_keypoints(
-    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, iterations: int = GN_ITERS
+    pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, iterations: int = GN_ITERS,
+    backend: str = "torch",
 ) -> torch.Tensor:
     """Least-squares refinement of one point per image and keypoint over its inlier votes.
 
@@ -237,9 +305,12 @@ def refine_keypoints(
     ``inlier_cos``) are re-selected before every step. Minimising plain perpendicular distances, as the
     original PVNet does, pulls keypoints far from the object towards it by a bias that grows with the
     vote noise. Per-pixel sums in float32, the point and the 2x2 solves in float64; returns (B, K, 2) in
-    ``points``' dtype.
+    ``points``' dtype. ``backend``: one of ``BACKENDS`` ("cpp" sums in float64).
     """
-    return refine_with_planes(pixels, cone_planes(pixels, inlier_cos), points, int(iterations)).to(points.dtype)
+    planes = cone_planes(pixels, inlier_cos)
+    if check_backend(backend, points.device) == "cpp":
+        return refine_with_planes_cpp(pixels, planes, points, int(iterations)).to(points.dtype)
+    return refine_with_planes(pixels, planes, points, int(iterations)).to(points.dtype)
 
 
 def refine_with_planes(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:

@@ -1,0 +1,48 @@
+// The two inner loops of RANSAC voting (python/mvpvnet/voting.py) as tight CPU kernels: the Eq. 2.2
+// inlier counts of many hypotheses and the least-squares refinement of the winners. Both take the
+// half-plane form of the inlier cones built by mvpvnet.voting_stages.cone_planes, so a pixel supports
+// a point h iff b1 = n1 . h + o1 < 0 and b2 = n2 . h + o2 < 0 (float32, like the PyTorch path).
+// No Ceres, no Eigen, no Python: plain loops the compiler vectorises.
+#pragma once
+
+#include <cstdint>
+
+namespace mvpnp {
+namespace voting {
+
+// The stages below reproduce mvpvnet.voting_stages' float32 arithmetic operation by operation (built
+// without FMA contraction), so for the same inputs they return the PyTorch stages' values bit for bit;
+// only CountInliers' three-term sums may round differently from a matrix product's.
+
+// VotePixels of the kept pixels idx (B, P) (flat indices into H x W; the first count[b] are object
+// pixels, the rest padding) and a vector field read through its element strides (B, K, 2, H, W).
+//   uv: (B, 2, P) out, pixel centres minus centre (B, 2) out, the mean of the object pixels;
+//   direction: (B, K, 2, P) out, unit votes, 0 where usable (B, K, P) out is 0.
+void GatherVotes(const int64_t* idx, const int64_t* count, int B, int P, const float* field, const int64_t* strides,
+                 int K, int W, float* uv, float* centre, float* direction, uint8_t* usable);
+
+// The two half-planes of each pixel's inlier cone (mvpvnet.voting_stages.cone_planes): (B * K, 3, 2P).
+void ConePlanes(const float* uv, const float* direction, const uint8_t* usable, int B, int K, int P, float tan_half,
+                float* planes);
+
+// Hypotheses from the uniform numbers r (Q, N, 2) in [0, 1) (mvpvnet.voting_stages.draw_hypotheses):
+// points (Q, 2, N) out, ok (Q, N) out. Q = B * K; pixel counts count (B,).
+void DrawHypotheses(const float* uv, const float* direction, const uint8_t* usable, const int64_t* count, int B,
+                    int K, int P, const float* r, int N, float parallel_sin, float far_px, float* points, uint8_t* ok);
+
+// counts[q * N + n] = number of pixels p < P of problem q whose cone holds points[q, n].
+//   planes: (Q, 3, 2P) float32 rows (nx, ny, offset); columns p and P + p are pixel p's two half-planes.
+//   points: (Q, 2, N) float32 (x row, then y row), in the planes' coordinates.
+//   counts: (Q, N) int32 out. Problems are split over n_threads threads (<= 0: one).
+void CountInliers(const float* planes, const float* points, int Q, int P, int N, int32_t* counts, int n_threads);
+
+// Refines x[q] (Q = B * K points, float64, in/out) over its inlier votes: one linear step (the point
+// nearest the inlier lines, each weighted by 1 / distance^2), then `iterations` Gauss-Newton steps on
+// sin(angle(vote, p -> x)); inliers re-selected before each step; a (near) singular 2x2 system leaves
+// x as it is. Sums in float64.
+//   uv: (B, 2, P) pixel coordinates; direction: (B, K, 2, P) unit votes; planes as above (Q = B * K).
+void RefineKeypoints(const float* uv, const float* direction, const float* planes, int B, int K, int P,
+                     int iterations, double* x, int n_threads);
+
+}  // namespace voting
+}  // namespace mvpnp

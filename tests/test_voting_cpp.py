@@ -1,0 +1,123 @@
+"""The CPU kernels of RANSAC voting (backend="cpp", cpp/voting.h) against the PyTorch stages they
+replace: the same values bit for bit where the arithmetic is the same, and within float rounding where
+it is not (inlier counts on a cone's edge, the float64 refinement)."""
+import pytest
+import torch
+
+from mvpvnet import voting_stages as vs
+from mvpvnet.losses import vector_field_target
+from mvpvnet.voting import ransac_voting, ransac_voting_naive
+
+H, W = 90, 160
+KP = torch.tensor([[80.3, 45.6], [101.2, 30.9], [-25.5, 20.25], [230.0, 140.0], [70.0, 50.0]])
+
+
+@pytest.fixture
+def inputs(ellipse, rotate_votes):
+    """(masks (3,H,W), keypoints (3,5,2), noisy field (3,5,2,H,W)); image 2 has fewer object pixels
+    than the 300 kept, so its pixel list is padded."""
+    masks = torch.stack([ellipse(H, W, 80, 45, 35, 20), ellipse(H, W, 60, 50, 20, 25), ellipse(H, W, 40, 30, 6, 5)])
+    kps = torch.stack([KP, KP + torch.tensor([-7.0, 3.0]), KP * 0.5])
+    field = vector_field_target(masks[:, None], kps[:, None])[:, 0]
+    noisy = rotate_votes(field, 0.05, seed=2) * 3.0  # any length
+    noisy[0, 1, :, 40, 80] = 0.0  # a zero vote
+    noisy[1, 2, 0, 45:55, 55:65] = float("nan")  # broken votes
+    return masks, kps, noisy
+
+
+def _pixels(masks, field, backend, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return vs.sample_pixels(masks, field, 300, gen, backend), gen
+
+
+def test_sample_pixels_planes_and_hypotheses_are_the_same_bit_for_bit(inputs):
+    masks, _, noisy = inputs
+    # a channels-last field (what the network gives) is read through its strides, without a copy
+    strided = noisy.reshape(15, 2, H, W).contiguous(memory_format=torch.channels_last).reshape(3, 5, 2, H, W)
+    for field in (noisy, strided, noisy.double()):
+        (pt, gt), (pc, gc) = _pixels(masks, field, "torch"), _pixels(masks, field, "cpp")
+        assert int(pc.count[2]) < 300 and bool((~pc.usable[1, 2]).any())
+        for a, b in zip(pt, pc):
+            assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
+        assert torch.equal(vs.cone_planes(pt, 0.99), vs.cone_planes(pc, 0.99, "cpp"))
+        ht, okt = vs.draw_hypotheses(pt, 700, gt)
+        hc, okc = vs.draw_hypotheses(pc, 700, gc, "cpp")
+        assert okt.dtype == okc.dtype == torch.bool and torch.equal(okt, okc) and torch.equal(ht, hc)
+        assert hc.shape == (3, 5, 700, 2) and 0.5 < float(okc.float().mean()) < 1.0
+
+
+def test_counts_agree_with_the_matrix_product_and_the_definition(inputs):
+    masks, _, noisy = inputs
+    px, gen = _pixels(masks, noisy, "cpp")
+    h, ok = vs.draw_hypotheses(px, 203, gen, "cpp")  # not a multiple of the kernel's block of 8
+    for cos in (0.99, 0.9):
+        cpp = vs.count_inliers(px, h, cos, ok, backend="cpp")
+        ref = vs.count_inliers(px, h, cos, ok)
+        assert cpp.dtype == torch.int64 and cpp.shape == (3, 5, 203)
+        # exact float64 cosines: the definition of Eq. 2.2
+        r = h.double()[:, :, :, None] - px.uv.double()[:, None, None]
+        c = (px.direction.double()[:, :, None] * r).sum(-1) / r.norm(dim=-1)
+        exact = ((c > cos) & px.usable[:, :, None]).sum(-1) * ok
+        for n in (cpp, ref):
+            assert (n - exact).abs().max().item() <= 1 and (n != exact).float().mean().item() < 0.01
+        assert (cpp != ref).float().mean().item() < 0.01
+
+
+def test_refinement_agrees_with_the_float32_stage(inputs):
+    masks, kps, noisy = inputs
+    px, gen = _pixels(masks, noisy, "cpp")
+    h, ok = vs.draw_hypotheses(px, 256, gen, "cpp")
+    w = vs.count_inliers(px, h, 0.99, ok)
+    best = torch.gather(h, 2, w.argmax(2)[..., None, None].expand(3, 5, 1, 2))[:, :, 0].double()
+    a = vs.refine_keypoints(px, best, backend="cpp")
+    b = vs.refine_keypoints(px, best)
+    assert a.dtype == torch.float64 and a.shape == (3, 5, 2)
+    assert (a - b).abs().max().item() < 1e-3  # float64 against float32 sums
+    err = (a + px.centre[:, None] - kps).norm(dim=-1)
+    assert err[:2][:, [0, 1, 4]].max().item() < 0.5
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_ransac_voting_backends_agree(inputs, threads):
+    masks, _, noisy = inputs
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for seed in range(3):
+            t = ransac_voting(masks, noisy, seed=seed, max_pixels=300)
+            c = ransac_voting(masks, noisy, seed=seed, max_pixels=300, backend="cpp")
+            assert torch.equal(t.valid, c.valid) and bool(c.valid[:2].all())
+            assert (t.mean - c.mean).norm(dim=-1).max().item() < 0.05
+            assert (t.inlier_ratio - c.inlier_ratio).abs().max().item() <= 1.0 / 300 + 1e-6
+            assert torch.allclose(t.cov, c.cov, rtol=0.05, atol=1e-3)
+    finally:
+        torch.set_num_threads(old)
+
+
+def test_cpp_backend_matches_the_naive_reference_statistically(ellipse, rotate_votes):
+    mask = ellipse(40, 64, 30, 20, 14, 9)[None]
+    kp = torch.tensor([[[31.0, 19.5], [40.0, 12.0], [-8.0, 30.0], [70.0, 45.0]]])
+    field = rotate_votes(vector_field_target(mask[:, None], kp[:, None])[:, 0], 0.03, seed=3)
+    fast = [ransac_voting(mask, field, seed=s, n_hypotheses=256, topk=64, backend="cpp") for s in range(4)]
+    slow = [ransac_voting_naive(mask, field, seed=s, n_hypotheses=256, topk=64) for s in range(2)]
+    f_mean = torch.stack([r.mean for r in fast]).mean(0)
+    s_mean = torch.stack([r.mean for r in slow]).mean(0)
+    assert all(bool(r.valid.all()) for r in fast) and (f_mean - s_mean).norm(dim=-1).max().item() < 0.1
+    assert (f_mean[0, :2] - kp[0, :2]).norm(dim=-1).max().item() < 0.2
+
+
+def test_bad_backend_and_arrays_are_named():
+    mask = torch.ones(1, 8, 8, dtype=torch.bool)
+    field = torch.ones(1, 2, 2, 8, 8)
+    with pytest.raises(ValueError, match="backend: expected one of"):
+        ransac_voting(mask, field, backend="gpu")
+    with pytest.raises(ValueError, match="backend: 'cpp' runs on CPU tensors"):
+        vs.check_backend("cpp", "cuda")
+    from mvpvnet._mvpnp import voting
+    planes = torch.zeros(4, 3, 10).numpy()
+    with pytest.raises(ValueError, match="points: expected shape \\(4, 2, N\\)"):
+        voting.count_inliers(planes, torch.zeros(3, 2, 5).numpy())
+    with pytest.raises(ValueError, match="planes: expected"):
+        voting.count_inliers(torch.zeros(4, 3, 9).numpy(), torch.zeros(4, 2, 5).numpy())
+    with pytest.raises(ValueError, match="idx: pixel index out of the image"):
+        voting.gather_votes(torch.tensor([[64]]).numpy(), torch.tensor([1]).numpy(), field.numpy())
