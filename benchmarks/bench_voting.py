@@ -6,7 +6,8 @@
 Cases: one view, a disc-shaped object mask (3800 px at 320x180, 20 000 px at 640x360), 9 keypoints (7 on
 or near the object, one 3 radii away, the centre), every vote rotated by N(0, 3 deg), default parameters,
 seed 0. "before" is ``ransac_voting`` / the priors as of commit 72b858d, copied below verbatim;
-"after" is the installed ``mvpvnet``; ``ransac_voting_naive`` (numpy loops, every object pixel) is the
+"after" is the installed ``mvpvnet``, with ``backend="torch"`` (the default) and ``backend="cpp"`` (the
+extension's kernels; the 2-view row is per view of one call on a pair); ``ransac_voting_naive`` (numpy loops, every object pixel) is the
 peer. Each figure is the median over the runs of the wall-clock time and of the process CPU time (all
 threads; on a shared machine the steadier of the two); /proc/loadavg is printed beside each row. The
 "err" column is the mean keypoint error (px) against the truth; "same" says whether after returned
@@ -104,7 +105,7 @@ def main():
     for H, W, n_px in CASES:
         mask, field, kp = scene(H, W, n_px)
         size, npx = f"{W}x{H}", int(mask.sum())
-        goal = f"<= {GOAL_MS:g} ms" if (H, W) == (180, 320) else ""
+        goal = f"<= {GOAL_MS:g} ms"
 
         def err(r):
             return f"{float((r.mean[0] - kp).norm(dim=-1).mean()):.3f}"
@@ -113,8 +114,16 @@ def main():
         row("ransac_voting", size, npx, "before (72b858d)", wb, cb, goal, err(before))
         wa, ca, after = timed(lambda: ransac_voting(mask, field, seed=0), args.runs)
         ok = "met" if wa <= GOAL_MS else "not met"
-        row("ransac_voting", size, npx, f"after ({wb / wa:.1f}x)", wa, ca, f"{goal} ({ok})" if goal else "",
-            err(after), same(before, after))
+        row("ransac_voting", size, npx, f"after, torch ({wb / wa:.1f}x)", wa, ca, f"{goal} ({ok})", err(after),
+            same(before, after))
+        wc, cc, fast = timed(lambda: ransac_voting(mask, field, seed=0, backend="cpp"), args.runs)
+        ok = "met" if wc <= GOAL_MS else "not met"
+        row("ransac_voting", size, npx, f"after, cpp kernels ({wb / wc:.1f}x)", wc, cc, f"{goal} ({ok})", err(fast),
+            same(before, fast))
+        m2, f2 = mask.expand(2, H, W), field.expand(2, -1, -1, -1, -1)
+        w2, c2, _ = timed(lambda: ransac_voting(m2, f2, seed=0, backend="cpp"), args.runs)
+        row("ransac_voting, 2 views in one call", size, npx, "after, cpp kernels", w2 / 2, c2 / 2,
+            f"{goal} per view ({'met' if w2 / 2 <= GOAL_MS else 'not met'})")
         if (H, W) == (180, 320) or not args.quick:
             n = 1 if args.quick or (H, W) != (180, 320) else 3
             wn, cn, naive = timed(lambda: ransac_voting_naive(mask, field, seed=0), n, warmup=0)

@@ -76,12 +76,27 @@ class _Oracle:
         return SimpleNamespace(R=s.R, t=t, valid=True, keypoints_px=kp, masks=masks, keypoint_cov_px2=cov)
 
 
+def test_the_voting_backends_give_the_same_evaluation(trained, tmp_path):
+    """A real (2-step) network evaluated with the PyTorch and the C++ voting: the same records."""
+    root, res = trained
+    reps = [E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / b, overlays=0, progress=False,
+                                  modes=["parallel"], voting_backend=b) for b in ("torch", "cpp")]
+    a, b = (r.summaries["parallel"]["average"] for r in reps)
+    assert a["n"] == b["n"] == 4 and a["n_failed"] == b["n_failed"]
+    assert a["mask_ap70_left"] == b["mask_ap70_left"]
+    for key in ("kp_px_median_left", "kp_px_median_right"):
+        if a[key] is not None:
+            assert b[key] == pytest.approx(a[key], rel=0.05, abs=0.5)
+    with pytest.raises(ValueError, match="voting_backend: expected one of"):
+        E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "x", voting_backend="numba")
+
+
 def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     root, res = trained
     from mvpvnet.data.tod import TODDataset
     ds = TODDataset(root, "mug_0")
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1 if mode == "mono" else 2))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1 if mode == "mono" else 2))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "o", overlays=0, progress=False,
                                 dataset=ds)
     for system in ("mono", "parallel"):
@@ -96,7 +111,7 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     assert rep.summaries["parallel"]["average"]["kp_px_p90_right"] == pytest.approx(0.0, abs=1e-3)
     # keypoints 5 px off (3, 4) in both views, pose exact: the stage error is 5 px, the pose metrics unchanged
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "k", overlays=0, progress=False,
                                 dataset=ds, modes=["parallel"])
     a = rep.summaries["parallel"]["average"]
@@ -106,13 +121,13 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     assert rows and all(float(r["kp_px_median_left"]) == pytest.approx(5.0, abs=1e-3) for r in rows)
     # a pose 2 m too far is a failed detection (MAE > 1 m): counted, excluded
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "f", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
     assert rep.summaries["mono"]["average"]["n_failed"] == 4
     # 3 cm too far: MAE is exactly 0.03 m for every frame
     monkeypatch.setattr(E, "make_predictor",
-                        lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1, 0.03))
+                        lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1, 0.03))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "g", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
     a = rep.summaries["mono"]["average"]
@@ -147,12 +162,12 @@ def test_validation_scores_every_frame_and_breaks_ties_by_keypoint_error(trained
     ck = E.load_checkpoint(res.best_checkpoint)
     idx = list(range(len(ds)))
     # poses 2 m off: every frame failed, yet the masks are exact and so is the segmentation score
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 2, 2.0))
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 2, 2.0))
     m = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="parallel", priors=True, image_scale=None,
                              device="cpu")
     assert m["add_s"] == 0.0 and m["n_failed"] == len(idx) and m["mask_ap70"] == 1.0
     assert m["kp_px"] == pytest.approx(0.0, abs=1e-3)
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None: _Oracle(ds, 1))
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1))
     good = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="mono", priors=True, image_scale=None,
                                 device="cpu")
     assert good["add_s"] == 1.0 and good["mask_ap70"] == 1.0
@@ -191,7 +206,7 @@ def test_every_camera_of_a_trinocular_rig(trained, tmp_path, monkeypatch):
 
     seen = []
 
-    def fake(net, ck, K, mode, priors, device, T_cam_ref=None):
+    def fake(net, ck, K, mode, priors, device, T_cam_ref=None, **_):
         seen.append((np.shape(K), len(T_cam_ref)))
         return Oracle3(ds, 3)
 
@@ -212,7 +227,7 @@ def test_whitened_keypoint_errors_of_an_evaluation(trained, monkeypatch):
     root, res = trained
     from mvpvnet.data.tod import TODDataset
     ds = TODDataset(root, "mug_0")
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None:
+    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_:
                         _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
     ck = E.load_checkpoint(res.best_checkpoint)
     ev = E.evaluate_indices(None, ck, ds, [0, 1, 2], mode="parallel", device="cpu", progress=False,

@@ -75,10 +75,11 @@ def _rot_err_deg(R):
     return np.rad2deg(np.arccos(np.clip((np.trace(R.T @ R_GT) - 1) / 2, -1, 1)))
 
 
-@pytest.mark.parametrize("mode", ["mono", "parallel", "stereo"])
-def test_ideal_outputs_give_the_pose(mode):
+@pytest.mark.parametrize("mode,backend", [("mono", "torch"), ("parallel", "torch"), ("stereo", "torch"),
+                                          ("parallel", "cpp")])
+def test_ideal_outputs_give_the_pose(mode, backend):
     net = IdealNet(2 if mode == "stereo" else 1)
-    pred = Predictor(net, KP3, K, BASELINE, mode=mode)
+    pred = Predictor(net, KP3, K, BASELINE, mode=mode, voting_kwargs={"backend": backend})
     p = pred.predict(LEFT, None if mode == "mono" else RIGHT)
     assert isinstance(p, PosePrediction) and p.valid, p.error
     assert np.linalg.norm(p.t - T_GT) < 1e-3
@@ -144,6 +145,8 @@ def test_wrong_inputs_raise():
         Predictor(IdealNet(1), KP3, K, BASELINE, mode="triple")
     with pytest.raises(ValueError, match="priors"):
         Predictor(IdealNet(1), KP3, K, BASELINE, priors={"detection", "bogus"})
+    with pytest.raises(ValueError, match="voting_kwargs: backend: expected one of"):
+        Predictor(IdealNet(1), KP3, K, BASELINE, voting_kwargs={"backend": "fast"})
 
 
 def test_from_checkpoint_round_trip(tmp_path):

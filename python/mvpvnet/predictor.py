@@ -246,6 +246,12 @@ class Predictor:
         self.K = Ks
         self.baseline = None if baseline is None else float(baseline)
         self.voting_kwargs = {"seed": 0, **(voting_kwargs or {})}
+        if "backend" in self.voting_kwargs:
+            from .voting_stages import check_backend
+            try:
+                check_backend(self.voting_kwargs["backend"], self.device)
+            except ValueError as e:
+                raise ValueError(f"voting_kwargs: {e}") from None
         self.pnp_kwargs = {"weighting": "mahalanobis", "init": "lowest_variance", "reject_ratio": 3.0, **(pnp_kwargs or {})}
         self.min_mask_pixels = int(min_mask_pixels)
         self.detection_step = float(detection_step)

@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", choices=["pair", "all"], default="pair",
                    help="all: run parallel on every camera of the data's rig (rig.json, e.g. mvpvnet-synth --rig "
                         "trinocular); metrics stay on the left camera (default: pair)")
+    p.add_argument("--voting-backend", choices=["torch", "cpp"], default="torch",
+                   help="RANSAC voting in plain PyTorch (any device) or by the extension's CPU kernels (cpp: "
+                        "several times faster on a CPU; --device cpu only) (default: torch)")
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p
 
@@ -66,7 +69,7 @@ def _main(args) -> int:
     rep = evaluate_checkpoint(args.checkpoint, args.data, object_name=args.object, textures=textures,
                               modes=args.mode, out_dir=args.out, priors=not args.no_priors,
                               max_samples=args.max_samples, overlays=args.overlays, device=args.device,
-                              model_path=args.model_path, cameras=args.cameras)
+                              model_path=args.model_path, cameras=args.cameras, voting_backend=args.voting_backend)
     print(rep.files["summary_md"].read_text())
     print(f"outputs in {rep.out_dir}: summary.json, summary.md, report.md, summary.csv, per_sample.csv, bop/, "
           f"accuracy_curve.png, overlays/ ({len(rep.files.get('overlays', []))} PNGs)")

@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda when available)")
     run.add_argument("--batch", type=int, default=1, help="frames per network forward (default 1)")
     run.add_argument("--no-priors", action="store_true", help="switch off the single-object priors (thesis 3.4)")
+    run.add_argument("--voting-backend", choices=["torch", "cpp"], default="torch",
+                     help="RANSAC voting in plain PyTorch or by the extension's CPU kernels (cpp: several times "
+                          "faster on a CPU; --device cpu only) (default: torch)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p
@@ -78,7 +81,8 @@ def _main(args) -> int:
                           right_calibration=cal_right, calibration_units=args.calibration_units,
                           network=args.network, device=device, batch=args.batch, overlays=args.overlays,
                           overwrite=args.overwrite, progress=not args.quiet, priors=not args.no_priors,
-                          model_path=args.model, obj_id=args.obj_id, alpha=args.alpha)
+                          model_path=args.model, obj_id=args.obj_id, alpha=args.alpha,
+                          predictor_kwargs={"voting_kwargs": {"backend": args.voting_backend}})
     n_ov = len(run_.files.get("overlays", []))
     print(f"{run_.n_valid} of {run_.n_frames} frames with a valid pose; outputs in {run_.out_dir}: poses.jsonl, "
           f"poses.csv, bop_results.csv, run.json" + (f", overlays/ ({n_ov} PNGs)" if args.overlays else ""))

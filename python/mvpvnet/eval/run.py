@@ -105,12 +105,15 @@ def build_net(ck: dict, device, source="checkpoint"):
 CAMERAS = ("pair", "all")  # evaluate_*(cameras=...): the rectified pair, or every camera of the rig
 
 
-def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device, T_cam_ref=None):
+def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device, T_cam_ref=None,
+                   voting_backend: str = "torch"):
     """Predictor of ``net`` as system ``mode`` for images of intrinsics ``K_scaled`` ((3, 3), or one per
     camera) (the checkpoint's keypoints, baseline and detection-prior N_min); ``T_cam_ref``: a rig's
-    camera <- left transforms ("parallel" on more than the pair)."""
+    camera <- left transforms ("parallel" on more than the pair); ``voting_backend``: ``ransac_voting``'s
+    ``backend``."""
     from ..predictor import Predictor
-    kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref)
+    kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref,
+                  voting_kwargs={"backend": voting_backend})
     n_min = ckpt.min_mask_pixels(ck)
     if n_min is not None:
         kwargs["min_mask_pixels"] = n_min
@@ -122,7 +125,7 @@ def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool,
 def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
                      image_scale: float | None = None, device=None, progress: bool = True,
                      keep_predictions: Sequence[int] = (), desc: str | None = None,
-                     cameras: str = "pair") -> IndexEvaluation:
+                     cameras: str = "pair", voting_backend: str = "torch") -> IndexEvaluation:
     """Run ``net`` (weights of checkpoint dict ``ck``) as system ``mode`` over dataset frames ``indices``.
 
     Images are resized by ``image_scale`` (default: the checkpoint's) before the network; metrics use the
@@ -130,7 +133,8 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
     ``keep_predictions``: dataset indices whose masks and keypoints are kept in the outcomes (overlays).
     ``cameras="all"`` (mode "parallel"): every camera of the frame's rig (``StereoSample.extra_views``)
     joins the solve; the pose metrics stay on the left camera, and the masks of the cameras beyond the
-    pair are scored into ``PoseRecord.mask_iou_extra``. Damaged frames (SampleError) are skipped and counted.
+    pair are scored into ``PoseRecord.mask_iou_extra``. ``voting_backend``: ``ransac_voting``'s ``backend``
+    ("torch" or "cpp"). Damaged frames (SampleError) are skipped and counted.
     """
     from tqdm.auto import tqdm
     from ..data.tod import SampleError
@@ -171,7 +175,8 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             key = Ks.tobytes() + np.float64(s.baseline).tobytes() + b"".join(T.tobytes() for T in rig or ())
             if key not in predictors:
                 ck_view = dict(ck, baseline=float(s.baseline))
-                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig)
+                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig,
+                                                 voting_backend=voting_backend)
             pred = predictors[key]
             images = [rescale.image(s.left)]
             if image_views(mode) == 2:
@@ -268,18 +273,22 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
                         textures: Sequence[int] | None = None, modes: Sequence[str] | None = None,
                         out_dir: str | Path | None = None, priors: bool = True, max_samples: int | None = None,
                         overlays: int = 4, device=None, model_path=None, progress: bool = True,
-                        dataset=None, cameras: str = "pair") -> EvaluationReport:
+                        dataset=None, cameras: str = "pair", voting_backend: str = "torch") -> EvaluationReport:
     """Evaluate ``checkpoint`` on ``textures`` (default: the checkpoint's held-out texture) of
     ``object_name`` (default: the checkpoint's) under ``data_root`` (default: the training root).
 
     modes: systems to run (default: all the network supports: mono+parallel for a mono net, stereo for
     a stereo net). max_samples: cap per texture (evenly spaced frames). cameras: "pair", or "all" to run
     "parallel" on every camera of the data's rig (``rig.json``; its label then says how many cameras).
-    Returns the numbers and writes the files listed in the module docstring into ``out_dir`` (default
+    voting_backend: ``ransac_voting``'s ``backend``: "torch" (plain PyTorch) or "cpp" (the extension's
+    CPU kernels, several times faster on a CPU). Returns the numbers and writes the files listed in the module docstring into ``out_dir`` (default
     ``<checkpoint dir>/eval``).
     """
     if cameras not in CAMERAS:
         raise ValueError(f"cameras: expected one of {CAMERAS}, got {cameras!r}")
+    from ..voting_stages import BACKENDS
+    if voting_backend not in BACKENDS:
+        raise ValueError(f"voting_backend: expected one of {BACKENDS}, got {voting_backend!r}")
     ck = load_checkpoint(checkpoint)
     cfg = ck.get("config", {})
     object_name = object_name or ck.get("object_name") or cfg.get("data", {}).get("object")
@@ -337,7 +346,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
         for t in textures:
             res = evaluate_indices(net, ck, dataset, per_tex_idx[t], mode=mode, priors=priors, device=device,
                                    progress=progress, keep_predictions=overlay_idx,
-                                   desc=f"{labels[mode]} T{t}", cameras=cameras if mode == "parallel" else "pair")
+                                   desc=f"{labels[mode]} T{t}", cameras=cameras if mode == "parallel" else "pair",
+                                   voting_backend=voting_backend)
             per_texture[t] = summary_objs[(object_name, labels[mode], t)] = summarize(res.records)
             samples[mode] += res.samples
             skipped += res.skipped
