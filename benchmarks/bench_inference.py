@@ -8,7 +8,7 @@ run on the ideal outputs of a synthetic object (a disc covering ~7% of the image
 outside the image) while the real network runs in front of them: every stage does its real work.
 Each system runs twice in the same run, back to back: "eager" (the network as trained, fp32) and
 "fused" (``Predictor(optimize=True)``, the default: batch norms folded into the convolutions,
-channels-last, fp32), and on CPUs with AVX512-BF16 / AMX (and on CUDA) a third time with bf16 autocast.
+channels-last, fp32), on CPU once more with the C++ voting (``voting_kwargs={"backend": "cpp"}``), and on CPUs with AVX512-BF16 / AMX (and on CUDA) a third time with bf16 autocast.
 Each figure is the best of the repeats: on a shared machine the least disturbed run is the closest to
 the code's own cost. The goals column gives the per-pair targets (2 CPU cores, fp32).
 """
@@ -128,12 +128,16 @@ def run(device: str = "cpu", threads: int = 2, quick: bool = False):
         for label, mode, bb, views in SYSTEMS:
             torch.manual_seed(0)
             plain = PVNet(9, bb, views).to(dev).eval()
-            variants = [("eager fp32", _RealNetIdealOutputs(plain, outs), None),
-                        ("fused fp32", _RealNetIdealOutputs(inference_copy(plain), outs, True), None)]
+            fused = _RealNetIdealOutputs(inference_copy(plain), outs, True)
+            variants = [("eager fp32", _RealNetIdealOutputs(plain, outs), None, "torch"),
+                        ("fused fp32", fused, None, "torch")]
+            if dev.type == "cpu":
+                variants.append(("fused fp32, cpp voting", fused, None, "cpp"))
             if bf16:
-                variants.append(("fused bf16", _RealNetIdealOutputs(inference_copy(plain), outs, True), torch.bfloat16))
-            for vname, net, dtype in variants:
-                pred = Predictor(net, kp3, K, BASELINE, mode=mode, device=dev, autocast_dtype=dtype)
+                variants.append(("fused bf16", fused, torch.bfloat16, "cpp" if dev.type == "cpu" else "torch"))
+            for vname, net, dtype, backend in variants:
+                pred = Predictor(net, kp3, K, BASELINE, mode=mode, device=dev, autocast_dtype=dtype,
+                                 voting_kwargs={"backend": backend})
                 args = (left,) if mode == "mono" else (left, right)
                 stages = {k: [] for k in ("network", "priors", "voting", "pnp", "total")}
                 for i in range(repeats + 2):
@@ -159,6 +163,9 @@ def run(device: str = "cpu", threads: int = 2, quick: bool = False):
         field = field[None].to(dev)
         ms = _median_ms(lambda: ransac_voting(mask, field, seed=0), repeats)
         print(f"| ransac_voting (torch, {dev.type}) | {W}x{H} | {int(mask.sum())} | {ms:.1f} |")
+        if dev.type == "cpu":
+            ms = _median_ms(lambda: ransac_voting(mask, field, seed=0, backend="cpp"), repeats)
+            print(f"| ransac_voting (cpp kernels, cpu) | {W}x{H} | {int(mask.sum())} | {ms:.1f} |")
         if H <= 180:
             t0 = time.perf_counter()
             ransac_voting_naive(mask.cpu(), field.cpu(), seed=0)
