@@ -147,6 +147,8 @@ def main():
         row("priors (both)", size, npx, "before (72b858d)", wb, cb)
         wa, ca, ma = timed(lambda: unimodal_mask(enforce_detection(seg, 50), field, seed=0), args.runs)
         row("priors (both)", size, npx, f"after ({wb / wa:.1f}x)", wa, ca, eq=same(mb, ma))
+        wc, cc, mc = timed(lambda: unimodal_mask(enforce_detection(seg, 50), field, seed=0, backend="cpp"), args.runs)
+        row("priors (both)", size, npx, f"after, cpp kernels ({wb / wc:.1f}x)", wc, cc, eq=same(mb, mc))
     print()
 
 

@@ -121,3 +121,17 @@ def test_bad_backend_and_arrays_are_named():
         voting.count_inliers(torch.zeros(4, 3, 9).numpy(), torch.zeros(4, 2, 5).numpy())
     with pytest.raises(ValueError, match="idx: pixel index out of the image"):
         voting.gather_votes(torch.tensor([[64]]).numpy(), torch.tensor([1]).numpy(), field.numpy())
+
+
+def test_unimodal_prior_backends_agree(ellipse, rotate_votes):
+    """Two blobs voting for two centres: both backends cut away the same second blob."""
+    from mvpvnet.priors import unimodal_mask
+    a, b = ellipse(H, W, 50, 45, 18, 14), ellipse(H, W, 120, 40, 12, 10)
+    kp = torch.tensor([[[50.0, 45.0]]])
+    field = vector_field_target(a[None, None], kp[:, None])[:, 0]
+    field2 = vector_field_target(b[None, None], torch.tensor([[[120.0, 40.0]]])[:, None])[:, 0]
+    field = rotate_votes(torch.where(b[None, None, None], field2, field), 0.02, seed=1)
+    mask = (a | b)[None]
+    t = unimodal_mask(mask, field, seed=0, centre_index=0)
+    c = unimodal_mask(mask, field, seed=0, centre_index=0, backend="cpp")
+    assert torch.equal(t, c) and bool(t[0][a].all()) and not bool(t[0][b].any())

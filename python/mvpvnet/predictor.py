@@ -127,7 +127,8 @@ class Predictor:
             ``PRIORS`` ("detection", "unimodal").
         device: where the network and voting run (default: the net's device).
         voting_kwargs: extra keyword arguments of ``ransac_voting`` (``seed`` defaults to 0, so
-            predictions are reproducible).
+            predictions are reproducible; ``backend="cpp"`` runs the voting, and the unimodal prior's
+            voting, in the extension's CPU kernels).
         pnp_kwargs: extra keyword arguments of ``mvpvnet.pnp.solve_multiview_pnp`` (defaults:
             weighting="mahalanobis", init="lowest_variance", reject_ratio=3.0).
         min_mask_pixels: N_min of the detection prior (the smallest training mask).
@@ -255,7 +256,9 @@ class Predictor:
         self.pnp_kwargs = {"weighting": "mahalanobis", "init": "lowest_variance", "reject_ratio": 3.0, **(pnp_kwargs or {})}
         self.min_mask_pixels = int(min_mask_pixels)
         self.detection_step = float(detection_step)
-        self.unimodal_kwargs = {"seed": 0, **(unimodal_kwargs or {})}
+        # the prior votes too: it follows the voting's backend unless told otherwise
+        backend = {"backend": self.voting_kwargs["backend"]} if "backend" in self.voting_kwargs else {}
+        self.unimodal_kwargs = {"seed": 0, **backend, **(unimodal_kwargs or {})}
         self.cov_floor_px2 = float(cov_floor_px2)
         self.autocast_dtype = autocast_dtype
         self.min_inlier_ratio = MIN_INLIER_RATIO if min_inlier_ratio is None else float(min_inlier_ratio)

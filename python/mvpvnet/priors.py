@@ -62,6 +62,7 @@ def unimodal_mask(
     top_cos: float = 0.95,
     max_pixels: int = 1024,
     seed: int | None = None,
+    backend: str = "torch",
 ) -> torch.Tensor:
     """Silence the mask pixels that belong to a second, noisy object centre (thesis §3.4).
 
@@ -79,6 +80,8 @@ def unimodal_mask(
        these pixels keeps scattered intersections of a single noisy field from passing the small 1 %
        ratio; the pixels of a second blob, pointing elsewhere, all count;
     5. then the pixels closer to the noisy centre than to the top hypothesis are removed.
+
+    ``backend``: the voting stages' backend (``mvpvnet.voting_stages.BACKENDS``; "cpp" for CPU tensors).
 
     Returns the (B, H, W) bool mask (unchanged where no noisy centre was found).
     """
@@ -104,9 +107,9 @@ def unimodal_mask(
         gen.manual_seed(int(seed))
     cf = vector_field[:, int(centre_index)][:, None]  # (B,1,2,H,W)
     with torch.no_grad():
-        px = sample_pixels(mask, cf, int(max_pixels), gen)
-        h, ok = draw_hypotheses(px, int(n_hypotheses), gen)  # centred px
-        w = count_inliers(px, h, float(inlier_cos), ok)[:, 0].float()  # (B,N)
+        px = sample_pixels(mask, cf, int(max_pixels), gen, backend)
+        h, ok = draw_hypotheses(px, int(n_hypotheses), gen, backend)  # centred px
+        w = count_inliers(px, h, float(inlier_cos), ok, backend=backend)[:, 0].float()  # (B,N)
         h = h[:, 0]
         hi = h + px.centre[:, None]  # image px
         bin_px = float(bin_px)
