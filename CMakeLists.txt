@@ -29,7 +29,8 @@ target_compile_options(mvpnp PRIVATE -O3)
 add_library(mvpnp_voting STATIC cpp/voting.cpp)
 target_include_directories(mvpnp_voting PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/cpp)
 # no FMA contraction: the stages round like PyTorch's elementwise float32 operations
-target_compile_options(mvpnp_voting PRIVATE -O3 -ffp-contract=off)
+# -fopenmp-simd: the `omp simd` reductions only, no OpenMP runtime
+target_compile_options(mvpnp_voting PRIVATE -O3 -ffp-contract=off -fopenmp-simd)
 find_package(Threads REQUIRED)
 target_link_libraries(mvpnp_voting PUBLIC Threads::Threads)
 

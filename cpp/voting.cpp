@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <cmath>
 #include <thread>
+#include <utility>
 #include <vector>
 
 namespace mvpnp {
@@ -13,10 +14,16 @@ namespace {
 // for kBlock points, which keeps the loop bound by arithmetic, not by loads.
 constexpr int kBlock = 8;
 
-// Runs fn(q) for q in [0, Q) on up to n_threads threads (contiguous chunks; costs are equal).
+// Work (pixel-point tests) a thread must have before another one is started: starting a thread costs
+// tens of microseconds, as much as ~1 M tests.
+constexpr double kTestsPerThread = 8.0e6;
+
+// Runs fn(q) for q in [0, Q) on up to n_threads threads (contiguous chunks; costs are equal), fewer
+// when the work (`tests` in all) is small.
 template <class Fn>
-void ForProblems(int Q, int n_threads, Fn fn) {
-  const int T = std::max(1, std::min(n_threads, Q));
+void ForProblems(int Q, int n_threads, double tests, Fn fn) {
+  const int by_work = static_cast<int>(std::max(1.0, tests / kTestsPerThread));
+  const int T = std::max(1, std::min({n_threads, Q, by_work}));
   auto part = [&](int t) {
     for (int q = Q * t / T; q < Q * (t + 1) / T; ++q) fn(q);
   };
@@ -57,10 +64,6 @@ void CountBlock(const float* __restrict nx, const float* __restrict ny, const fl
   for (int j = 0; j < kBlock; ++j) out[j] = c[j];
 }
 
-inline bool Inlier(const float* nx, const float* ny, const float* off, int P, int p, float hx, float hy) {
-  return nx[p] * hx + ny[p] * hy + off[p] < 0.0f && nx[P + p] * hx + ny[P + p] * hy + off[P + p] < 0.0f;
-}
-
 // x = A^-1 g for the symmetric A = [[a, b], [b, c]]; false when A is (near) singular.
 inline bool Solve2(double a, double c, double b, double g0, double g1, double* x0, double* x1) {
   const double det = a * c - b * b, tr = a + c;
@@ -72,8 +75,29 @@ inline bool Solve2(double a, double c, double b, double g0, double g1, double* x
 
 }  // namespace
 
+void SelectPixels(const uint8_t* mask, const float* keys, int B, int64_t HW, int P, int64_t* idx, int64_t* count) {
+  std::vector<std::pair<float, int64_t>> cand;
+  cand.reserve(static_cast<size_t>(std::min<int64_t>(HW, 1 << 16)));
+  size_t k = 0;
+  for (int b = 0; b < B; ++b) {
+    const uint8_t* m = mask + static_cast<size_t>(b) * HW;
+    cand.clear();
+    for (int64_t p = 0; p < HW; ++p)
+      if (m[p]) cand.emplace_back(keys[k++], p);
+    const size_t n = std::min(cand.size(), static_cast<size_t>(P));
+    // (key, pixel) pairs are distinct, so this order is total: the PyTorch stage's stable sort by key
+    if (n < cand.size()) std::nth_element(cand.begin(), cand.begin() + n, cand.end());
+    std::sort(cand.begin(), cand.begin() + n);
+    int64_t* out = idx + static_cast<size_t>(b) * P;
+    for (size_t i = 0; i < n; ++i) out[i] = cand[i].second;
+    std::fill(out + n, out + P, int64_t{0});
+    count[b] = static_cast<int64_t>(n);
+  }
+}
+
 void GatherVotes(const int64_t* idx, const int64_t* count, int B, int P, const float* field, const int64_t* st,
                  int K, int W, float* uv, float* centre, float* direction, uint8_t* usable) {
+  std::vector<int64_t> offsets;
   for (int b = 0; b < B; ++b) {
     const int64_t* ib = idx + static_cast<size_t>(b) * P;
     const int n = static_cast<int>(std::min<int64_t>(count[b], P));
@@ -97,6 +121,8 @@ void GatherVotes(const int64_t* idx, const int64_t* count, int B, int P, const f
       u[p] -= cu;
       v[p] -= cv;
     }
+    offsets.resize(P);  // each kept pixel's element offset in an (H, W) plane of the field
+    for (int p = 0; p < P; ++p) offsets[p] = (ib[p] / W) * st[3] + (ib[p] % W) * st[4];
     for (int k = 0; k < K; ++k) {
       const size_t q = static_cast<size_t>(b) * K + k;
       float* dx = direction + q * 2 * P;
@@ -104,8 +130,7 @@ void GatherVotes(const int64_t* idx, const int64_t* count, int B, int P, const f
       uint8_t* ok = usable + q * P;
       const float* f = field + b * st[0] + k * st[1];
       for (int p = 0; p < P; ++p) {
-        const int64_t row = ib[p] / W, col = ib[p] % W;
-        const float x = f[row * st[3] + col * st[4]], y = f[st[2] + row * st[3] + col * st[4]];
+        const float x = f[offsets[p]], y = f[st[2] + offsets[p]];
         const float xx = x * x, yy = y * y;
         const float norm = std::sqrt(xx + yy);
         const bool use = std::isfinite(norm) && norm > 1e-6f && p < n;
@@ -185,7 +210,7 @@ void DrawHypotheses(const float* uv, const float* direction, const uint8_t* usab
 }
 
 void CountInliers(const float* planes, const float* points, int Q, int P, int N, int32_t* counts, int n_threads) {
-  ForProblems(Q, n_threads, [&](int q) {
+  ForProblems(Q, n_threads, static_cast<double>(Q) * N * P, [&](int q) {
     const float* nx = planes + static_cast<size_t>(q) * 6 * P;
     const float* ny = nx + 2 * P;
     const float* off = ny + 2 * P;
@@ -207,46 +232,72 @@ void CountInliers(const float* planes, const float* points, int Q, int P, int N,
   });
 }
 
+namespace {
+
+// The sums of one refinement step over the P pixels of one problem (branch-free, so it vectorises):
+// it == 0: n n^T and n (n . p) weighted by 1 / dist^2; else J^T J and J^T res of res = sin(angle).
+MVPNP_CLONES
+void RefineSums(const float* __restrict pu, const float* __restrict pv, const float* __restrict vx,
+                const float* __restrict vy, const float* __restrict nx, const float* __restrict ny,
+                const float* __restrict off, int P, bool linear, double x0, double x1, double S[5]) {
+  const float hx = static_cast<float>(x0), hy = static_cast<float>(x1);
+  double a = 0, c = 0, bb = 0, g0 = 0, g1 = 0;
+  // the reductions may be reordered (SIMD lanes): float64 sums of <= P terms, their order is immaterial
+  if (linear) {  // nearest point to the lines: n n^T x = n (n . p), weighted by 1 / dist^2
+#pragma omp simd reduction(+ : a, c, bb, g0, g1)
+    for (int p = 0; p < P; ++p) {
+      const float b1 = nx[p] * hx + ny[p] * hy + off[p];
+      const float b2 = nx[P + p] * hx + ny[P + p] * hy + off[P + p];
+      const double in = (b1 < 0.0f && b2 < 0.0f) ? 1.0 : 0.0;
+      const double m0 = -static_cast<double>(vy[p]), m1 = vx[p];  // the vote's line normal
+      const double r0 = x0 - pu[p], r1 = x1 - pv[p];
+      const double w = in / std::max(r0 * r0 + r1 * r1, 1.0), np = m0 * pu[p] + m1 * pv[p];
+      a += w * m0 * m0;
+      c += w * m1 * m1;
+      bb += w * m0 * m1;
+      g0 += w * m0 * np;
+      g1 += w * m1 * np;
+    }
+  } else {  // Gauss-Newton on res = sin(angle) = n . r / |r|
+#pragma omp simd reduction(+ : a, c, bb, g0, g1)
+    for (int p = 0; p < P; ++p) {
+      const float b1 = nx[p] * hx + ny[p] * hy + off[p];
+      const float b2 = nx[P + p] * hx + ny[P + p] * hy + off[P + p];
+      const double in = (b1 < 0.0f && b2 < 0.0f) ? 1.0 : 0.0;
+      const double m0 = -static_cast<double>(vy[p]), m1 = vx[p];
+      const double r0 = x0 - pu[p], r1 = x1 - pv[p];
+      const double inv = 1.0 / std::sqrt(std::max(r0 * r0 + r1 * r1, 1.0)), s = m0 * r0 + m1 * r1, res = s * inv;
+      const double k = s * inv * inv * inv;
+      const double j0 = in * (m0 * inv - k * r0), j1 = in * (m1 * inv - k * r1);
+      a += j0 * j0;
+      c += j1 * j1;
+      bb += j0 * j1;
+      g0 += j0 * res;
+      g1 += j1 * res;
+    }
+  }
+  S[0] = a;
+  S[1] = c;
+  S[2] = bb;
+  S[3] = g0;
+  S[4] = g1;
+}
+
+}  // namespace
+
 void RefineKeypoints(const float* uv, const float* direction, const float* planes, int B, int K, int P,
                      int iterations, double* x, int n_threads) {
-  ForProblems(B * K, n_threads, [&](int q) {
+  // about 10 tests' worth of work per pixel and step
+  ForProblems(B * K, n_threads, 10.0 * B * K * P * (iterations + 1), [&](int q) {
     const int b = q / K;
     const float* pu = uv + static_cast<size_t>(b) * 2 * P;
-    const float* pv = pu + P;
     const float* vx = direction + static_cast<size_t>(q) * 2 * P;
-    const float* vy = vx + P;
     const float* nx = planes + static_cast<size_t>(q) * 6 * P;
-    const float* ny = nx + 2 * P;
-    const float* off = ny + 2 * P;
     double x0 = x[2 * q], x1 = x[2 * q + 1];
     for (int it = 0; it <= iterations; ++it) {
-      const float hx = static_cast<float>(x0), hy = static_cast<float>(x1);
-      double a = 0, c = 0, bb = 0, g0 = 0, g1 = 0;
-      for (int p = 0; p < P; ++p) {
-        if (!Inlier(nx, ny, off, P, p, hx, hy)) continue;
-        const double m0 = -static_cast<double>(vy[p]), m1 = vx[p];  // the vote's line normal
-        const double r0 = x0 - pu[p], r1 = x1 - pv[p];
-        const double dist2 = std::max(r0 * r0 + r1 * r1, 1.0);
-        if (it == 0) {  // nearest point to the lines: n n^T x = n (n . p), weighted by 1 / dist^2
-          const double w = 1.0 / dist2, np = m0 * pu[p] + m1 * pv[p];
-          a += w * m0 * m0;
-          c += w * m1 * m1;
-          bb += w * m0 * m1;
-          g0 += w * m0 * np;
-          g1 += w * m1 * np;
-        } else {  // Gauss-Newton on res = sin(angle) = n . r / |r|
-          const double dist = std::sqrt(dist2), s = m0 * r0 + m1 * r1, res = s / dist;
-          const double k = s / (dist2 * dist);
-          const double j0 = m0 / dist - k * r0, j1 = m1 / dist - k * r1;
-          a += j0 * j0;
-          c += j1 * j1;
-          bb += j0 * j1;
-          g0 += j0 * res;
-          g1 += j1 * res;
-        }
-      }
-      double s0, s1;
-      if (!Solve2(a, c, bb, g0, g1, &s0, &s1)) continue;
+      double S[5], s0, s1;
+      RefineSums(pu, pu + P, vx, vx + P, nx, nx + 2 * P, nx + 4 * P, P, it == 0, x0, x1, S);
+      if (!Solve2(S[0], S[1], S[2], S[3], S[4], &s0, &s1)) continue;
       if (it == 0) {
         x0 = s0;
         x1 = s1;

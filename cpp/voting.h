@@ -14,6 +14,11 @@ namespace voting {
 // without FMA contraction), so for the same inputs they return the PyTorch stages' values bit for bit;
 // only CountInliers' three-term sums may round differently from a matrix product's.
 
+// The kept pixels of each image b: of its object pixels (mask (B, HW) != 0), taken in raster order
+// with one key each from keys (image after image), the P with the smallest keys in increasing key
+// order (ties: raster order). idx (B, P) out (padding 0), count (B,) out = min(object pixels, P).
+void SelectPixels(const uint8_t* mask, const float* keys, int B, int64_t HW, int P, int64_t* idx, int64_t* count);
+
 // VotePixels of the kept pixels idx (B, P) (flat indices into H x W; the first count[b] are object
 // pixels, the rest padding) and a vector field read through its element strides (B, K, 2, H, W).
 //   uv: (B, 2, P) out, pixel centres minus centre (B, 2) out, the mean of the object pixels;

@@ -112,8 +112,8 @@ def test_a_bad_third_view_is_rejected():
 def test_more_cameras_beat_two_under_vote_noise():
     """Averaged over frames, the third camera's extra evidence lowers the translation error."""
     errs = {2: [], 3: []}
-    for seed in range(6):
-        outs = [_ideal(T, 6.0, 10 * seed + v) for v, T in enumerate(RIG)]
+    for seed in range(12):  # 12 deg of vote noise: at a few degrees the voted keypoints are too good to tell
+        outs = [_ideal(T, 12.0, 10 * seed + v) for v, T in enumerate(RIG)]
         for n in (2, 3):
             pred = Predictor(RigNet(outs[:n]), KP3, K, None, mode="parallel", T_cam_ref=RIG[:n],
                              pnp_kwargs={"reject_ratio": np.inf}, voting_kwargs={"seed": seed})

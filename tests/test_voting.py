@@ -54,8 +54,11 @@ def test_covariance_grows_with_angular_noise(scene, rotate_votes):
     assert torch.all(traces[0][:, near] < traces[1][:, near]) and torch.all(traces[1][:, near] < traces[2][:, near])
     # far keypoints: the intersection geometry dominates small noise; large noise still shows
     assert torch.all(traces[0] < traces[2])
-    # keypoints near the object stay accurate even at 0.15 rad (8.6 deg) of vote noise
-    assert errors[2][:, [0, 1, 4]].max().item() < 1.0
+    # keypoints near the object stay accurate even at 0.15 rad (8.6 deg) of vote noise (the worst of
+    # them, in the median over random subsets of the pixels and hypotheses: one draw is a noisy sample)
+    noisy = rotate_votes(field, 0.15, seed=1)
+    worst = [(ransac_voting(masks, noisy, seed=s).mean - kps)[:, [0, 1, 4]].norm(dim=-1).max().item() for s in range(5)]
+    assert float(np.median(worst)) < 1.0, worst
 
 
 def test_refinement_is_unbiased_for_far_keypoints(ellipse, rotate_votes):

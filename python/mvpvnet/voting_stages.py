@@ -80,7 +80,7 @@ def sample_pixels(
         vector_field: (B, K, 2, H, W) votes (dx, dy) of every pixel for K keypoints, any length.
         max_pixels: most pixels kept per image.
         generator: random source of the subset (on ``vector_field``'s device).
-        backend: one of ``BACKENDS``; the same subset and values either way.
+        backend: one of ``BACKENDS``; the same subset, order and values either way.
 
     Returns ``VotePixels`` with P = min(max object pixels over the batch, ``max_pixels``) (at least 1).
     """
@@ -89,22 +89,27 @@ def sample_pixels(
     flat = mask.to(device=dev, dtype=torch.bool).reshape(B, H * W)
     n_fg = flat.sum(dim=1)
     P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
-    # random keys: object pixels in [0, 1), background 2 -> the P smallest are a random object subset
-    keys = torch.rand((B, H * W), generator=generator, device=dev).masked_fill_(~flat, 2.0)
-    idx = torch.topk(keys, P, dim=1, largest=False, sorted=False).indices  # (B, P)
-    count = n_fg.clamp(max=P)
-    is_obj = torch.arange(P, device=dev)[None] < count[:, None]
-    if bool((count < P).any()):
-        # background pixels were drawn too; topk does not order ties: make the first `count` the object ones
-        order = torch.argsort((~torch.gather(flat, 1, idx)).to(torch.int8), dim=1, stable=True)
-        idx = torch.gather(idx, 1, order)
+    # one random key per object pixel (in raster order, image after image); each image keeps the P
+    # object pixels with the smallest keys, in increasing key order (ties: raster order)
+    keys = torch.rand(int(n_fg.sum()), generator=generator, device=dev)
     if check_backend(backend, dev) == "cpp":
         field = vector_field.detach()
         field = field if field.dtype == torch.float32 else field.float()
-        uv, centre, direction, usable = _kernels().gather_votes(idx.numpy(), count.numpy(), field.numpy())
+        uv, centre, direction, usable, count = _kernels().sample_pixels(
+            flat.contiguous().view(torch.uint8).numpy(), keys.numpy(), P, field.numpy())
         uv, direction = torch.from_numpy(uv), torch.from_numpy(direction)
         return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), torch.from_numpy(usable).view(torch.bool),
-                          count, torch.from_numpy(centre))
+                          torch.from_numpy(count), torch.from_numpy(centre))
+    obj = flat.nonzero()  # (M, 2): image, pixel
+    order = torch.argsort(obj[:, 0].double() + keys.double(), stable=True)  # by image, then key
+    start = torch.cumsum(n_fg, 0) - n_fg
+    b_sorted = obj[order, 0]
+    rank = torch.arange(len(order), device=dev) - start[b_sorted]
+    keep = rank < P
+    idx = torch.zeros((B, P), dtype=torch.long, device=dev)  # padding: pixel 0, never usable
+    idx[b_sorted[keep], rank[keep]] = obj[order[keep], 1]
+    count = n_fg.clamp(max=P)
+    is_obj = torch.arange(P, device=dev)[None] < count[:, None]
     uv = torch.stack([idx % W, idx // W], dim=1).float()  # (B,2,P)
     w_obj = is_obj.float()
     centre = (uv * w_obj[:, None]).sum(-1) / w_obj.sum(1).clamp_min(1)[:, None]  # integer sums: exact
