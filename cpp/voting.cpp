@@ -311,5 +311,43 @@ void RefineKeypoints(const float* uv, const float* direction, const float* plane
   });
 }
 
+void HypothesisDistribution(const float* points, const int32_t* weights, int Q, int N, int topk, double* mean,
+                            double* cov, double* weight_sum) {
+  const int n = topk <= 0 ? N : std::min(topk, N);
+  std::vector<int> order(N);
+  for (int q = 0; q < Q; ++q) {
+    const float* hx = points + static_cast<size_t>(q) * 2 * N;
+    const float* hy = hx + N;
+    const int32_t* w = weights + static_cast<size_t>(q) * N;
+    for (int i = 0; i < N; ++i) order[i] = i;
+    if (n < N) {
+      std::stable_sort(order.begin(), order.end(), [&](int a, int b) { return w[a] > w[b]; });
+    }
+    double ws = 0, m0 = 0, m1 = 0;
+    for (int i = 0; i < n; ++i) {
+      const double wi = w[order[i]];
+      ws += wi;
+      m0 += wi * hx[order[i]];
+      m1 += wi * hy[order[i]];
+    }
+    const double scale = 1.0 / std::max(ws, 1e-12);
+    m0 *= scale;
+    m1 *= scale;
+    double c00 = 0, c01 = 0, c11 = 0;
+    for (int i = 0; i < n; ++i) {
+      const double wi = w[order[i]], d0 = hx[order[i]] - m0, d1 = hy[order[i]] - m1;
+      c00 += wi * d0 * d0;
+      c01 += wi * d0 * d1;
+      c11 += wi * d1 * d1;
+    }
+    mean[2 * q] = m0;
+    mean[2 * q + 1] = m1;
+    cov[4 * q] = c00 * scale;
+    cov[4 * q + 1] = cov[4 * q + 2] = c01 * scale;
+    cov[4 * q + 3] = c11 * scale;
+    weight_sum[q] = ws;
+  }
+}
+
 }  // namespace voting
 }  // namespace mvpnp

@@ -49,5 +49,11 @@ void CountInliers(const float* planes, const float* points, int Q, int P, int N,
 void RefineKeypoints(const float* uv, const float* direction, const float* planes, int B, int K, int P,
                      int iterations, double* x, int n_threads);
 
+// Eq. 2.3 weighted mean and Eq. 2.4 covariance of the `topk` best-supported hypotheses (all when
+// topk <= 0 or >= N; ties keep the lower index, as a stable sort by decreasing weight):
+//   points (Q, 2, N), weights (Q, N) -> mean (Q, 2), cov (Q, 2, 2), weight_sum (Q,) float64 out.
+void HypothesisDistribution(const float* points, const int32_t* weights, int Q, int N, int topk, double* mean,
+                            double* cov, double* weight_sum);
+
 }  // namespace voting
 }  // namespace mvpnp

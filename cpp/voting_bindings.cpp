@@ -152,6 +152,20 @@ DArr RefineKeypoints(py::handle uv, py::handle direction, py::handle planes, py:
   return out;
 }
 
+py::tuple HypothesisDistribution(py::handle points, py::handle weights, int topk) {
+  FArr pt = AsArray<FArr>(points, "points", {-1, 2, -1}, "Q2N");
+  const int Q = static_cast<int>(pt.shape(0)), N = static_cast<int>(pt.shape(2));
+  py::array_t<int32_t, py::array::c_style | py::array::forcecast> w =
+      AsArray<py::array_t<int32_t, py::array::c_style | py::array::forcecast>>(weights, "weights", {Q, N}, "QN");
+  DArr mean({Q, 2}), cov({Q, 2, 2}), wsum({Q});
+  {
+    py::gil_scoped_release release;
+    mvpnp::voting::HypothesisDistribution(pt.data(), w.data(), Q, N, topk, mean.mutable_data(), cov.mutable_data(),
+                                          wsum.mutable_data());
+  }
+  return py::make_tuple(mean, cov, wsum);
+}
+
 }  // namespace
 
 void BindVoting(py::module_& m) {
@@ -159,6 +173,8 @@ void BindVoting(py::module_& m) {
         "(uv (B, 2, P), centre (B, 2), direction (B, K, 2, P), usable (B, K, P)) of pixels idx (B, P) int64.");
   m.def("sample_pixels", &SamplePixels, "mask"_a, "keys"_a, "max_pixels"_a, "vector_field"_a,
         "(uv, centre, direction, usable, count) of the kept pixels: mask (B, H*W) uint8, one key per object pixel.");
+  m.def("hypothesis_distribution", &HypothesisDistribution, "points"_a, "weights"_a, "topk"_a,
+        "(mean (Q, 2), cov (Q, 2, 2), weight_sum (Q,)) float64 of the topk best hypotheses (topk <= 0: all).");
   m.def("cone_planes", &ConePlanes, "uv"_a, "direction"_a, "usable"_a, "count"_a, "tan_half"_a,
         "(B * K, 3, 2P) float32 half-planes of the inlier cones.");
   m.def("draw_hypotheses", &DrawHypotheses, "uv"_a, "direction"_a, "usable"_a, "count"_a, "r"_a,

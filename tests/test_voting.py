@@ -213,9 +213,11 @@ def test_refine_and_distribution_stages(stage_inputs):
     assert torch.all(err <= (best + px.centre[:, None] - kps).norm(dim=-1) + 0.05)
     mu, cov, wsum = hypothesis_distribution(h, w, topk=64)
     assert mu.shape == (2, 5, 2) and cov.shape == (2, 5, 2, 2) and wsum.shape == (2, 5)
-    top = torch.topk(w, 64, dim=2)
-    hs = torch.gather(h, 2, top.indices[..., None].expand(2, 5, 64, 2)).double()
-    wt = top.values.double()
+    # the 64 largest weights, ties to the lower index (a stable sort by decreasing weight)
+    top_idx = torch.stack([torch.stack([torch.tensor(sorted(range(256), key=lambda i: (-int(w[b, k, i]), i))[:64])
+                                        for k in range(5)]) for b in range(2)])
+    hs = torch.gather(h, 2, top_idx[..., None].expand(2, 5, 64, 2)).double()
+    wt = torch.gather(w, 2, top_idx).double()
     ref_mu = (wt[..., None] * hs).sum(2) / wt.sum(2)[..., None]
     d = hs - ref_mu[:, :, None]
     ref_cov = torch.einsum("bkn,bkni,bknj->bkij", wt, d, d) / wt.sum(2)[..., None, None]

@@ -77,6 +77,21 @@ def test_refinement_agrees_with_the_float32_stage(inputs):
     assert err[:2][:, [0, 1, 4]].max().item() < 0.5
 
 
+def test_hypothesis_distribution_agrees_with_the_stage(inputs):
+    masks, _, noisy = inputs
+    px, gen = _pixels(masks, noisy, "cpp")
+    h, ok = vs.draw_hypotheses(px, 300, gen, "cpp")
+    w = vs.count_inliers(px, h, 0.99, ok)
+    from mvpvnet._mvpnp import voting
+    pts = h.transpose(2, 3).contiguous().reshape(15, 2, 300).numpy()
+    for topk in (None, 64, 300):
+        mu, cov, ws = vs.hypothesis_distribution(h, w, topk)
+        m2, c2, w2 = voting.hypothesis_distribution(pts, w.reshape(15, 300).int().numpy(), -1 if topk is None else topk)
+        assert torch.allclose(mu.reshape(15, 2), torch.from_numpy(m2), rtol=1e-12, atol=1e-9)
+        assert torch.allclose(cov.reshape(15, 2, 2), torch.from_numpy(c2), rtol=1e-10, atol=1e-9)
+        assert torch.equal(ws.reshape(15), torch.from_numpy(w2))
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 def test_ransac_voting_backends_agree(inputs, threads):
     masks, _, noisy = inputs

@@ -53,6 +53,8 @@ from .voting_stages import (
     refine_with_planes,
     refine_with_planes_cpp,
     sample_pixels,
+    _kernels,
+    _pixel_arrays,
 )
 
 __all__ = [
@@ -182,16 +184,18 @@ def ransac_voting(
     gen = _generator(dev, seed)
     cos = float(inlier_cos)
     chunk = int(round_hypotheses)
+    if use_cpp:
+        return _ransac_voting_cpp(mask, vector_field, gen, int(n_hypotheses), cos, int(max_rounds), float(confidence),
+                                  chunk, topk, int(max_pixels), int(min_pixels))
 
     with torch.no_grad():
-        px = sample_pixels(mask, vector_field, int(max_pixels), gen, backend)
-        planes = cone_planes(px, cos, backend)
+        px = sample_pixels(mask, vector_field, int(max_pixels), gen)
+        planes = cone_planes(px, cos)
         count_chunk = chunk_size(px, max(int(n_hypotheses), chunk))
 
         def draw_and_count(n):
-            h, ok = draw_hypotheses(px, n, gen, backend)
-            counts = count_with_planes_cpp(planes, h) if use_cpp else count_with_planes(planes, h, count_chunk)
-            return h, counts.long() * ok
+            h, ok = draw_hypotheses(px, n, gen)
+            return h, count_with_planes(planes, h, count_chunk).long() * ok
 
         h, w = draw_and_count(int(n_hypotheses))  # (B,K,N) Eq. 2.2 weights
         best_w, best_i = w.max(dim=2)
@@ -220,8 +224,7 @@ def ransac_voting(
             rounds += 1
             done = done_mask()
 
-        refine = refine_with_planes_cpp if use_cpp else refine_with_planes
-        mean = refine(px, planes, best_h.double(), GN_ITERS)
+        mean = refine_with_planes(px, planes, best_h.double(), GN_ITERS)
         _, cov, wsum = hypothesis_distribution(h, w, topk)
 
         valid = enough & (best_w >= 2) & (wsum > 0) & torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(2).all(-1)
@@ -230,6 +233,66 @@ def ransac_voting(
         cov = torch.where(valid[..., None, None], cov, 0.0).float()
         ratio = torch.where(valid, best_w.float() / n_pix.clamp_min(1), 0.0)
     return VotingResult(mean, cov, ratio, valid)
+
+
+def _ransac_voting_cpp(mask, vector_field, gen, n_hypotheses, cos, max_rounds, confidence, chunk, topk, max_pixels,
+                       min_pixels) -> VotingResult:
+    """``ransac_voting``'s flow over the extension's kernels, glued in numpy (tiny arrays: a numpy
+    operation costs a microsecond, a PyTorch one tens). The same draws from ``gen`` as the PyTorch flow,
+    in the same order, so the same seed gives the same pixels and hypotheses."""
+    kern = _kernels()
+    B, K = vector_field.shape[:2]
+    Q = B * K
+    threads = max(torch.get_num_threads(), 1)
+    with torch.no_grad():
+        px = sample_pixels(mask, vector_field, max_pixels, gen, "cpp")
+        uv, direction, usable, count = _pixel_arrays(px)
+        P = uv.shape[2]
+        t = math.sqrt(max(1.0 - cos * cos, 0.0)) / cos
+        planes = kern.cone_planes(uv, direction, usable, count, t)
+        rows = np.arange(Q)
+
+        def draw_and_count(n):
+            r = torch.rand((B, K, n, 2), generator=gen, device=vector_field.device).reshape(Q, n, 2).numpy()
+            h, ok = kern.draw_hypotheses(uv, direction, usable, count, r, PARALLEL_SIN, FAR_PX)
+            return h, kern.count_inliers(planes, h, threads) * ok  # (Q,2,n) float32, (Q,n) int32
+
+        h, w = draw_and_count(n_hypotheses)
+        best_i = w.argmax(1)
+        best_w = w[rows, best_i]
+        best_h = h[rows, :, best_i]  # (Q,2)
+        n_pix = np.repeat(count, K).astype(np.float32)  # (Q,)
+        enough = np.repeat(count, K) >= min_pixels
+        drawn = n_hypotheses
+        rounds = math.ceil(drawn / chunk)
+        log_fail = np.float32(math.log1p(-confidence))
+
+        def done_mask():  # as the PyTorch flow's, in float32
+            r = np.clip(best_w.astype(np.float32) / np.maximum(n_pix, np.float32(1)), 0, 1).astype(np.float32)
+            return ~enough | (np.float32(drawn) * np.log1p(-np.minimum(r * r, np.float32(1 - 1e-7))) <= log_fail)
+
+        done = done_mask()
+        while rounds < max_rounds and not done.all():
+            h_r, w_r = draw_and_count(chunk)
+            bi = w_r.argmax(1)
+            bw = w_r[rows, bi]
+            better = (bw > best_w) & ~done
+            best_w = np.where(better, bw, best_w)
+            best_h = np.where(better[:, None], h_r[rows, :, bi], best_h)
+            drawn += chunk
+            rounds += 1
+            done = done_mask()
+
+        mean = kern.refine_keypoints(uv, direction, planes, best_h.astype(np.float64), GN_ITERS, threads)
+        _, cov, wsum = kern.hypothesis_distribution(h, w, -1 if topk is None else int(topk))
+        valid = enough & (best_w >= 2) & (wsum > 0) & np.isfinite(mean).all(-1) & np.isfinite(cov).reshape(Q, 4).all(-1)
+        mean = np.where(valid[:, None], mean + np.repeat(px.centre.double().numpy(), K, axis=0), 0.0)
+        cov = np.where(valid[:, None, None], cov, 0.0)
+        ratio = np.where(valid, best_w.astype(np.float32) / np.maximum(n_pix, np.float32(1)), np.float32(0))
+    return VotingResult(torch.from_numpy(mean.astype(np.float32)).reshape(B, K, 2),
+                        torch.from_numpy(cov.astype(np.float32)).reshape(B, K, 2, 2),
+                        torch.from_numpy(ratio.astype(np.float32)).reshape(B, K),
+                        torch.from_numpy(valid).reshape(B, K))
 
 
 def ransac_voting_naive(

@@ -349,11 +349,13 @@ def hypothesis_distribution(points: torch.Tensor, weights: torch.Tensor, topk: i
     """Eq. 2.3 weighted mean and Eq. 2.4 covariance of weighted hypotheses.
 
     points: (B, K, N, 2); weights: (B, K, N) (e.g. ``count_inliers``); ``topk``: use only the ``topk``
-    largest weights (None: all). Returns (mean (B, K, 2), cov (B, K, 2, 2), weight sum (B, K)), float64.
+    largest weights (None: all; ties keep the lower index). Returns (mean (B, K, 2), cov (B, K, 2, 2), weight sum (B, K)), float64.
     """
     hc = points.transpose(2, 3)  # (B,K,2,N)
     if topk is not None and int(topk) < weights.shape[2]:
-        weights, top = torch.topk(weights, int(topk), dim=2)
+        # a stable sort, not topk: among equal weights the lower index is kept, deterministically
+        weights, top = torch.sort(weights, dim=2, descending=True, stable=True)
+        weights, top = weights[..., : int(topk)], top[..., : int(topk)]
         hc = torch.gather(hc, 3, top[:, :, None].expand(*top.shape[:2], 2, top.shape[2]))
     wd = weights.double()[..., None]  # (B,K,n,1)
     wsum = wd.sum((2, 3))
