@@ -77,19 +77,33 @@ inline bool Solve2(double a, double c, double b, double g0, double g1, double* x
 
 void SelectPixels(const uint8_t* mask, const float* keys, int B, int64_t HW, int P, int64_t* idx, int64_t* count) {
   std::vector<std::pair<float, int64_t>> cand;
-  cand.reserve(static_cast<size_t>(std::min<int64_t>(HW, 1 << 16)));
   size_t k = 0;
   for (int b = 0; b < B; ++b) {
     const uint8_t* m = mask + static_cast<size_t>(b) * HW;
-    cand.clear();
-    for (int64_t p = 0; p < HW; ++p)
-      if (m[p]) cand.emplace_back(keys[k++], p);
-    const size_t n = std::min(cand.size(), static_cast<size_t>(P));
-    // (key, pixel) pairs are distinct, so this order is total: the PyTorch stage's stable sort by key
+    size_t n_obj = 0;
+    for (int64_t p = 0; p < HW; ++p) n_obj += m[p] != 0;
+    const float* kb = keys + k;
+    k += n_obj;
+    const size_t n = std::min(n_obj, static_cast<size_t>(P));
+    // The keys are uniform in [0, 1): the n smallest lie below a bound a little above n / n_obj (most
+    // often), so only those pixels are collected and ordered; if too few are, the bound is lifted.
+    double bound = n_obj > n ? 1.25 * n / n_obj + 4.0 / std::sqrt(static_cast<double>(n) + 1.0) * n / n_obj : 2.0;
+    for (;;) {
+      cand.clear();
+      size_t j = 0;
+      for (int64_t p = 0; p < HW; ++p) {
+        if (!m[p]) continue;
+        if (kb[j] < bound) cand.emplace_back(kb[j], p);
+        ++j;
+      }
+      if (cand.size() >= n) break;
+      bound = 2.0;  // every key
+    }
+    // (key, pixel) pairs are distinct, so "the n smallest" is one set: the PyTorch stage's stable sort by key
     if (n < cand.size()) std::nth_element(cand.begin(), cand.begin() + n, cand.end());
-    std::sort(cand.begin(), cand.begin() + n);
     int64_t* out = idx + static_cast<size_t>(b) * P;
     for (size_t i = 0; i < n; ++i) out[i] = cand[i].second;
+    std::sort(out, out + n);  // raster order
     std::fill(out + n, out + P, int64_t{0});
     count[b] = static_cast<int64_t>(n);
   }

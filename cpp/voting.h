@@ -15,8 +15,8 @@ namespace voting {
 // only CountInliers' three-term sums may round differently from a matrix product's.
 
 // The kept pixels of each image b: of its object pixels (mask (B, HW) != 0), taken in raster order
-// with one key each from keys (image after image), the P with the smallest keys in increasing key
-// order (ties: raster order). idx (B, P) out (padding 0), count (B,) out = min(object pixels, P).
+// with one key each from keys (image after image), the P with the smallest keys (ties: the earlier
+// pixel), listed in raster order. idx (B, P) out (padding 0), count (B,) out = min(object pixels, P).
 void SelectPixels(const uint8_t* mask, const float* keys, int B, int64_t HW, int P, int64_t* idx, int64_t* count);
 
 // VotePixels of the kept pixels idx (B, P) (flat indices into H x W; the first count[b] are object

@@ -90,7 +90,8 @@ def sample_pixels(
     n_fg = flat.sum(dim=1)
     P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
     # one random key per object pixel (in raster order, image after image); each image keeps the P
-    # object pixels with the smallest keys, in increasing key order (ties: raster order)
+    # object pixels with the smallest keys (ties: the earlier pixel), listed in raster order (reading
+    # the field in raster order is what keeps the gathering cheap on large images)
     keys = torch.rand(int(n_fg.sum()), generator=generator, device=dev)
     if check_backend(backend, dev) == "cpp":
         field = vector_field.detach()
@@ -110,6 +111,7 @@ def sample_pixels(
     idx[b_sorted[keep], rank[keep]] = obj[order[keep], 1]
     count = n_fg.clamp(max=P)
     is_obj = torch.arange(P, device=dev)[None] < count[:, None]
+    idx = torch.where(is_obj, idx, H * W).sort(dim=1).values.masked_fill_(~is_obj, 0)
     uv = torch.stack([idx % W, idx // W], dim=1).float()  # (B,2,P)
     w_obj = is_obj.float()
     centre = (uv * w_obj[:, None]).sum(-1) / w_obj.sum(1).clamp_min(1)[:, None]  # integer sums: exact
