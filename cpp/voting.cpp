@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <thread>
 #include <utility>
 #include <vector>
@@ -75,38 +76,63 @@ inline bool Solve2(double a, double c, double b, double g0, double g1, double* x
 
 }  // namespace
 
-void SelectPixels(const uint8_t* mask, const float* keys, int B, int64_t HW, int P, int64_t* idx, int64_t* count) {
-  std::vector<std::pair<float, int64_t>> cand;
-  size_t k = 0;
+void CountObjectPixels(const uint8_t* mask, int B, int64_t HW, int64_t* count) {
   for (int b = 0; b < B; ++b) {
     const uint8_t* m = mask + static_cast<size_t>(b) * HW;
-    size_t n_obj = 0;
-    for (int64_t p = 0; p < HW; ++p) n_obj += m[p] != 0;
+    int64_t n = 0, p = 0;
+    for (; p + 8 <= HW; p += 8) {
+      uint64_t word;
+      std::memcpy(&word, m + p, 8);
+      if (word == 0) continue;
+      for (int i = 0; i < 8; ++i) n += m[p + i] != 0;
+    }
+    for (; p < HW; ++p) n += m[p] != 0;
+    count[b] = n;
+  }
+}
+
+bool SelectPixels(const uint8_t* mask, const float* keys, int64_t n_keys, int B, int64_t HW, int P, int64_t* idx,
+                  int64_t* count) {
+  std::vector<int64_t> obj;
+  std::vector<std::pair<float, int64_t>> cand;
+  int64_t k = 0;
+  for (int b = 0; b < B; ++b) {
+    const uint8_t* m = mask + static_cast<size_t>(b) * HW;
+    obj.clear();
+    int64_t p = 0;
+    for (; p + 8 <= HW; p += 8) {  // masks are mostly background: skip 8 empty bytes at a time
+      uint64_t word;
+      std::memcpy(&word, m + p, 8);
+      if (word == 0) continue;
+      for (int i = 0; i < 8; ++i)
+        if (m[p + i]) obj.push_back(p + i);
+    }
+    for (; p < HW; ++p)
+      if (m[p]) obj.push_back(p);
+    const int64_t n_obj = static_cast<int64_t>(obj.size());
+    if (k + n_obj > n_keys) return false;
     const float* kb = keys + k;
     k += n_obj;
-    const size_t n = std::min(n_obj, static_cast<size_t>(P));
+    const int64_t n = std::min<int64_t>(n_obj, P);
     // The keys are uniform in [0, 1): the n smallest lie below a bound a little above n / n_obj (most
-    // often), so only those pixels are collected and ordered; if too few are, the bound is lifted.
-    double bound = n_obj > n ? 1.25 * n / n_obj + 4.0 / std::sqrt(static_cast<double>(n) + 1.0) * n / n_obj : 2.0;
-    for (;;) {
+    // often), so only those pixels are ordered; if too few are, every pixel is.
+    const double bound = n_obj > n ? (1.25 + 4.0 / std::sqrt(static_cast<double>(n) + 1.0)) * n / n_obj : 2.0;
+    cand.clear();
+    for (int64_t j = 0; j < n_obj; ++j)
+      if (kb[j] < bound) cand.emplace_back(kb[j], obj[j]);
+    if (static_cast<int64_t>(cand.size()) < n) {
       cand.clear();
-      size_t j = 0;
-      for (int64_t p = 0; p < HW; ++p) {
-        if (!m[p]) continue;
-        if (kb[j] < bound) cand.emplace_back(kb[j], p);
-        ++j;
-      }
-      if (cand.size() >= n) break;
-      bound = 2.0;  // every key
+      for (int64_t j = 0; j < n_obj; ++j) cand.emplace_back(kb[j], obj[j]);
     }
     // (key, pixel) pairs are distinct, so "the n smallest" is one set: the PyTorch stage's stable sort by key
-    if (n < cand.size()) std::nth_element(cand.begin(), cand.begin() + n, cand.end());
+    if (n < static_cast<int64_t>(cand.size())) std::nth_element(cand.begin(), cand.begin() + n, cand.end());
     int64_t* out = idx + static_cast<size_t>(b) * P;
-    for (size_t i = 0; i < n; ++i) out[i] = cand[i].second;
+    for (int64_t i = 0; i < n; ++i) out[i] = cand[i].second;
     std::sort(out, out + n);  // raster order
     std::fill(out + n, out + P, int64_t{0});
-    count[b] = static_cast<int64_t>(n);
+    count[b] = n;
   }
+  return k == n_keys;
 }
 
 void GatherVotes(const int64_t* idx, const int64_t* count, int B, int P, const float* field, const int64_t* st,
@@ -334,9 +360,9 @@ void HypothesisDistribution(const float* points, const int32_t* weights, int Q, 
     const float* hy = hx + N;
     const int32_t* w = weights + static_cast<size_t>(q) * N;
     for (int i = 0; i < N; ++i) order[i] = i;
-    if (n < N) {
-      std::stable_sort(order.begin(), order.end(), [&](int a, int b) { return w[a] > w[b]; });
-    }
+    if (n < N)  // the n largest weights, ties to the lower index: one set, as a stable sort's first n
+      std::nth_element(order.begin(), order.begin() + n, order.end(),
+                       [&](int a, int b) { return w[a] > w[b] || (w[a] == w[b] && a < b); });
     double ws = 0, m0 = 0, m1 = 0;
     for (int i = 0; i < n; ++i) {
       const double wi = w[order[i]];

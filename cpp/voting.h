@@ -14,10 +14,15 @@ namespace voting {
 // without FMA contraction), so for the same inputs they return the PyTorch stages' values bit for bit;
 // only CountInliers' three-term sums may round differently from a matrix product's.
 
+// count (B,) out: the object pixels (mask (B, HW) != 0) of each image.
+void CountObjectPixels(const uint8_t* mask, int B, int64_t HW, int64_t* count);
+
 // The kept pixels of each image b: of its object pixels (mask (B, HW) != 0), taken in raster order
 // with one key each from keys (image after image), the P with the smallest keys (ties: the earlier
 // pixel), listed in raster order. idx (B, P) out (padding 0), count (B,) out = min(object pixels, P).
-void SelectPixels(const uint8_t* mask, const float* keys, int B, int64_t HW, int P, int64_t* idx, int64_t* count);
+// False when n_keys is not the number of object pixels.
+bool SelectPixels(const uint8_t* mask, const float* keys, int64_t n_keys, int B, int64_t HW, int P, int64_t* idx,
+                  int64_t* count);
 
 // VotePixels of the kept pixels idx (B, P) (flat indices into H x W; the first count[b] are object
 // pixels, the rest padding) and a vector field read through its element strides (B, K, 2, H, W).

@@ -61,24 +61,30 @@ py::tuple GatherVotes(py::handle idx, py::handle count, py::array_t<float> field
   return py::make_tuple(uv, centre, direction, usable);
 }
 
+LArr CountObjectPixels(py::handle mask) {
+  UArr m = AsArray<UArr>(mask, "mask", {-1, -1}, "BM");
+  LArr count({m.shape(0)});
+  mvpnp::voting::CountObjectPixels(m.data(), static_cast<int>(m.shape(0)), m.shape(1), count.mutable_data());
+  return count;
+}
+
 py::tuple SamplePixels(py::handle mask, py::handle keys, int P, py::array_t<float> field) {
   UArr m = AsArray<UArr>(mask, "mask", {-1, -1}, "BM");
   const int B = static_cast<int>(m.shape(0));
   const int64_t HW = m.shape(1);
   FArr k = AsArray<FArr>(keys, "keys", {-1}, "N");
-  int64_t n_obj = 0;
-  for (py::ssize_t i = 0; i < m.size(); ++i) n_obj += m.data()[i] != 0;
-  if (k.shape(0) != n_obj)
-    Fail("keys", "expected one key per object pixel (" + std::to_string(n_obj) + "), got " + std::to_string(k.shape(0)));
   if (P < 1) Fail("max_pixels", "expected >= 1, got " + std::to_string(P));
   if (field.ndim() != 5 || field.shape(0) != B || field.shape(2) != 2 || field.shape(3) * field.shape(4) != HW)
     Fail("vector_field", "expected shape (" + std::to_string(B) + ", K, 2, H, W) with H * W = " + std::to_string(HW) +
                              ", got " + ShapeStr(field));
   LArr idx({B, P}), count({B});
+  bool keys_fit;
   {
     py::gil_scoped_release release;
-    mvpnp::voting::SelectPixels(m.data(), k.data(), B, HW, P, idx.mutable_data(), count.mutable_data());
+    keys_fit = mvpnp::voting::SelectPixels(m.data(), k.data(), k.shape(0), B, HW, P, idx.mutable_data(),
+                                           count.mutable_data());
   }
+  if (!keys_fit) Fail("keys", "expected one key per object pixel, got " + std::to_string(k.shape(0)));
   py::tuple g = GatherVotes(idx, count, field);
   return py::make_tuple(g[0], g[1], g[2], g[3], count);
 }
@@ -171,6 +177,7 @@ py::tuple HypothesisDistribution(py::handle points, py::handle weights, int topk
 void BindVoting(py::module_& m) {
   m.def("gather_votes", &GatherVotes, "idx"_a, "count"_a, "vector_field"_a,
         "(uv (B, 2, P), centre (B, 2), direction (B, K, 2, P), usable (B, K, P)) of pixels idx (B, P) int64.");
+  m.def("count_object_pixels", &CountObjectPixels, "mask"_a, "(B,) int64 nonzero entries of each row of mask (B, M) uint8.");
   m.def("sample_pixels", &SamplePixels, "mask"_a, "keys"_a, "max_pixels"_a, "vector_field"_a,
         "(uv, centre, direction, usable, count) of the kept pixels: mask (B, H*W) uint8, one key per object pixel.");
   m.def("hypothesis_distribution", &HypothesisDistribution, "points"_a, "weights"_a, "topk"_a,

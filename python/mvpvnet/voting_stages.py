@@ -87,20 +87,24 @@ def sample_pixels(
     B, K, _, H, W = vector_field.shape
     dev = vector_field.device
     flat = mask.to(device=dev, dtype=torch.bool).reshape(B, H * W)
-    n_fg = flat.sum(dim=1)
-    P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
     # one random key per object pixel (in raster order, image after image); each image keeps the P
     # object pixels with the smallest keys (ties: the earlier pixel), listed in raster order (reading
     # the field in raster order is what keeps the gathering cheap on large images)
-    keys = torch.rand(int(n_fg.sum()), generator=generator, device=dev)
     if check_backend(backend, dev) == "cpp":
+        kern = _kernels()
+        m = flat.contiguous().view(torch.uint8).numpy()
+        n_obj = kern.count_object_pixels(m)
+        P = max(min(int(n_obj.max()), int(max_pixels)), 1)
+        keys = torch.rand(int(n_obj.sum()), generator=generator, device=dev)
         field = vector_field.detach()
         field = field if field.dtype == torch.float32 else field.float()
-        uv, centre, direction, usable, count = _kernels().sample_pixels(
-            flat.contiguous().view(torch.uint8).numpy(), keys.numpy(), P, field.numpy())
+        uv, centre, direction, usable, count = kern.sample_pixels(m, keys.numpy(), P, field.numpy())
         uv, direction = torch.from_numpy(uv), torch.from_numpy(direction)
         return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), torch.from_numpy(usable).view(torch.bool),
                           torch.from_numpy(count), torch.from_numpy(centre))
+    n_fg = flat.sum(dim=1)
+    P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
+    keys = torch.rand(int(n_fg.sum()), generator=generator, device=dev)
     obj = flat.nonzero()  # (M, 2): image, pixel
     order = torch.argsort(obj[:, 0].double() + keys.double(), stable=True)  # by image, then key
     start = torch.cumsum(n_fg, 0) - n_fg
