@@ -10,8 +10,11 @@ seed 0. "before" is ``ransac_voting`` / the priors as of commit 72b858d, copied 
 extension's kernels; the 2-view row is per view of one call on a pair); ``ransac_voting_naive`` (numpy loops, every object pixel) is the
 peer. Each figure is the median over the runs of the wall-clock time and of the process CPU time (all
 threads; on a shared machine the steadier of the two); /proc/loadavg is printed beside each row. The
-"err" column is the mean keypoint error (px) against the truth; "same" says whether after returned
-exactly the result of before for the same seed.
+"err" column is the keypoint error (px) against the truth, averaged over the 9 keypoints and seeds
+0-29 (the far keypoint's error is heavy-tailed: one seed says little; the naive twin: seed 0 only).
+"same" compares results for seed 0: "after, torch" and the priors with before (the voting keeps
+another pixel subset since the pixel sampling changed: expect differences of the size of the error),
+"after, cpp" with "after, torch" (the same pixels and hypotheses: equal but for rounding).
 """
 from __future__ import annotations
 
@@ -95,7 +98,7 @@ def main():
     model, bf16 = cpu_info()
     print(f"# voting benchmark: {model}; {bf16}; torch {torch.__version__}, {torch.get_num_threads()} threads; "
           f"median of {args.runs} runs\n")
-    print("| stage | size | object px | impl | wall ms | CPU ms | goal | err px | same as before | load |")
+    print("| stage | size | object px | impl | wall ms | CPU ms | goal | err px | same | load |")
     print("| --- | --- | ---: | --- | ---: | ---: | --- | ---: | --- | --- |")
 
     def row(stage, size, npx, impl, w, c, goal="", err="", eq=""):
@@ -107,19 +110,21 @@ def main():
         size, npx = f"{W}x{H}", int(mask.sum())
         goal = f"<= {GOAL_MS:g} ms"
 
-        def err(r):
-            return f"{float((r.mean[0] - kp).norm(dim=-1).mean()):.3f}"
+        def err(fn):
+            return f"{float(np.mean([(fn(s).mean[0] - kp).norm(dim=-1).mean() for s in range(30)])):.3f}"
 
         wb, cb, before = timed(lambda: before_ransac_voting(mask, field, seed=0), args.runs)
-        row("ransac_voting", size, npx, "before (72b858d)", wb, cb, goal, err(before))
+        row("ransac_voting", size, npx, "before (72b858d)", wb, cb, goal,
+            err(lambda s: before_ransac_voting(mask, field, seed=s)))
         wa, ca, after = timed(lambda: ransac_voting(mask, field, seed=0), args.runs)
         ok = "met" if wa <= GOAL_MS else "not met"
-        row("ransac_voting", size, npx, f"after, torch ({wb / wa:.1f}x)", wa, ca, f"{goal} ({ok})", err(after),
+        row("ransac_voting", size, npx, f"after, torch ({wb / wa:.1f}x)", wa, ca, f"{goal} ({ok})",
+            err(lambda s: ransac_voting(mask, field, seed=s)),
             same(before, after))
         wc, cc, fast = timed(lambda: ransac_voting(mask, field, seed=0, backend="cpp"), args.runs)
         ok = "met" if wc <= GOAL_MS else "not met"
-        row("ransac_voting", size, npx, f"after, cpp kernels ({wb / wc:.1f}x)", wc, cc, f"{goal} ({ok})", err(fast),
-            same(before, fast))
+        row("ransac_voting", size, npx, f"after, cpp kernels ({wb / wc:.1f}x)", wc, cc, f"{goal} ({ok})",
+            err(lambda s: ransac_voting(mask, field, seed=s, backend="cpp")), same(after, fast))
         m2, f2 = mask.expand(2, H, W), field.expand(2, -1, -1, -1, -1)
         w2, c2, _ = timed(lambda: ransac_voting(m2, f2, seed=0, backend="cpp"), args.runs)
         row("ransac_voting, 2 views in one call", size, npx, "after, cpp kernels", w2 / 2, c2 / 2,
@@ -127,7 +132,8 @@ def main():
         if (H, W) == (180, 320) or not args.quick:
             n = 1 if args.quick or (H, W) != (180, 320) else 3
             wn, cn, naive = timed(lambda: ransac_voting_naive(mask, field, seed=0), n, warmup=0)
-            row("ransac_voting_naive", size, npx, f"peer, {n} run{'s' * (n > 1)}", wn, cn, "", err(naive))
+            row("ransac_voting_naive", size, npx, f"peer, {n} run{'s' * (n > 1)}", wn, cn, "",
+                f"{float((naive.mean[0] - kp).norm(dim=-1).mean()):.3f}")
 
         wb, cb, mb = timed(lambda: before_unimodal_mask(mask, field, seed=0), args.runs)
         row("unimodal_mask", size, npx, "before (72b858d)", wb, cb)
