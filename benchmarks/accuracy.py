@@ -11,6 +11,7 @@ The full tables go to ``<out>/report.md`` and the raw numbers to ``<out>/accurac
 
     python benchmarks/accuracy.py --objects mug_0 bottle_0 --textures 0 4 --steps 800
     python benchmarks/accuracy.py --gpu-timing     # s/epoch of the thesis networks at 1280x720
+    python benchmarks/accuracy.py --collect runs/bench_a runs/bench_b   # one table from runs made in pieces
 
 Budgets are in optimiser steps, so the numbers do not depend on the machine's speed.
 """
@@ -47,6 +48,8 @@ def parse_args(argv=None):
     p.add_argument("--data", default=str(ROOT / "data" / "bench"))
     p.add_argument("--out", default=str(ROOT / "runs" / "bench"))
     p.add_argument("--gpu-timing", action="store_true", help="only time one epoch at full resolution")
+    p.add_argument("--collect", nargs="+", metavar="OUT",
+                   help="only print the table of earlier runs' <OUT>/accuracy.json files (later files win)")
     p.add_argument("--batch-size", type=int, default=8, help="--gpu-timing only")
     return p.parse_args(argv)
 
@@ -75,6 +78,52 @@ def gpu_timing(args) -> int:
     return 0
 
 
+COLLECT_ORDER = ("Mono", "Pr-18", "St-18", "St-34")
+
+
+def collect(outs) -> int:
+    """One table (thesis layout: per object, each system's mean over the held-out textures, beside the
+    published rows) from the accuracy.json files of runs made in pieces."""
+    from mvpvnet.eval.published import published_value
+    from mvpvnet.systems import THESIS_LABELS
+    records = {}
+    for out in outs:
+        path = Path(out) / "accuracy.json"
+        try:
+            rows = json.loads(path.read_text())
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"{path}: cannot be read ({e})")
+        for r in rows:
+            records[(r["object"], r["system"], int(r["texture"]))] = r
+    objects = sorted({k[0] for k in records})
+    published = dict(zip(COLLECT_ORDER, THESIS_LABELS))
+
+    def pct(v):
+        return "-" if v is None else f"{100 * v:.1f}"
+
+    print("| object | system | held-out textures | AUC % | <2cm % | MAE mm | Mask AP70 L | kp px (median) | failed |"
+          " training s | published AUC / <2cm / MAE (real TOD) |")
+    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    for obj in objects:
+        for system in COLLECT_ORDER:
+            rs = [records[k] for k in sorted(records) if k[0] == obj and k[1] == system]
+            if not rs:
+                continue
+
+            def mean(key):
+                vals = [r[key] for r in rs if r.get(key) is not None]
+                return sum(vals) / len(vals) if vals else None
+            mae, ap, kp = mean("mae_m"), mean("mask_ap70_left"), mean("kp_px_median_left")
+            pub = [published_value(published[system], m, obj) for m in ("AUC", "<2cm", "MAE")]
+            cells = [obj, rs[0]["label"], ", ".join(f"T{r['texture']}" for r in rs), pct(mean("auc")),
+                     pct(mean("lt_2cm")), "-" if mae is None else f"{1000 * mae:.1f}",
+                     "-" if ap is None else f"{ap:.2f}", "-" if kp is None else f"{kp:.1f}",
+                     f"{sum(r['n_failed'] for r in rs)} of {sum(r['n'] for r in rs)}", f"{mean('train_s'):.0f}",
+                     " / ".join("-" if v is None else f"{v:g}" for v in pub)]
+            print("| " + " | ".join(cells) + " |")
+    return 0
+
+
 def _fmt(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
@@ -83,6 +132,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.gpu_timing:
         return gpu_timing(args)
+    if args.collect:
+        return collect(args.collect)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from machine import machine_line
     from mvpvnet.config import load_config
