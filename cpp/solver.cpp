@@ -120,7 +120,9 @@ Minimum Minimise(const double* X, const std::vector<View>& views, const Options&
 }
 
 bool PoseCovariance(const double* X, const std::vector<View>& views, const Matrix3d& R, const Vector3d& t,
-                    Eigen::Matrix<double, 6, 6>* cov) {
+                    bool whitened, Eigen::Matrix<double, 6, 6>* cov) {
+  // whitened: W_k Sigma_k W_k^T = I for every observation (Mahalanobis weighting), so the sandwich
+  // H^-1 M H^-1 is H^-1 and M is not accumulated.
   using Mat6 = Eigen::Matrix<double, 6, 6>;
   using Mat26 = Eigen::Matrix<double, 2, 6>;
   Mat6 H = Mat6::Zero(), M = Mat6::Zero();
@@ -141,11 +143,12 @@ bool PoseCovariance(const double* X, const std::vector<View>& views, const Matri
       J.leftCols<3>() = -D * view.R * px;
       J.rightCols<3>() = D * view.R;
       J = view.W[j] * J;
+      H.noalias() += J.transpose() * J;
+      if (whitened) continue;
       const double* c = view.cov + 4 * i;
       Eigen::Matrix2d S;
       S << c[0], 0.5 * (c[1] + c[2]), 0.5 * (c[1] + c[2]), c[3];
       const Eigen::Matrix2d WS = view.W[j] * S * view.W[j].transpose();  // covariance of the weighted residual
-      H.noalias() += J.transpose() * J;
       M.noalias() += J.transpose() * WS * J;
     }
   }
@@ -160,7 +163,7 @@ bool PoseCovariance(const double* X, const std::vector<View>& views, const Matri
   if (!(ev(0) > kCovRankTolerance * ev(5))) return false;
   const Mat6 Hinv = s.asDiagonal() * es.eigenvectors() * ev.cwiseInverse().asDiagonal() *
                     es.eigenvectors().transpose() * s.asDiagonal();
-  Mat6 C = Hinv * M * Hinv;
+  Mat6 C = whitened ? Hinv : Mat6(Hinv * M * Hinv);
   C = 0.5 * (C + C.transpose());
   if (!C.allFinite()) return false;
   *cov = C;
@@ -193,7 +196,8 @@ Result Finish(const double* X, const std::vector<View>& views, bool has_cov, con
     if (!view.valid_idx.empty()) res.rms_px[v] = std::sqrt(se / view.valid_idx.size());
   }
   res.converged = m.converged && in_front && res.R.allFinite() && res.t.allFinite() && std::isfinite(res.cost);
-  if (has_cov && o.loss == Loss::kNone && res.converged) PoseCovariance(X, views, res.R, res.t, &res.cov);
+  if (has_cov && o.loss == Loss::kNone && res.converged)
+    PoseCovariance(X, views, res.R, res.t, o.weighting == Weighting::kMahalanobis, &res.cov);
   return res;
 }
 

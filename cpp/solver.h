@@ -30,9 +30,10 @@ Result Finish(const double* X, const std::vector<View>& views, bool has_cov, con
               const double pose[6], const Minimum& m);
 
 // Result::cov at pose (R, t) over the used views' valid keypoints; false (cov untouched) when the
-// information matrix is rank-deficient.
+// information matrix is rank-deficient. whitened: the weights whiten the keypoint covariances
+// (Mahalanobis weighting), so the covariance is the inverse information matrix.
 bool PoseCovariance(const double* X, const std::vector<View>& views, const Matrix3d& R, const Vector3d& t,
-                    Eigen::Matrix<double, 6, 6>* cov);
+                    bool whitened, Eigen::Matrix<double, 6, 6>* cov);
 
 }  // namespace detail
 }  // namespace mvpnp
