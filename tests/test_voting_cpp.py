@@ -150,3 +150,17 @@ def test_unimodal_prior_backends_agree(ellipse, rotate_votes):
     t = unimodal_mask(mask, field, seed=0, centre_index=0)
     c = unimodal_mask(mask, field, seed=0, centre_index=0, backend="cpp")
     assert torch.equal(t, c) and bool(t[0][a].all()) and not bool(t[0][b].any())
+
+
+def test_cpp_backend_empty_and_tiny_masks_are_invalid_never_nan(inputs):
+    masks, _, noisy = inputs
+    masks = masks.clone()
+    masks[0] = False  # no object pixel
+    masks[1] = False
+    masks[1, 40, 60:63] = True  # 3 pixels: fewer than min_pixels
+    r = ransac_voting(masks, noisy, seed=0, backend="cpp")
+    t = ransac_voting(masks, noisy, seed=0)
+    assert not bool(r.valid[:2].any()) and bool(r.valid[2].all()) and torch.equal(r.valid, t.valid)
+    for x in r:
+        assert bool(torch.isfinite(x.float()).all())
+    assert bool((r.mean[:2] == 0).all()) and bool((r.cov[:2] == 0).all()) and bool((r.inlier_ratio[:2] == 0).all())
