@@ -35,8 +35,9 @@ void ForProblems(int Q, int n_threads, double tests, Fn fn) {
   for (auto& th : pool) th.join();
 }
 
-// The counting loop may contract into FMAs (it is the one stage that need not round like PyTorch's:
-// a matrix product's sums round their own way too).
+// The counting and refinement loops may contract into FMAs: neither needs to round like PyTorch's
+// elementwise operations (a matrix product's sums round their own way, and the refinement sums in
+// float64 where PyTorch's sums in float32).
 #if defined(__GNUC__) && defined(__x86_64__) && !defined(__clang__)
 #define MVPNP_CLONES __attribute__((target_clones("avx512f", "avx2", "default"), optimize("fp-contract=fast")))
 #else

@@ -10,9 +10,10 @@
 namespace mvpnp {
 namespace voting {
 
-// The stages below reproduce mvpvnet.voting_stages' float32 arithmetic operation by operation (built
-// without FMA contraction), so for the same inputs they return the PyTorch stages' values bit for bit;
-// only CountInliers' three-term sums may round differently from a matrix product's.
+// SelectPixels, GatherVotes, ConePlanes and DrawHypotheses reproduce mvpvnet.voting_stages' float32
+// arithmetic operation by operation (built without FMA contraction), so for the same inputs they
+// return the PyTorch stages' values bit for bit; CountInliers' three-term sums may round differently
+// from a matrix product's, and RefineKeypoints / HypothesisDistribution sum in float64.
 
 // count (B,) out: the object pixels (mask (B, HW) != 0) of each image.
 void CountObjectPixels(const uint8_t* mask, int B, int64_t HW, int64_t* count);
