@@ -107,20 +107,22 @@ def collect(outs) -> int:
     for obj in objects:
         for system in COLLECT_ORDER:
             rs = [records[k] for k in sorted(records) if k[0] == obj and k[1] == system]
-            if not rs:
-                continue
-
-            def mean(key):
-                vals = [r[key] for r in rs if r.get(key) is not None]
-                return sum(vals) / len(vals) if vals else None
-            mae, ap, kp = mean("mae_m"), mean("mask_ap70_left"), mean("kp_px_median_left")
-            pub = [published_value(published[system], m, obj) for m in ("AUC", "<2cm", "MAE")]
-            cells = [obj, rs[0]["label"], ", ".join(f"T{r['texture']}" for r in rs), pct(mean("auc")),
-                     pct(mean("lt_2cm")), "-" if mae is None else f"{1000 * mae:.1f}",
-                     "-" if ap is None else f"{ap:.2f}", "-" if kp is None else f"{kp:.1f}",
-                     f"{sum(r['n_failed'] for r in rs)} of {sum(r['n'] for r in rs)}", f"{mean('train_s'):.0f}",
-                     " / ".join("-" if v is None else f"{v:g}" for v in pub)]
-            print("| " + " | ".join(cells) + " |")
+            # one row per held-out texture, then their mean where there are several
+            for group in [[r] for r in rs] + ([rs] if len(rs) > 1 else []):
+                def mean(key):
+                    vals = [r[key] for r in group if r.get(key) is not None]
+                    return sum(vals) / len(vals) if vals else None
+                mae, ap, kp = mean("mae_m"), mean("mask_ap70_left"), mean("kp_px_median_left")
+                pub = [published_value(published[system], m, obj) for m in ("AUC", "<2cm", "MAE")]
+                textures = f"T{group[0]['texture']}" if len(group) == 1 else "mean of " + ", ".join(
+                    f"T{r['texture']}" for r in group)
+                cells = [obj, group[0]["label"], textures, pct(mean("auc")), pct(mean("lt_2cm")),
+                         "-" if mae is None else f"{1000 * mae:.1f}", "-" if ap is None else f"{ap:.2f}",
+                         "-" if kp is None else f"{kp:.1f}",
+                         f"{sum(r['n_failed'] for r in group)} of {sum(r['n'] for r in group)}",
+                         f"{mean('train_s'):.0f}",
+                         " / ".join("-" if v is None else f"{v:g}" for v in pub) if len(group) > 1 or len(rs) == 1 else ""]
+                print("| " + " | ".join(cells) + " |")
     return 0
 
 
