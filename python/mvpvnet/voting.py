@@ -45,13 +45,11 @@ from .voting_stages import (
     cone_planes,
     count_inliers,
     count_with_planes,
-    count_with_planes_cpp,
     draw_hypotheses,
     hypothesis_distribution,
     inlier_mask,
     refine_keypoints,
     refine_with_planes,
-    refine_with_planes_cpp,
     sample_pixels,
     _kernels,
     _pixel_arrays,
@@ -165,8 +163,8 @@ def ransac_voting(
         max_pixels: object pixels kept per image (a random subset when there are more).
         min_pixels: fewer object pixels than this gives ``valid=False``.
         seed: seeds the random draws (same seed, device and input -> same result); None draws fresh.
-        backend: "torch" (plain PyTorch, any device) or "cpp" (CPU tensors: the extension's kernels
-            count the inliers and refine the winners; the same pixels and hypotheses for the same seed,
+        backend: "torch" (plain PyTorch, any device) or "cpp" (CPU tensors: every stage in the
+            extension's kernels, glued in numpy; the same pixels and hypotheses for the same seed,
             counts equal but for pixels within float32 rounding of a cone's edge).
 
     Returns ``VotingResult`` float32 tensors on ``vector_field``'s device.
@@ -247,9 +245,7 @@ def _ransac_voting_cpp(mask, vector_field, gen, n_hypotheses, cos, max_rounds, c
     with torch.no_grad():
         px = sample_pixels(mask, vector_field, max_pixels, gen, "cpp")
         uv, direction, usable, count = _pixel_arrays(px)
-        P = uv.shape[2]
-        t = math.sqrt(max(1.0 - cos * cos, 0.0)) / cos
-        planes = kern.cone_planes(uv, direction, usable, count, t)
+        planes = cone_planes(px, cos, "cpp").numpy()
         rows = np.arange(Q)
 
         def draw_and_count(n):

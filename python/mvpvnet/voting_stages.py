@@ -40,10 +40,10 @@ PARALLEL_SIN = 1e-3
 # Hypotheses farther than this from the object pixels (px) are treated as points at infinity.
 FAR_PX = 1e5
 GN_ITERS = 3
-# "torch": plain PyTorch on any device; "cpp": the CPU kernels of the extension (cpp/voting.h) for the
-# two inner loops (counting, refinement), everything else as "torch", so the same seed draws the same
-# pixels and hypotheses. The kernels evaluate the same float32 half-plane test; a pixel within rounding
-# of a cone's edge may count either way, and the refinement sums in float64 instead of float32.
+# "torch": plain PyTorch on any device; "cpp": the CPU kernels of the extension (cpp/voting.h), with the
+# random numbers still drawn by PyTorch, so the same seed keeps the same pixels and hypotheses. The
+# kernels evaluate the same float32 half-plane test; a pixel within rounding of a cone's edge may count
+# either way, and the refinement and distribution sum in float64 instead of float32.
 BACKENDS = ("torch", "cpp")
 # pixel-hypothesis pairs per chunk and CPU thread of the inlier counting (2 floats each: 1 MiB)
 _CHUNK_PAIRS = 1 << 17
@@ -222,8 +222,7 @@ def count_with_planes_cpp(planes: torch.Tensor, points: torch.Tensor) -> torch.T
 def refine_with_planes_cpp(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:
     """``refine_with_planes`` by the extension's kernel (CPU tensors, sums in float64): (B, K, 2) float64."""
     B, K = x.shape[:2]
-    uv = pixels.uv.transpose(1, 2).float().contiguous().numpy()
-    d = pixels.direction.transpose(2, 3).float().contiguous().numpy()
+    uv, d = _pixel_arrays(pixels)[:2]
     out = _kernels().refine_keypoints(uv, d, planes.contiguous().numpy(), x.double().reshape(B * K, 2).numpy(),
                                       int(iterations), max(torch.get_num_threads(), 1))
     return torch.from_numpy(out).reshape(B, K, 2)
