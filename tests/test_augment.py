@@ -118,10 +118,37 @@ def test_object_crop_keeps_keypoints_on_the_object_and_rows_aligned():
     for _ in range(10):
         out = object_crop(images, masks, kp, (32, 48), rng)
         assert out.images.shape == (2, 32, 48, 3) and out.masks.shape == (2, 32, 48)
+        seen = 0
         for v in range(2):
+            u, y = out.keypoints_px[v, 0]
+            if not (4 <= u <= 48 - 5 and 4 <= y <= 32 - 5):
+                continue  # a view's object may lie partly outside the window
+            seen += 1
             ys, xs = np.nonzero(out.masks[v])
-            assert np.linalg.norm([xs.mean() - out.keypoints_px[v, 0, 0], ys.mean() - out.keypoints_px[v, 0, 1]]) < 0.5
+            assert np.linalg.norm([xs.mean() - u, ys.mean() - y]) < 0.5
+        assert seen >= 1
         assert out.keypoints_px[0, 0, 1] == out.keypoints_px[1, 0, 1]  # same rows in both views
+        # one window for both views: the disparity the stereo network sees at test time is kept
+        assert out.keypoints_px[0, 0, 0] - out.keypoints_px[1, 0, 0] == 20.0
+
+
+def test_object_crop_keeps_a_wide_disparity_and_no_place_for_either_object():
+    from mvpvnet.augment import object_crop
+    images, masks, kp = _disc_views([(100, 50), (30, 50)], W=160)
+    w = 96
+    inside = [[], []]
+    for seed in range(300):
+        out = object_crop(images, masks, kp, (32, w), np.random.default_rng(seed))
+        u = out.keypoints_px[:, 0, 0]
+        assert u[0] - u[1] == 70.0
+        ok = (u >= 0.1 * w - 0.5) & (u <= 0.9 * w + 0.5)
+        assert ok.any()  # at least one object centre in the range
+        for v in range(2):
+            if ok[v]:
+                inside[v].append(u[v])
+    for v in range(2):  # each view's object visits both halves of the window
+        u = np.asarray(inside[v])
+        assert (u < 0.4 * w).sum() > 20 and (u > 0.6 * w).sum() > 20, (v, np.percentile(u, [5, 50, 95]))
 
 
 def test_random_window_moves_keypoints_with_pixels():

@@ -267,12 +267,17 @@ def apply_augmentation(images: np.ndarray, masks: np.ndarray, keypoints_px: np.n
 
 def object_crop(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, crop_hw: Sequence[int],
                 rng: np.random.Generator, position: Sequence[float] = (0.1, 0.9)) -> AugmentedViews:
-    """Random (h, w) window holding each view's object centre at a uniform position inside it
-    (``position``: range of the centre's relative place in the window along each axis).
+    """Random (h, w) window, the same for every view, around the views' objects.
 
-    The window's row offset is shared by all views (a rectified pair stays row-aligned); each view's
-    column offset follows its own object (a horizontal shift, i.e. another principal point). Windows
-    reaching past the image are padded by edge replication (masks with 0). Keypoints move with the window.
+    ``position``: the range of an object centre's relative place in the window along each axis. With one
+    view its centre lies uniformly in that range. With several (a rectified pair) the rows hold the mean
+    centre in the range, and the column is uniform over every window that holds at least one view's
+    centre in it, so each view's object can sit anywhere in the window (or outside it) and the network
+    learns no place for it. One window for all views keeps the rig's geometry: the same rows and the true
+    disparity, which a network on the stacked pair meets at test time (a window per view would teach it
+    disparities near zero; a window that always holds both objects, that the left one sits right of the
+    middle). Windows reaching past the image are padded by edge replication (masks with 0). Keypoints
+    move with the window.
     """
     images, masks, keypoints_px = _check_views(images, masks, keypoints_px)
     V, H, W = masks.shape
@@ -281,19 +286,13 @@ def object_crop(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray,
     for v in range(V):
         ys, xs = np.nonzero(masks[v])
         centres.append((xs.mean(), ys.mean()) if len(xs) else (W / 2.0, H / 2.0))
-    fy = rng.uniform(*position)
-    y0 = int(round(np.mean([c[1] for c in centres]) - fy * h))
-    out_i = np.empty((V, h, w, 3), np.uint8)
-    out_m = np.zeros((V, h, w), bool)
-    kp = keypoints_px.copy()
-    for v in range(V):
-        x0 = int(round(centres[v][0] - rng.uniform(*position) * w))
-        A = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]])
-        out_i[v] = cv2.warpAffine(images[v], A, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-        out_m[v] = cv2.warpAffine(masks[v].astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
-        kp[v] = keypoints_px[v] - np.array([x0, y0], np.float64)
-    return AugmentedViews(out_i, out_m, kp)
+    lo, hi = float(position[0]), float(position[1])
+    xs_c, ys_c = [c[0] for c in centres], [c[1] for c in centres]
+    y0 = int(round(np.mean(ys_c) - rng.uniform(lo, hi) * h))
+    # the leftmost centre at u*w, u uniform over the windows that hold at least one centre in [lo*w, hi*w]
+    span = (max(xs_c) - min(xs_c)) / w
+    x0 = int(round(min(xs_c) - rng.uniform(lo - span, hi) * w))
+    return _cut_window(images, masks, keypoints_px, x0, y0, h, w)
 
 
 def random_window(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, crop_hw: Sequence[int],
@@ -304,11 +303,16 @@ def random_window(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarra
     h, w = int(crop_hw[0]), int(crop_hw[1])
     y0 = int(rng.integers(min(0, H - h), max(0, H - h) + 1))
     x0 = int(rng.integers(min(0, W - w), max(0, W - w) + 1))
+    return _cut_window(images, masks, keypoints_px, x0, y0, h, w)
+
+
+def _cut_window(images, masks, keypoints_px, x0: int, y0: int, h: int, w: int) -> AugmentedViews:
+    """The (h, w) window at column x0, row y0 of every view; edge-replicated where it overhangs."""
     A = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0]])
-    out_i = np.stack([cv2.warpAffine(images[v], A, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
-                      for v in range(V)])
-    out_m = np.stack([cv2.warpAffine(masks[v].astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0 for v in range(V)])
+    out_i = np.stack([cv2.warpAffine(img, A, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+                      for img in images])
+    out_m = np.stack([cv2.warpAffine(m.astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0 for m in masks])
     return AugmentedViews(out_i, out_m, keypoints_px - np.array([x0, y0], np.float64))
 
 
