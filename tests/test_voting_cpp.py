@@ -1,6 +1,7 @@
 """The CPU kernels of RANSAC voting (backend="cpp", cpp/voting.h) against the PyTorch stages they
 replace: the same values bit for bit where the arithmetic is the same, and within float rounding where
-it is not (inlier counts on a cone's edge, the float64 refinement)."""
+it is not (inlier counts on a cone's edge, the float64 refinement, the unit votes where PyTorch's sqrt is not
+correctly rounded)."""
 import pytest
 import torch
 
@@ -37,10 +38,17 @@ def test_sample_pixels_planes_and_hypotheses_are_the_same_bit_for_bit(inputs):
     for field in (noisy, strided, noisy.double()):
         (pt, gt), (pc, gc) = _pixels(masks, field, "torch"), _pixels(masks, field, "cpp")
         assert int(pc.count[2]) < 300 and bool((~pc.usable[1, 2]).any())
-        for a, b in zip(pt, pc):
-            assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b)
-        assert torch.equal(vs.cone_planes(pt, 0.99), vs.cone_planes(pc, 0.99, "cpp"))
-        ht, okt = vs.draw_hypotheses(pt, 700, gt)
+        for name, a, b in zip(pt._fields, pt, pc):
+            assert a.dtype == b.dtype and a.shape == b.shape, name
+            if name == "direction":
+                # the kernel's sqrt is IEEE's; PyTorch's is not correctly rounded on every CPU (on some
+                # AMD ones it is not): there the unit vectors agree to 2^-23
+                assert (a - b).abs().max().item() <= 2.0 ** -23, name
+            else:
+                assert torch.equal(a, b), name
+        # the stages after it, on the same pixels, are the same bit for bit
+        assert torch.equal(vs.cone_planes(pc, 0.99), vs.cone_planes(pc, 0.99, "cpp"))
+        ht, okt = vs.draw_hypotheses(pc, 700, gt)
         hc, okc = vs.draw_hypotheses(pc, 700, gc, "cpp")
         assert okt.dtype == okc.dtype == torch.bool and torch.equal(okt, okc) and torch.equal(ht, hc)
         assert hc.shape == (3, 5, 700, 2) and 0.5 < float(okc.float().mean()) < 1.0
