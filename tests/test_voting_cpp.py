@@ -41,8 +41,8 @@ def test_sample_pixels_planes_and_hypotheses_are_the_same_bit_for_bit(inputs):
         for name, a, b in zip(pt._fields, pt, pc):
             assert a.dtype == b.dtype and a.shape == b.shape, name
             if name == "direction":
-                # the kernel's sqrt is IEEE's; PyTorch's is not correctly rounded on every CPU (on some
-                # AMD ones it is not): there the unit vectors agree to 2^-23
+                # the kernel's sqrt is IEEE's; PyTorch's float32 sqrt is not correctly rounded on some
+                # CPUs (AMD EPYC ones among them): the unit vectors agree to 2^-23
                 assert (a - b).abs().max().item() <= 2.0 ** -23, name
             else:
                 assert torch.equal(a, b), name
