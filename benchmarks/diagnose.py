@@ -72,7 +72,7 @@ def oracle_pnp_mae(dataset, indices, points, sigma_px: float, views: int, repeat
 def diagnose(args) -> list[dict]:
     import torch
     from mvpvnet import checkpoint as ckpt
-    from mvpvnet.data.tod import TODDataset, leave_one_texture_out
+    from mvpvnet.data.tod import TODDataset
     from mvpvnet.eval.run import build_net, evaluate_indices
     from mvpvnet.eval.scoring import summarize
     from mvpvnet.systems import network_variant, system_label
@@ -81,8 +81,7 @@ def diagnose(args) -> list[dict]:
     obj = args.object or ck.get("object_name") or cfg.get("data", {}).get("object")
     test_tex = int(args.test_texture if args.test_texture is not None else ck.get("test_texture", 0))
     ds = TODDataset(args.data, obj)
-    split = leave_one_texture_out(ds, test_tex, val_fraction=float(cfg.get("data", {}).get("val_fraction", 0.15)),
-                                  seed=int(cfg.get("seed", 0)))
+    split = ckpt.training_split(ck, ds, test_tex)
     net = build_net(ck, torch.device("cpu"))
     points = np.asarray(ck["keypoints_3d"], np.float64)
     variant = network_variant(ck["model_config"])

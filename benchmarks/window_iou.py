@@ -30,30 +30,24 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def _iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     import torch
     from mvpvnet import checkpoint
-    from mvpvnet.data.tod import TODDataset, leave_one_texture_out
+    from mvpvnet.data.tod import TODDataset
     from mvpvnet.data.views import ViewSampleSet
+    from mvpvnet.eval.errors import mask_iou
     from mvpvnet.systems import default_system
     ck = checkpoint.load(args.checkpoint)
     net = checkpoint.build_net(ck).eval()
     cfg = ck.get("config") or {}
-    data_cfg = cfg.get("data", {})
-    obj = args.object or data_cfg.get("object")
+    obj = args.object or ck.get("object_name") or cfg.get("data", {}).get("object")
     if obj is None:
         raise SystemExit(f"{args.checkpoint}: names no object; pass --object")
     crop = (cfg.get("augment") or {}).get("crop_px") or [96, 128]
     ch, cw = int(crop[0]), int(crop[1])
     ds = TODDataset(args.data, object_name=obj)
-    split = leave_one_texture_out(ds, int(data_cfg.get("test_texture", 0)),
-                                  val_fraction=float(data_cfg.get("val_fraction", 0.15)), seed=int(cfg.get("seed", 0)))
-    frames = ViewSampleSet(ds, split.train[:2 * args.frames:2], default_system(net.views),
+    frames = ViewSampleSet(ds, checkpoint.training_split(ck, ds).train[:2 * args.frames:2], default_system(net.views),
                            image_scale=float(checkpoint.image_scale(ck)), augment_cfg=None)
     windows = [("crop size, around the object(s)", ch, cw, 0), (f"crop size, {args.shift} px to the left", ch, cw, -args.shift),
                (f"crop size, {args.shift} px to the right", ch, cw, args.shift),
@@ -75,7 +69,7 @@ def main(argv=None) -> int:
                 pred = np.zeros_like(gt)
                 seg = net(x[:, :, y0:y0 + h, x0:x0 + w]).seg[0]
                 pred[:, y0:y0 + h, x0:x0 + w] = (seg.argmax(1) == 1).numpy()
-                ious[name].append([_iou(pred[v], gt[v]) for v in range(gt.shape[0])])
+                ious[name].append([mask_iou(pred[v], gt[v]) for v in range(gt.shape[0])])
     views = ["left", "right"][:net.views]
     print(f"{args.checkpoint}: {obj}, {len(ious['whole image'])} training frames, crop {ch}x{cw}")
     print("| input window | " + " | ".join(f"mask IoU {v}" for v in views) + " |")

@@ -61,6 +61,13 @@ def test_two_steps_write_a_usable_checkpoint(tiny_root, tmp_path):
     assert scale is None or (1.0 <= scale <= 1e4 and best["keypoint_cov_scale"] == scale)
     # no temporary files left behind by the atomic writes
     assert not [p for p in run.iterdir() if ".tmp" in p.name]
+    # the checkpoint finds its run's split again: held-out texture 1, val_fraction 0.15, seed 0
+    from mvpvnet.checkpoint import training_split
+    from mvpvnet.data.tod import TODDataset
+    from mvpvnet.data.views import split_indices
+    ds = TODDataset(tiny_root, "mug_0")
+    again, used = training_split(best, ds), split_indices(ds, 1, 0.15, 0)
+    assert (again.train, again.val, again.test) == (used.train, used.val, used.test) and again.val and again.test
 
 
 def test_a_second_run_of_the_same_name_does_not_overwrite(tiny_root, tmp_path):

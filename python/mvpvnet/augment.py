@@ -299,7 +299,7 @@ def random_window(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarra
                   rng: np.random.Generator) -> AugmentedViews:
     """A uniformly placed (h, w) window, the same for every view (edge-replicated where it overhangs)."""
     images, masks, keypoints_px = _check_views(images, masks, keypoints_px)
-    V, H, W = masks.shape
+    _, H, W = masks.shape
     h, w = int(crop_hw[0]), int(crop_hw[1])
     y0 = int(rng.integers(min(0, H - h), max(0, H - h) + 1))
     x0 = int(rng.integers(min(0, W - w), max(0, W - w) + 1))

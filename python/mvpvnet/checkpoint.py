@@ -33,7 +33,7 @@ import torch
 from .geometry import scale_intrinsics
 
 __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "save", "load", "build_net", "min_mask_pixels", "image_scale",
-           "ImageRescale", "load_state", "training_checkpoint", "restore_training", "ResumePoint", "rng_state", "set_rng_state"]
+           "training_split", "ImageRescale", "load_state", "training_checkpoint", "restore_training", "ResumePoint", "rng_state", "set_rng_state"]
 
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
@@ -160,6 +160,17 @@ def image_scale(ck: dict, override: float | None = None) -> float:
     """Resize factor from stored images to the network's: ``override`` when given, else the
     checkpoint's ``image_scale`` (1 when absent)."""
     return float(ck.get("image_scale", 1.0) if override is None else override)
+
+
+def training_split(ck: dict, dataset, test_texture: int | None = None):
+    """The leave-one-texture-out split (train, val, test) of ``dataset`` that the run of ``ck`` drew: its
+    held-out texture (``test_texture`` overrides it), its ``data.val_fraction`` (0.15 when absent) and
+    its ``seed`` -- so a script can find the run's seen validation frames again."""
+    from .data.tod import leave_one_texture_out
+    cfg = ck.get("config") or {}
+    tex = ck.get("test_texture", 0) if test_texture is None else test_texture
+    return leave_one_texture_out(dataset, int(tex), val_fraction=float((cfg.get("data") or {}).get("val_fraction", 0.15)),
+                                 seed=int(cfg.get("seed", 0)))
 
 
 @dataclass(frozen=True)
