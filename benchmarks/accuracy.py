@@ -59,7 +59,7 @@ def gpu_timing(args) -> int:
     import torch
     from mvpvnet.config import load_config
     from mvpvnet.data.synth import generate
-    from mvpvnet.train import train
+    from mvpvnet.train.trainer import train
     root = Path(args.data) / "full"
     generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=24, scale=1.0, seed=0, progress=False)
     print(f"device: {torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'cpu'}")
@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     from mvpvnet.demo import synthesize
     from mvpvnet.eval.run import evaluate_checkpoint
     from mvpvnet.eval.tables import summary_table, write_report
-    from mvpvnet.train import train
+    from mvpvnet.train.trainer import train
     print(machine_line())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

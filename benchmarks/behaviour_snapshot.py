@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-TIME_KEYS = re.compile(r'"(timings_ms|seconds|[a-z_]*_s|time[a-z_]*|elapsed[a-z_]*|wall[a-z_]*|started|finished|'
-                       r'date|hostname|cpu|machine|python|torch_version|version)"')
+TIME_KEYS = re.compile(r'"(timings_ms|seconds|[a-z_]*_s|[a-z_]*_ms|ms_[a-z_]*|time[a-z_]*|elapsed[a-z_]*|wall[a-z_]*|'
+                       r'started|finished|date|hostname|cpu|machine|python|torch_version|version)"')
 
 
 def cli(module: str, *args: str) -> None:
@@ -53,10 +53,17 @@ def scrub(folder: Path) -> None:
                 continue
             p.unlink()
             continue
-        if p.name in ("train_log.csv", "val_log.csv"):  # a wall-clock column
-            rows = [r.split(",") for r in p.read_text().splitlines()]
-            drop = [i for i, h in enumerate(rows[0]) if "time" in h or h.endswith("_s") or h == "seconds"]
-            p.write_text("\n".join(",".join(c for i, c in enumerate(r) if i not in drop) for r in rows) + "\n")
+        text = p.read_text().replace(str(folder), "<out>")
+        p.write_text(text)
+        if p.suffix == ".csv":  # wall-clock columns
+            import csv
+            import io
+            rows = list(csv.reader(io.StringIO(text)))
+            if rows:
+                drop = {i for i, h in enumerate(rows[0]) if TIME_KEYS.fullmatch(f'"{h}"')}
+                buf = io.StringIO()
+                csv.writer(buf, lineterminator="\n").writerows([c for i, c in enumerate(r) if i not in drop] for r in rows)
+                p.write_text(buf.getvalue())
         elif p.suffix in (".json", ".jsonl"):
             lines = p.read_text().splitlines()
             kept = []
@@ -118,7 +125,7 @@ def solver_and_voting(out: Path) -> None:
     c, s = torch.cos(a), torch.sin(a)
     field = torch.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], 1)[None]
     for backend in ("torch", "cpp"):
-        v = ransac_voting(mask, field, backend=backend)
+        v = ransac_voting(mask, field, backend=backend, seed=0)
         res[f"voting_{backend}"] = {k: np.asarray(getattr(v, k)).tolist() for k in v._fields
                                     if isinstance(getattr(v, k), (torch.Tensor, np.ndarray))}
     (out / "solver_voting.json").write_text(json.dumps(res, indent=1, sort_keys=True))

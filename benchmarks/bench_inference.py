@@ -24,12 +24,12 @@ import torch
 sys.path.insert(0, __import__("os").path.dirname(__import__("os").path.abspath(__file__)))
 from machine import machine_line  # noqa: E402
 
-from mvpvnet.fuse import inference_copy
+from mvpvnet.nets.fuse import inference_copy
 from mvpvnet.geometry import project
-from mvpvnet.losses import vector_field_target
-from mvpvnet.nets import PVNet, PVNetOutput, count_parameters
-from mvpvnet.predictor import Predictor
-from mvpvnet.voting import ransac_voting, ransac_voting_naive
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.nets.pvnet import PVNet, PVNetOutput, count_parameters
+from mvpvnet.predict.predictor import Predictor
+from mvpvnet.voting.ransac import ransac_voting, ransac_voting_naive
 
 SYSTEMS = [("Mono-18", "mono", "resnet18", 1), ("Parallel-18", "parallel", "resnet18", 1),
            ("Stereo-18", "stereo", "resnet18", 2), ("Stereo-34", "stereo", "resnet34", 2)]

@@ -29,7 +29,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from mvpvnet.pnp import epnp, solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch  # noqa: E402
+from mvpvnet.pnp.api import epnp, solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch  # noqa: E402
 
 K = np.array([[675.6, 0.0, 640.0], [0.0, 675.6, 360.0], [0.0, 0.0, 1.0]])
 BASELINE = 0.12

@@ -29,9 +29,9 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from mvpvnet.losses import vector_field_target
-from mvpvnet.priors import enforce_detection, unimodal_mask
-from mvpvnet.voting import VotingResult, check_mask_and_field, ransac_voting, ransac_voting_naive
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.voting.priors import enforce_detection, unimodal_mask
+from mvpvnet.voting.ransac import VotingResult, check_mask_and_field, ransac_voting, ransac_voting_naive
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import cpu_info, loadavg  # noqa: E402
@@ -159,7 +159,7 @@ def main():
 
 
 # --------------------------------------------------------------------------------------------------
-# before: mvpvnet.voting.ransac_voting and mvpvnet.priors at commit 72b858d, verbatim (entry points
+# before: mvpvnet.voting.ransac.ransac_voting and mvpvnet.voting.priors at commit 72b858d, verbatim (entry points
 # renamed before_*), so that before and after are measured back to back in one process.
 # --------------------------------------------------------------------------------------------------
 

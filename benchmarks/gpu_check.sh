@@ -17,8 +17,8 @@ mkdir -p "$OUT"
 timeout 150 $PY -m pytest -q tests/test_nets.py tests/test_voting.py tests/test_predictor.py 2>&1 | tail -3 | tee "$OUT/tests.txt"
 timeout 120 $PY - <<'PY' 2>&1 | tee "$OUT/voting_cuda.txt"
 import statistics, time, torch
-from mvpvnet.voting import ransac_voting
-from mvpvnet.losses import vector_field_target
+from mvpvnet.voting.ransac import ransac_voting
+from mvpvnet.nets.losses import vector_field_target
 dev = torch.device("cuda")
 for H, W, r in ((180, 320, 35), (360, 640, 80), (720, 1280, 160)):
     yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")

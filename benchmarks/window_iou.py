@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     import torch
     from mvpvnet import checkpoint
     from mvpvnet.data.tod import TODDataset
-    from mvpvnet.data.views import ViewSampleSet
+    from mvpvnet.train.items import ViewSampleSet
     from mvpvnet.eval.errors import mask_iou
     from mvpvnet.systems import default_system
     ck = checkpoint.load(args.checkpoint)

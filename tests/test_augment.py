@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from mvpvnet.augment import (AugmentParams, Augmenter, BackgroundBank, apply_augmentation, color_jitter,
+from mvpvnet.train.augment import (AugmentParams, Augmenter, BackgroundBank, apply_augmentation, color_jitter,
                              procedural_background, replace_background, sample_params, similarity_matrix,
                              warp_views)
 from mvpvnet.config import default_config
@@ -112,7 +112,7 @@ def test_bad_shapes_raise():
 
 
 def test_object_crop_keeps_keypoints_on_the_object_and_rows_aligned():
-    from mvpvnet.augment import object_crop
+    from mvpvnet.train.augment import object_crop
     images, masks, kp = _disc_views([(100, 60), (80, 60)])
     rng = np.random.default_rng(0)
     for _ in range(10):
@@ -133,7 +133,7 @@ def test_object_crop_keeps_keypoints_on_the_object_and_rows_aligned():
 
 
 def test_object_crop_keeps_a_wide_disparity_and_no_place_for_either_object():
-    from mvpvnet.augment import object_crop
+    from mvpvnet.train.augment import object_crop
     images, masks, kp = _disc_views([(100, 50), (30, 50)], W=160)
     w = 96
     inside = [[], []]
@@ -152,7 +152,7 @@ def test_object_crop_keeps_a_wide_disparity_and_no_place_for_either_object():
 
 
 def test_random_window_moves_keypoints_with_pixels():
-    from mvpvnet.augment import random_window
+    from mvpvnet.train.augment import random_window
     images, masks, kp = _disc_views([(100, 60)])
     hits = 0
     for seed in range(40):

@@ -38,7 +38,7 @@ def test_unusable_keypoints_are_left_out():
 
 def test_predictor_scales_covariances_and_keeps_the_pose():
     from test_predictor import BASELINE, KP3, K, LEFT, RIGHT, IdealNet
-    from mvpvnet.predictor import Predictor
+    from mvpvnet.predict.predictor import Predictor
     a = Predictor(IdealNet(1), KP3, K, BASELINE, mode="parallel").predict(LEFT, RIGHT)
     b = Predictor(IdealNet(1), KP3, K, BASELINE, mode="parallel", keypoint_cov_scale=9.0).predict(LEFT, RIGHT)
     np.testing.assert_allclose(b.keypoint_cov_px2, 9.0 * a.keypoint_cov_px2)

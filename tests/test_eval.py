@@ -9,7 +9,7 @@ import torch
 
 import mvpvnet.eval.run as E
 from mvpvnet.config import load_config
-from mvpvnet.train import train
+from mvpvnet.train.trainer import train
 from mvpvnet.viz import accuracy_curve, box_corners
 
 METRICS = ("p2d", "add_s", "lt_2cm", "cm5_deg5", "mae_m", "auc", "mask_ap70_left", "mask_ap70_right", "n",

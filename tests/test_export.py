@@ -4,10 +4,10 @@ import pytest
 import torch
 
 from mvpvnet.cli.export import main
-from mvpvnet.export import is_exported, load_exported
-from mvpvnet.nets import PVNet
-from mvpvnet.predict import predict_folder
-from mvpvnet.predictor import Predictor
+from mvpvnet.predict.export import is_exported, load_exported
+from mvpvnet.nets.pvnet import PVNet
+from mvpvnet.predict.folder import predict_folder
+from mvpvnet.predict.predictor import Predictor
 
 K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])
 KP3 = np.random.default_rng(0).uniform(-0.03, 0.03, (9, 3))

@@ -12,7 +12,7 @@ from mvpvnet.eval.tables import average_row, object_table, summary_markdown, sys
 def test_old_import_paths_re_export_the_moved_names():
     import mvpvnet
     import mvpvnet.data
-    import mvpvnet.data.views as views
+    import mvpvnet.train.items as views
     import mvpvnet.eval as E
     import mvpvnet.eval.outputs as outputs
     import mvpvnet.eval.run as run
@@ -20,7 +20,7 @@ def test_old_import_paths_re_export_the_moved_names():
     import mvpvnet.metrics as old_metrics
     import mvpvnet.published as old_published
     import mvpvnet.report as old_report
-    import mvpvnet.train as old_train
+    import mvpvnet.train.trainer as old_train
     for name in old_metrics.__all__:
         assert getattr(old_metrics, name) is getattr(E, name), name
     for name in old_published.__all__ + old_report.__all__:
@@ -38,7 +38,7 @@ def test_old_import_paths_re_export_the_moved_names():
 
 
 def test_system_table():
-    from mvpvnet.predictor import MODES
+    from mvpvnet.predict.predictor import MODES
     assert systems.SYSTEMS == MODES == ("mono", "parallel", "stereo")
     assert [systems.system_label(m, b) for m, b in systems.THESIS_MODELS] == ["Mono", "Pr-18", "St-18", "St-34"]
     assert systems.system_label("mono", "resnet34") == "Mono-34" and systems.system_label("parallel", "resnet34") == "Pr-34"

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from mvpvnet.losses import pvnet_loss, vector_field_target
-from mvpvnet.nets import PVNet, PVNetOutput, normalize_rgb
-from mvpvnet.voting import ransac_voting
+from mvpvnet.nets.losses import pvnet_loss, vector_field_target
+from mvpvnet.nets.pvnet import PVNet, PVNetOutput, normalize_rgb
+from mvpvnet.voting.ransac import ransac_voting
 
 
 def test_vector_field_target_points_at_keypoints():

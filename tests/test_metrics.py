@@ -11,7 +11,6 @@ from mvpvnet.eval import (
     adds_error_m,
     auc,
     evaluate_pose,
-    is_symmetric,
     keypoint_errors_m,
     mask_correct,
     mask_iou,
@@ -124,11 +123,6 @@ def test_auc():
     assert math.isnan(auc([]))
     with pytest.raises(ValueError, match="max_threshold_m"):
         auc([0.1], 0.0)
-
-
-def test_symmetric_objects():
-    assert all(is_symmetric(n) for n in ("ball_0", "bottle_2", "cup_1"))
-    assert not any(is_symmetric(n) for n in ("mug_0", "heart_0", "tree_0"))
 
 
 def _record(mae, add_s=None, p2d=1.0, rot=1.0, trans=0.01, diameter=0.1, iou_l=0.9, iou_r=0.5, kp=None):

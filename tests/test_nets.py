@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvpvnet.nets import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput, count_parameters, normalize_rgb
+from mvpvnet.nets.pvnet import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput, count_parameters, normalize_rgb
 
 # torchvision resnet18 parameter names of one block and the stem (the layout a user's file has)
 _TV_KEYS = [
@@ -115,7 +115,7 @@ def _torchvision_layout_state(backbone="resnet18"):
 
 
 def test_imagenet_weights_load_from_the_hub_cache(tmp_path, monkeypatch):
-    from mvpvnet.nets import IMAGENET_URLS
+    from mvpvnet.nets.pvnet import IMAGENET_URLS
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
     (tmp_path / "checkpoints").mkdir()
     src = _torchvision_layout_state()
@@ -134,7 +134,7 @@ def test_imagenet_weights_load_from_the_hub_cache(tmp_path, monkeypatch):
 def test_imagenet_offline_fails_at_once_naming_url_and_path_option(tmp_path, monkeypatch):
     import socket
     import time
-    from mvpvnet.nets import IMAGENET_URLS
+    from mvpvnet.nets.pvnet import IMAGENET_URLS
 
     def unreachable(*a, **k):
         raise OSError("Network is unreachable")
@@ -192,7 +192,7 @@ def test_head_stride_2_runs_the_last_convolution_at_half_resolution():
 @pytest.mark.parametrize("kwargs", [dict(backbone="resnet18", views=1, width=0.25, output_stride=16, head_stride=2),
                                     dict(backbone="resnet34", views=2, width=0.125)])
 def test_folded_batch_norm_copy_equals_the_network(kwargs):
-    from mvpvnet.fuse import fuse_conv_bn, inference_copy
+    from mvpvnet.nets.fuse import fuse_conv_bn, inference_copy
     torch.manual_seed(3)
     net = PVNet(num_keypoints=5, **kwargs).eval()
     with torch.no_grad():  # non-trivial statistics and affine parameters

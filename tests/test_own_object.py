@@ -194,7 +194,7 @@ def test_repair_refusal_units_and_bad_arguments(meshes, tmp_path, capsys):
 
 def test_training_runs_on_a_model_of_ones_own(meshes, tmp_path):
     from mvpvnet.config import load_config
-    from mvpvnet.train import train
+    from mvpvnet.train.trainer import train
 
     root = tmp_path / "data"
     generate(root, model=meshes / "ring.stl", name="ring", textures=[0, 1], poses=1, frames=2, scale=0.1,

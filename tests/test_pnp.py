@@ -11,7 +11,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import mvpvnet
-from mvpvnet.pnp import epnp, solve_multiview_pnp, solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch, stereo_rig
+from mvpvnet.pnp.api import epnp, solve_multiview_pnp, solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch, stereo_rig
 
 K = np.array([[675.6, 0.0, 640.0], [0.0, 675.6, 360.0], [0.0, 0.0, 1.0]])
 BASELINE = 0.12
@@ -391,7 +391,7 @@ def test_epnp_agrees_with_opencv():
 
 
 def test_p3p4_recovers_the_pose():
-    from mvpvnet.pnp import p3p4
+    from mvpvnet.pnp.api import p3p4
     rng = np.random.default_rng(21)
     for _ in range(50):
         X, R, t, pts, _ = make_problem(rng, RIGS[1], n=4, noise=0.0)
@@ -501,7 +501,7 @@ def test_worst_inputs_do_not_kill_the_interpreter():
     script = textwrap.dedent("""
         import numpy as np
         import mvpvnet
-        from mvpvnet.pnp import solve_stereo_pnp, solve_pnp, solve_multiview_pnp, solve_stereo_pnp_batch, epnp
+        from mvpvnet.pnp.api import solve_stereo_pnp, solve_pnp, solve_multiview_pnp, solve_stereo_pnp_batch, epnp
         K = np.array([[675.6, 0, 640], [0, 675.6, 360], [0, 0, 1.0]])
         X = np.random.default_rng(0).uniform(-0.1, 0.1, (9, 3))
         uv = np.full((9, 2), 100.0)

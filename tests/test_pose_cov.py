@@ -6,7 +6,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from mvpvnet.geometry import project
-from mvpvnet.pnp import solve_multiview_pnp, solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch, stereo_rig
+from mvpvnet.pnp.api import solve_multiview_pnp, solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch, stereo_rig
 
 # TOD-like problems at 640 x 360: 9 keypoints of a ~10 cm object 0.5-1 m away, baseline 0.12 m
 K = np.array([[337.8, 0.0, 320.0], [0.0, 337.8, 180.0], [0.0, 0.0, 1.0]])

@@ -9,8 +9,8 @@ import torch
 
 from mvpvnet.cli.predict import main
 from mvpvnet.io.bop import read_bop_results
-from mvpvnet.nets import PVNet
-from mvpvnet.predict import folder_source, predict_folder
+from mvpvnet.nets.pvnet import PVNet
+from mvpvnet.predict.folder import folder_source, predict_folder
 
 H, W = 48, 64
 K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])

@@ -4,10 +4,10 @@ import pytest
 import torch
 
 from mvpvnet.geometry import project
-from mvpvnet.losses import vector_field_target
-from mvpvnet.nets import PVNetOutput
-from mvpvnet.pnp import solve_multiview_pnp
-from mvpvnet.predictor import Predictor
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.nets.pvnet import PVNetOutput
+from mvpvnet.pnp.api import solve_multiview_pnp
+from mvpvnet.predict.predictor import Predictor
 
 H, W = 120, 200
 K = np.array([[260.0, 0.0, 99.5], [0.0, 260.0, 59.5], [0.0, 0.0, 1.0]])

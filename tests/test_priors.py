@@ -1,8 +1,8 @@
 import pytest
 import torch
 
-from mvpvnet.losses import vector_field_target
-from mvpvnet.priors import enforce_detection, unimodal_mask
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.voting.priors import enforce_detection, unimodal_mask
 
 
 def _enforce_loop(seg_logits, min_pixels, step):

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from mvpvnet.eval.published import METHODS, OBJECTS, PUBLISHED, published_value
+from mvpvnet.data.tod_objects import OBJECT_NAMES
+from mvpvnet.eval.published import METHODS, PUBLISHED, published_value
 from mvpvnet.eval.scoring import Summary
 from mvpvnet.eval.tables import object_table, summary_rows, write_report
 
@@ -20,7 +21,7 @@ def test_published_transcription_is_consistent():
     assert set(PUBLISHED) == set(METHODS)
     for method, rows in PUBLISHED.items():
         for metric, vals in rows.items():
-            objs = [vals[o] for o in OBJECTS]
+            objs = [vals[o] for o in OBJECT_NAMES]
             if vals["mean"] is None:
                 continue
             # the printed mean column agrees with the printed per-object values (rounding)

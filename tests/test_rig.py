@@ -16,10 +16,10 @@ from mvpvnet.data.synth.generate import render_stereo_frame, rig_camera
 from mvpvnet.data.synth.objects import make_object
 from mvpvnet.geometry import project
 from mvpvnet.keypoints import fps_keypoints
-from mvpvnet.losses import vector_field_target
-from mvpvnet.nets import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput
-from mvpvnet.predict import Frame, FrameSource, predict_folder
-from mvpvnet.rig import CalibrationError, StereoRig
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.nets.pvnet import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput
+from mvpvnet.predict.folder import Frame, FrameSource, predict_folder
+from mvpvnet.predict.rig import CalibrationError, StereoRig
 
 CAM = rig_camera(0.25)  # the synthetic rectified rig: 320 x 180, f = 168.9 px, b = 0.12 m
 K_SYN = CAM.K

@@ -65,7 +65,7 @@ def test_bad_config_values_are_refused_naming_the_key(override, key):
 def test_config_fuzz_never_a_traceback(tiny_root, tmp_path, capsys, monkeypatch):
     """Random values of the wrong kind for random keys, run up to the built network, optimiser and first
     training item (the optimisation itself is cut): exit 2 with one line, or 0."""
-    import mvpvnet.train as T
+    import mvpvnet.train.trainer as T
     from mvpvnet.cli.train import main
     from mvpvnet.config import SCHEMA
 
@@ -140,7 +140,7 @@ def test_debug_flag_keeps_the_traceback(tmp_path):
 
 # ---------------------------------------------------------------------- item 3: damaged checkpoints
 def _tiny_net(views=1):
-    from mvpvnet.nets import PVNet
+    from mvpvnet.nets.pvnet import PVNet
     torch.manual_seed(0)
     return PVNet(num_keypoints=9, views=views, width=0.125, output_stride=16)
 
@@ -266,7 +266,7 @@ def test_synth_write_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
 
 
 def test_resumed_train_log_has_no_duplicate_steps(tmp_path):
-    from mvpvnet.train import _Logger
+    from mvpvnet.train.trainer import _Logger
     log = _Logger(tmp_path, enabled=True, tensorboard=False, append=False)
     for step in range(1, 8):
         log.step(step, 1, 1.0, 0.5, 0.5, 1e-3)
@@ -349,7 +349,7 @@ def _pnp_problem():
     ("iter_2e40", "max_iterations"), ("last_row", "initial_pose"), ("threads_huge", "n_threads"),
 ])
 def test_solver_refuses_input_that_makes_no_sense(case, name):
-    from mvpvnet.pnp import solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch
+    from mvpvnet.pnp.api import solve_pnp, solve_stereo_pnp, solve_stereo_pnp_batch
     X, uv, K = _pnp_problem()
     uvr = uv - np.array([500.0 * 0.1 / 0.6, 0.0])
     T = np.eye(4)
@@ -371,7 +371,7 @@ def test_solver_refuses_input_that_makes_no_sense(case, name):
 
 
 def test_epnp_on_collinear_points_is_a_value_error():
-    from mvpvnet.pnp import epnp, p3p4
+    from mvpvnet.pnp.api import epnp, p3p4
     X, uv, K = _pnp_problem()
     line = np.outer(np.linspace(-0.05, 0.05, 8), [1.0, 0.5, 0.2])
     with pytest.raises(ValueError, match="^object_points: .*collinear"):
@@ -380,7 +380,7 @@ def test_epnp_on_collinear_points_is_a_value_error():
         p3p4(line[:4], uv[:4], K)
     R, t = epnp(X, uv, K)  # a proper configuration still solves
     assert abs(t[2] - 0.6) < 1e-3
-    from mvpvnet.pnp import solve_pnp  # integer arrays and numpy scalars are still numbers
+    from mvpvnet.pnp.api import solve_pnp  # integer arrays and numpy scalars are still numbers
     res = solve_pnp(X, np.round(uv).astype(np.int64), K.astype(np.float32), max_iterations=np.int64(30))
     assert np.all(np.isfinite(res.t)) and abs(res.t[2] - 0.6) < 0.01
 
@@ -394,8 +394,8 @@ def _ideal():
 def test_keypoints_no_pose_explains_fail_the_reprojection_test():
     """Confident votes (tight covariances) for keypoints that no rigid pose fits: converged, but the
     whitened residuals are far beyond chi^2(2N)."""
-    from mvpvnet.losses import vector_field_target
-    from mvpvnet.predictor import Predictor
+    from mvpvnet.nets.losses import vector_field_target
+    from mvpvnet.predict.predictor import Predictor
     tp = _ideal()
     seg, _, kp = tp.LEFT_OUT
     bad = kp.copy()
@@ -418,7 +418,7 @@ def test_keypoints_no_pose_explains_fail_the_reprojection_test():
 
 @pytest.mark.parametrize("size", [(8, 8), (3, 3), (240, 400), (60, 100)])
 def test_images_that_do_not_fit_k_are_refused(size):
-    from mvpvnet.predictor import Predictor
+    from mvpvnet.predict.predictor import Predictor
     tp = _ideal()
     pred = Predictor(tp.IdealNet(1), tp.KP3, tp.K, tp.BASELINE, mode="mono")
     img = np.zeros(size + (3,), np.uint8)
@@ -437,13 +437,13 @@ class _FieldNet(torch.nn.Module):
         self.seg, self.field = torch.stack([-seg, seg]), field
 
     def forward(self, x):
-        from mvpvnet.nets import PVNetOutput
+        from mvpvnet.nets.pvnet import PVNetOutput
         B = x.shape[0]
         return PVNetOutput(self.seg.expand(B, 1, *self.seg.shape).clone(), self.field.expand(B, 1, *self.field.shape).clone())
 
 
 def test_random_vector_field_is_not_a_valid_pose():
-    from mvpvnet.predictor import Predictor
+    from mvpvnet.predict.predictor import Predictor
     tp = _ideal()
     _, _, kp = tp.LEFT_OUT
     vv, uu = np.mgrid[0:tp.H, 0:tp.W]
@@ -454,7 +454,7 @@ def test_random_vector_field_is_not_a_valid_pose():
 
 
 def test_a_mask_over_the_whole_image_is_not_a_valid_pose():
-    from mvpvnet.predictor import Predictor
+    from mvpvnet.predict.predictor import Predictor
     tp = _ideal()
     _, field, _ = tp.LEFT_OUT
     mask = torch.ones(tp.H, tp.W, dtype=torch.bool)
@@ -464,8 +464,8 @@ def test_a_mask_over_the_whole_image_is_not_a_valid_pose():
 
 # ------------------------------------------------------------------------- items 5/6: empty batches
 def test_empty_batches_give_empty_results():
-    from mvpvnet.predictor import Predictor
-    from mvpvnet.voting import ransac_voting
+    from mvpvnet.predict.predictor import Predictor
+    from mvpvnet.voting.ransac import ransac_voting
     tp = _ideal()
     pred = Predictor(tp.IdealNet(1), tp.KP3, tp.K, tp.BASELINE, mode="parallel")
     empty = np.zeros((0, tp.H, tp.W, 3), np.uint8)
@@ -477,7 +477,7 @@ def test_empty_batches_give_empty_results():
 
 
 def test_float_image_holding_0_255_is_refused():
-    from mvpvnet.nets import normalize_rgb
+    from mvpvnet.nets.pvnet import normalize_rgb
     img = np.random.default_rng(0).uniform(0, 255, (16, 16, 3)).astype(np.float32)
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         normalize_rgb(img)
@@ -487,7 +487,7 @@ def test_float_image_holding_0_255_is_refused():
 
 
 def test_predictor_device_without_cuda_is_a_value_error(monkeypatch):
-    from mvpvnet.predictor import Predictor
+    from mvpvnet.predict.predictor import Predictor
     tp = _ideal()
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     with pytest.raises(ValueError, match="device.*CUDA"):

@@ -12,10 +12,10 @@ import pytest
 import torch
 
 from mvpvnet.config import load_config
-from mvpvnet.nets import PVNet
+from mvpvnet.nets.pvnet import PVNet
 from mvpvnet.checkpoint import save as save_checkpoint_atomic
-from mvpvnet.data.views import ViewSampleSet, resize_views, view_layout
-from mvpvnet.train import select_precision, train
+from mvpvnet.train.items import ViewSampleSet, resize_views, view_layout
+from mvpvnet.train.trainer import select_precision, train
 
 DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 REQUIRED = ("model_config", "model_state", "keypoints_3d", "K", "baseline", "min_mask_pixels", "optimizer_state",
@@ -64,7 +64,7 @@ def test_two_steps_write_a_usable_checkpoint(tiny_root, tmp_path):
     # the checkpoint finds its run's split again: held-out texture 1, val_fraction 0.15, seed 0
     from mvpvnet.checkpoint import training_split
     from mvpvnet.data.tod import TODDataset
-    from mvpvnet.data.views import split_indices
+    from mvpvnet.train.items import split_indices
     ds = TODDataset(tiny_root, "mug_0")
     again, used = training_split(best, ds), split_indices(ds, 1, 0.15, 0)
     assert (again.train, again.val, again.test) == (used.train, used.val, used.test) and again.val and again.test
@@ -132,7 +132,7 @@ def _free_port():
 
 def _ddp_entry(rank, world, port, root, out):
     """One torchrun-like rank: env rendezvous on 127.0.0.1, one step, then report its weights."""
-    import mvpvnet.train as T
+    import mvpvnet.train.trainer as T
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
                       MASTER_PORT=str(port))
     torch.set_num_threads(1)

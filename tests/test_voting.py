@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from mvpvnet.losses import vector_field_target
-from mvpvnet.voting import (
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.voting.ransac import (
     count_inliers,
     draw_hypotheses,
     hypothesis_distribution,

@@ -5,9 +5,9 @@ correctly rounded)."""
 import pytest
 import torch
 
-from mvpvnet import voting_stages as vs
-from mvpvnet.losses import vector_field_target
-from mvpvnet.voting import ransac_voting, ransac_voting_naive
+from mvpvnet.voting import stages as vs
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.voting.ransac import ransac_voting, ransac_voting_naive
 
 H, W = 90, 160
 KP = torch.tensor([[80.3, 45.6], [101.2, 30.9], [-25.5, 20.25], [230.0, 140.0], [70.0, 50.0]])
@@ -148,7 +148,7 @@ def test_bad_backend_and_arrays_are_named():
 
 def test_unimodal_prior_backends_agree(ellipse, rotate_votes):
     """Two blobs voting for two centres: both backends cut away the same second blob."""
-    from mvpvnet.priors import unimodal_mask
+    from mvpvnet.voting.priors import unimodal_mask
     a, b = ellipse(H, W, 50, 45, 18, 14), ellipse(H, W, 120, 40, 12, 10)
     kp = torch.tensor([[[50.0, 45.0]]])
     field = vector_field_target(a[None, None], kp[:, None])[:, 0]

@@ -9,17 +9,17 @@ __version__ = "0.1.0"
 
 # public name -> module that defines it; loaded lazily so `import mvpvnet` stays light.
 _LAZY = {
-    "PnPResult": "mvpvnet.pnp",
-    "solve_pnp": "mvpvnet.pnp",
-    "solve_stereo_pnp": "mvpvnet.pnp",
-    "solve_multiview_pnp": "mvpvnet.pnp",
-    "solve_stereo_pnp_batch": "mvpvnet.pnp",
-    "stereo_rig": "mvpvnet.pnp",
-    "PVNet": "mvpvnet.nets",
-    "ransac_voting": "mvpvnet.voting",
-    "VotingResult": "mvpvnet.voting",
-    "Predictor": "mvpvnet.predictor",
-    "PosePrediction": "mvpvnet.predictor",
+    "PnPResult": "mvpvnet.pnp.api",
+    "solve_pnp": "mvpvnet.pnp.api",
+    "solve_stereo_pnp": "mvpvnet.pnp.api",
+    "solve_multiview_pnp": "mvpvnet.pnp.api",
+    "solve_stereo_pnp_batch": "mvpvnet.pnp.api",
+    "stereo_rig": "mvpvnet.pnp.api",
+    "PVNet": "mvpvnet.nets.pvnet",
+    "ransac_voting": "mvpvnet.voting.ransac",
+    "VotingResult": "mvpvnet.voting.ransac",
+    "Predictor": "mvpvnet.predict.predictor",
+    "PosePrediction": "mvpvnet.predict.predictor",
     "TODDataset": "mvpvnet.data.tod",
     "StereoSample": "mvpvnet.data.tod",
     "SampleError": "mvpvnet.data.tod",
@@ -29,10 +29,10 @@ _LAZY = {
     "evaluate_pose": "mvpvnet.eval.scoring",
     "summarize": "mvpvnet.eval.scoring",
     "write_report": "mvpvnet.eval.tables",
-    "StereoRig": "mvpvnet.rig",
-    "CalibrationError": "mvpvnet.rig",
-    "predict_folder": "mvpvnet.predict",
-    "load_exported": "mvpvnet.export",
+    "StereoRig": "mvpvnet.predict.rig",
+    "CalibrationError": "mvpvnet.predict.rig",
+    "predict_folder": "mvpvnet.predict.folder",
+    "load_exported": "mvpvnet.predict.export",
 }
 
 __all__ = sorted(_LAZY) + ["__version__"]

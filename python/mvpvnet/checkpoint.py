@@ -134,7 +134,7 @@ def load_state(module, state, what: str, source="checkpoint") -> None:
 def build_net(ck: dict, device=None, source="checkpoint"):
     """The checkpoint's PVNet with its weights, in eval mode (on ``device`` when given). ValueError
     when ``model_config`` is not a PVNet's or ``model_state`` does not fit it."""
-    from .nets import PVNet
+    from .nets.pvnet import PVNet
     cfg = ck.get("model_config")
     if not isinstance(cfg, dict):
         raise ValueError(f"{source}: model_config is {_describe(cfg)}, expected the PVNet keyword arguments")

@@ -66,7 +66,7 @@ def synthesize(cfg: dict) -> Path:
 def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
     """Synthesise, train the mono net, evaluate it as Mono-18 and Parallel-18; returns the numbers."""
     from .eval.run import evaluate_checkpoint
-    from .train import train
+    from .train.trainer import train
     times = {}
     t0 = time.time()
     synthesize(cfg)

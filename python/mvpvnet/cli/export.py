@@ -31,7 +31,7 @@ def main(argv=None) -> int:
 
 
 def _main(args) -> int:
-    from ..export import export_checkpoint
+    from ..predict.export import export_checkpoint
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         raise ValueError(f"--out: {out} exists; pass --overwrite to replace it")

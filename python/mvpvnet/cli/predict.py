@@ -61,8 +61,8 @@ def main(argv=None) -> int:
 
 def _main(args) -> int:
     import torch
-    from ..predict import open_source, predict_folder
-    from ..predictor import check_device
+    from ..predict.folder import open_source, predict_folder
+    from ..predict.predictor import check_device
     if args.device:
         check_device(args.device, "--device")
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")

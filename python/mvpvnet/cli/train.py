@@ -40,7 +40,7 @@ def _main(args) -> int:
         from ..config import dump_config
         print(dump_config(cfg))
         return 0
-    from ..train import train
+    from ..train.trainer import train
     results = train(cfg, resume=args.resume)
     if int(os.environ.get("RANK", "0")) == 0:
         for r in results:

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..geometry import project, stereo_right_transform, transform
 from ..keypoints import fps_keypoints
-from ..metrics import is_symmetric
+from .tod_objects import is_symmetric
 from .tod_labels import (
     LABEL_LIMITS,
     SampleError,

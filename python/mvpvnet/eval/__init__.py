@@ -11,9 +11,8 @@ from ..lazy import lazy_getattr
 
 from .errors import (add_error_m, adds_error_m, auc, keypoint_errors_m, mask_correct, mask_iou, projection_error_px,
                      rotation_error_deg, translation_error_m)
-from .published import METHODS, METRICS, OBJECTS, PUBLISHED, SOURCE, published_value
-from .scoring import (FAILURE_MAE_M, SYMMETRIC_PREFIXES, PoseRecord, Summary, evaluate_pose, is_failed, is_symmetric,
-                      summarize, summary_values)
+from .published import METHODS, METRICS, PUBLISHED, SOURCE, published_value
+from .scoring import FAILURE_MAE_M, PoseRecord, Summary, evaluate_pose, is_failed, summarize, summary_values
 from .tables import (ReportPaths, ThesisTable, average_row, collect_results, object_table, run_summary,
                      summary_markdown, summary_rows, summary_table, system_tables, thesis_table, write_report)
 
@@ -29,8 +28,7 @@ __all__ = [
     "keypoint_errors_m", "add_error_m", "adds_error_m", "projection_error_px", "rotation_error_deg",
     "translation_error_m", "mask_iou", "mask_correct", "auc",
     "PoseRecord", "Summary", "evaluate_pose", "summarize", "summary_values", "is_failed", "FAILURE_MAE_M",
-    "SYMMETRIC_PREFIXES", "is_symmetric",
-    "OBJECTS", "METHODS", "METRICS", "SOURCE", "PUBLISHED", "published_value",
+    "METHODS", "METRICS", "SOURCE", "PUBLISHED", "published_value",
     "ReportPaths", "ThesisTable", "thesis_table", "average_row", "collect_results", "object_table", "system_tables",
     "run_summary", "summary_markdown", "summary_rows", "summary_table", "write_report",
 ] + sorted(_LAZY)

@@ -10,7 +10,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .published import OBJECTS
+from ..data.tod_objects import OBJECT_NAMES
 from .scoring import is_failed
 from .tables import summary_markdown, write_report
 
@@ -90,7 +90,7 @@ def _write_per_sample(report, path: Path) -> Path:
 
 def bop_object_id(object_name: str) -> int:
     """BOP obj_id of a TOD object: its 1-based position in the thesis's object order (ball_0 = 1)."""
-    return OBJECTS.index(object_name) + 1 if object_name in OBJECTS else 0
+    return OBJECT_NAMES.index(object_name) + 1 if object_name in OBJECT_NAMES else 0
 
 
 def write_bop(report, out_dir: Path, object_name: str) -> list[Path]:

@@ -8,19 +8,18 @@ own PVNet models. AUC and < 2 cm in percent, MAE in millimetres; None where the 
 """
 from __future__ import annotations
 
+from ..data.tod_objects import OBJECT_NAMES
 from ..systems import THESIS_LABELS
 
-__all__ = ["OBJECTS", "METHODS", "METRICS", "SOURCE", "PUBLISHED", "published_value"]
+__all__ = ["METHODS", "METRICS", "SOURCE", "PUBLISHED", "published_value"]
 
 SOURCE = "thesis Tables 4.53-4.54 (DF-O, DF-T, KP rows from the KeyPose paper, thesis ref. [13])"
 
-OBJECTS = ("ball_0", "bottle_0", "bottle_1", "bottle_2", "cup_0", "cup_1", "mug_0", "mug_1",
-           "mug_2", "mug_3", "mug_4", "mug_5", "mug_6", "heart_0", "tree_0")
 _MONO, _PR18, _ST18, _ST34 = THESIS_LABELS  # the thesis's own models: Mono, Pr-18, St-18, St-34
 METHODS = ("DF-O", "DF-T", "KP") + THESIS_LABELS
 METRICS = ("AUC", "<2cm", "MAE")  # percent, percent, millimetres
 
-# method -> metric -> 15 object values (OBJECTS order) + the tables' "mean" column.
+# method -> metric -> 15 object values (OBJECT_NAMES order) + the tables' "mean" column.
 _ROWS = {
     "DF-O": {
         "AUC": "90.0 88.6 69.1 56.0 84.0 80.7 67.8 66.3 71.4 70.0 69.0 76.8 51.2 61.7 75.5 71.9",
@@ -62,9 +61,9 @@ _ROWS = {
 
 def _parse(row: str):
     vals = [None if x == "-" else float(x) for x in row.split()]
-    if len(vals) != len(OBJECTS) + 1:
+    if len(vals) != len(OBJECT_NAMES) + 1:
         raise AssertionError(f"published row has {len(vals)} values: {row!r}")
-    return dict(zip(OBJECTS + ("mean",), vals))
+    return dict(zip(OBJECT_NAMES + ("mean",), vals))
 
 
 # PUBLISHED[method][metric][object or "mean"] -> float (percent / mm) or None

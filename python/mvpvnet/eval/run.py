@@ -111,7 +111,7 @@ def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool,
     camera) (the checkpoint's keypoints, baseline and detection-prior N_min); ``T_cam_ref``: a rig's
     camera <- left transforms ("parallel" on more than the pair); ``voting_backend``: ``ransac_voting``'s
     ``backend``."""
-    from ..predictor import Predictor
+    from ..predict.predictor import Predictor
     kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref,
                   voting_kwargs={"backend": voting_backend})
     n_min = ckpt.min_mask_pixels(ck)
@@ -286,7 +286,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     """
     if cameras not in CAMERAS:
         raise ValueError(f"cameras: expected one of {CAMERAS}, got {cameras!r}")
-    from ..voting_stages import BACKENDS
+    from ..voting.stages import BACKENDS
     if voting_backend not in BACKENDS:
         raise ValueError(f"voting_backend: expected one of {BACKENDS}, got {voting_backend!r}")
     ck = load_checkpoint(checkpoint)

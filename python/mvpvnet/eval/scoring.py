@@ -32,17 +32,7 @@ __all__ = [
     "summary_values",
     "is_failed",
     "FAILURE_MAE_M",
-    "SYMMETRIC_PREFIXES",
-    "is_symmetric",
 ]
-
-SYMMETRIC_PREFIXES = ("ball", "bottle", "cup")
-
-
-def is_symmetric(object_name: str) -> bool:
-    """TOD's symmetric objects (thesis §4.2): the ball, the cups and the bottles."""
-    return str(object_name).startswith(SYMMETRIC_PREFIXES)
-
 
 # ------------------------------------------------------------------------------------ one sample
 @dataclass(frozen=True)

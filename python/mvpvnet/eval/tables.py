@@ -33,7 +33,8 @@ from typing import Mapping, NamedTuple
 import numpy as np
 
 from ..systems import SYSTEM_LABELS, SYSTEMS, image_views
-from .published import METHODS, METRICS, OBJECTS, PUBLISHED, SOURCE, published_value
+from ..data.tod_objects import OBJECT_NAMES
+from .published import METHODS, METRICS, PUBLISHED, SOURCE, published_value
 from .scoring import Summary, summary_values
 
 __all__ = ["COLUMNS", "ReportPaths", "ThesisTable", "thesis_table", "average_row", "collect_results", "object_table",
@@ -223,11 +224,11 @@ def _mean(values):
 def summary_rows(results) -> list[dict]:
     """Rows of the summary: {"source", "method", "metric", <object>: value, "mean": value}.
 
-    AUC and <2cm in percent, MAE in mm; objects are those in ``results`` (OBJECTS order first).
+    AUC and <2cm in percent, MAE in mm; objects are those in ``results`` (OBJECT_NAMES order first).
     """
     res = collect_results(results)
-    objects = sorted({k[0] for k in res}, key=lambda o: (OBJECTS.index(o) if o in OBJECTS else len(OBJECTS), o))
-    all_published = tuple(objects) == OBJECTS
+    objects = sorted({k[0] for k in res}, key=lambda o: (OBJECT_NAMES.index(o) if o in OBJECT_NAMES else len(OBJECT_NAMES), o))
+    all_published = tuple(objects) == OBJECT_NAMES
     rows = []
     for method in METHODS:
         for metric, values in PUBLISHED[method].items():
@@ -264,7 +265,7 @@ def summary_table(results) -> str:
     """Markdown summary of AUC / <2cm / MAE beside the published rows (thesis Tables 4.53–4.54)."""
     rows = summary_rows(results)
     objects = [k for k in rows[0] if k not in ("source", "method", "metric", "mean")]
-    mean_title = "mean" if tuple(objects) == OBJECTS else "mean (shown objects)"
+    mean_title = "mean" if tuple(objects) == OBJECT_NAMES else "mean (shown objects)"
     lines = ["Table: results summary, AUC and <2cm in percent, MAE in mm", "",
              "| " + " | ".join(["source", "meth.", "metr."] + objects + [mean_title]) + " |",
              "| " + " | ".join([":---"] * 3 + [":---:"] * (len(objects) + 1)) + " |"]
@@ -295,7 +296,7 @@ def write_report(out_dir, results, title: str = "mvpvnet results on TOD",
     tables = defaultdict(dict)
     for (obj, model, tex), s in res.items():
         tables[(obj, model)][tex] = s
-    order = sorted(tables, key=lambda k: (k[1], OBJECTS.index(k[0]) if k[0] in OBJECTS else len(OBJECTS), k[0]))
+    order = sorted(tables, key=lambda k: (k[1], OBJECT_NAMES.index(k[0]) if k[0] in OBJECT_NAMES else len(OBJECT_NAMES), k[0]))
 
     md = [f"# {title}", "", "All metrics are shares in [0, 1] except MAE (metres); see mvpvnet.metrics for "
           f"the point set behind each number. ADD(-S) threshold: 10% of the diameter ({diameter_convention}).",

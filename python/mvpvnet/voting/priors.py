@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from .voting import check_mask_and_field, count_inliers, draw_hypotheses, inlier_mask, sample_pixels
+from .ransac import check_mask_and_field, count_inliers, draw_hypotheses, inlier_mask, sample_pixels
 
 __all__ = ["enforce_detection", "unimodal_mask"]
 
@@ -81,7 +81,7 @@ def unimodal_mask(
        ratio; the pixels of a second blob, pointing elsewhere, all count;
     5. then the pixels closer to the noisy centre than to the top hypothesis are removed.
 
-    ``backend``: the voting stages' backend (``mvpvnet.voting_stages.BACKENDS``; "cpp" for CPU tensors).
+    ``backend``: the voting stages' backend (``mvpvnet.voting.stages.BACKENDS``; "cpp" for CPU tensors).
 
     Returns the (B, H, W) bool mask (unchanged where no noisy centre was found).
     """

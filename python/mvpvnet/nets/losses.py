@@ -1,6 +1,6 @@
 """PVNet training targets and loss (thesis §2.4): unit vector field to the keypoints + 2-class segmentation.
 
-Pixel convention (shared with ``mvpvnet.voting``): pixel (row i, column j) has its centre at (u, v) = (j, i)
+Pixel convention (shared with ``mvpvnet.voting.ransac``): pixel (row i, column j) has its centre at (u, v) = (j, i)
 in pixels, u right, v down.
 """
 from __future__ import annotations

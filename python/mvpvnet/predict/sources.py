@@ -1,4 +1,4 @@
-"""Frame sources of :func:`mvpvnet.predict.predict_folder`: one image pair, a folder of pairs (or a
+"""Frame sources of :func:`mvpvnet.predict.folder.predict_folder`: one image pair, a folder of pairs (or a
 TOD-layout folder, whose data_params.pbtxt gives the camera), or stereo / side-by-side videos."""
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from .io.images import imread
+from ..io.images import imread
 
 __all__ = ["Frame", "FrameSource", "read_rgb", "pair_source", "tod_camera", "folder_source", "video_source",
            "open_source", "IMAGE_EXT"]
@@ -80,7 +80,7 @@ def tod_camera(folder: Path):
     params = sorted(folder.rglob("data_params.pbtxt"))
     if not params:
         return None
-    from .data.tod_proto import parse_data_params
+    from ..data.tod_proto import parse_data_params
     try:
         cam = parse_data_params(params[0]).camera
     except ValueError as e:

@@ -1,4 +1,4 @@
-"""Output records of :func:`mvpvnet.predict.predict_folder`: the poses.jsonl object and poses.csv row
+"""Output records of :func:`mvpvnet.predict.folder.predict_folder`: the poses.jsonl object and poses.csv row
 of a frame, the overlay pictures, and the output folder (what a previous run wrote is replaced)."""
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .predict_sources import Frame
+from .sources import Frame
 
 if TYPE_CHECKING:
-    from .predict import InputGeometry
+    from .folder import InputGeometry
 
 __all__ = ["OUTPUT_FILES", "json_clean", "frame_record", "CSV_HEADER", "csv_row", "model_box_corners", "draw_frame",
            "prepare_out_dir"]
@@ -90,7 +90,7 @@ def csv_row(rec: dict) -> list:
 
 # ------------------------------------------------------------------------------------------ overlays
 def model_box_corners(meta: dict, model_path=None) -> np.ndarray:
-    from .viz import box_corners
+    from ..viz import box_corners
     candidates = [Path(model_path)] if model_path else []
     cfg = meta.get("config") or {}
     root, obj = (cfg.get("data") or {}).get("root"), meta.get("object_name")
@@ -98,7 +98,7 @@ def model_box_corners(meta: dict, model_path=None) -> np.ndarray:
         candidates.append(Path(root) / "objects" / f"{obj}.obj")
     for c in candidates:
         if c.is_file():
-            from .data.tod import read_tod_model
+            from ..data.tod import read_tod_model
             return box_corners(read_tod_model(c).vertices)
         if model_path:
             raise ValueError(f"--model: no such file {c}")
@@ -109,7 +109,7 @@ def draw_frame(images, rec: dict, p, geom: InputGeometry, corners: np.ndarray, m
     """Overlay pictures (RGB) of one frame: the predicted masks, the 3D box of a valid pose and the
     voted keypoints, on the rectified images (one per view)."""
     import cv2
-    from .viz import MASK_RGB, MONO_RGB, MULTI_RGB, draw_box, draw_crosses, overlay_mask
+    from ..viz import MASK_RGB, MONO_RGB, MULTI_RGB, draw_box, draw_crosses, overlay_mask
     colour = MONO_RGB if mode == "mono" else MULTI_RGB
     R_rect = np.asarray(rec["R_rectified"], np.float64) if rec["valid"] else None
     t_rect = np.asarray(rec["t_rectified"], np.float64) if rec["valid"] else None

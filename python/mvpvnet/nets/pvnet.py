@@ -333,7 +333,7 @@ class PVNet(nn.Module):
                 raise ValueError(f"pretrained: {path}: {k} has shape {tuple(v.shape)}, expected {tuple(own[k].shape)}")
         self.backbone.load_state_dict(state)
 
-    # TorchScript compiles forward (mvpvnet.export); the config dict stays Python-only
+    # TorchScript compiles forward (mvpvnet.predict.export); the config dict stays Python-only
     __jit_unused_properties__ = ["config"]
 
     def forward(self, x: torch.Tensor) -> PVNetOutput:

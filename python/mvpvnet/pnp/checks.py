@@ -1,11 +1,11 @@
-"""Argument checks and conversions of the PnP face (:mod:`mvpvnet.pnp`): Python numbers and ints
+"""Argument checks and conversions of the PnP face (:mod:`mvpvnet.pnp.api`): Python numbers and ints
 for the solver's options, real-valued arrays, rigid-motion poses and non-collinear keypoints, each
 refused with a ValueError naming the argument before the C++ solver sees it."""
 from __future__ import annotations
 
 import numpy as np
 
-from .geometry import pose_to_matrix
+from ..geometry import pose_to_matrix
 
 __all__ = ["MAX_ITERATIONS_LIMIT", "as_number", "as_iterations", "check_real", "check_real_list", "pose_matrix",
            "check_rigid", "check_not_collinear"]

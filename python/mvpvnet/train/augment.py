@@ -19,7 +19,7 @@ from typing import NamedTuple, Sequence
 import cv2
 import numpy as np
 
-from .io.images import imread
+from ..io.images import imread
 
 __all__ = ["AugmentParams", "AugmentedViews", "sample_params", "apply_augmentation", "similarity_matrix",
            "warp_views", "color_jitter", "gaussian_blur", "replace_background", "procedural_background",

@@ -30,9 +30,9 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from . import _mvpnp
-from .geometry import stereo_right_transform
-from .pnp_checks import (
+from .. import _mvpnp
+from ..geometry import stereo_right_transform
+from .checks import (
     MAX_ITERATIONS_LIMIT,  # noqa: F401 - re-exported from its old path
     as_iterations,
     as_number,

@@ -2,7 +2,7 @@
 
 :func:`predict_folder` is what ``mvpvnet-predict`` runs: it reads frames from a source
 (:func:`pair_source`, :func:`folder_source`, :func:`video_source`), brings them to the network's
-images (rectified through a :class:`mvpvnet.rig.StereoRig` when a calibration is given, and resized to
+images (rectified through a :class:`mvpvnet.predict.rig.StereoRig` when a calibration is given, and resized to
 the network's pixel scale), runs :class:`mvpvnet.Predictor` in batches and writes, in input order:
 
 - ``poses.jsonl``: one JSON object per frame (see :func:`frame_record`);
@@ -27,8 +27,8 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from .io.images import imwrite
-from .predict_outputs import (
+from ..io.images import imwrite
+from .outputs import (
     CSV_HEADER,
     OUTPUT_FILES,
     csv_row,
@@ -38,7 +38,7 @@ from .predict_outputs import (
     model_box_corners,
     prepare_out_dir,
 )
-from .predict_sources import (
+from .sources import (
     Frame,
     FrameSource,
     folder_source,
@@ -58,7 +58,7 @@ def load_model(path, network=None, map_location="cpu"):
     carries the same prediction keys). ``network``: an exported file or module to run instead of the
     checkpoint's weights. meta holds keypoints_3d, K, baseline, min_mask_pixels, image_scale and what
     else the checkpoint records (object_name, config)."""
-    from . import checkpoint as ckpt
+    from .. import checkpoint as ckpt
     from .export import is_exported, load_exported
     path = Path(path)
     if not path.is_file():
@@ -137,8 +137,8 @@ def input_geometry(meta: dict, shape, *, rig=None, camera=None) -> InputGeometry
     """Geometry for frames of ``shape`` (H, W, ...) given the checkpoint ``meta`` and either a
     StereoRig (raw images), a source camera (K, baseline, (w, h)) of rectified images, or neither
     (rectified images at the network's resolution, or at the stored one before ``image_scale``)."""
-    from .checkpoint import ImageRescale
-    from .geometry import scale_intrinsics, stereo_right_transform
+    from ..checkpoint import ImageRescale
+    from ..geometry import scale_intrinsics, stereo_right_transform
     K_ck = np.asarray(meta["K"], np.float64)
     f_net = float(K_ck[0, 0])
     h, w = int(shape[0]), int(shape[1])
@@ -176,7 +176,7 @@ def make_predictor(net, meta: dict, geom: InputGeometry, mode: str, *, device=No
     """A Predictor for the network images of ``geom``; non-horizontal rigs get their true right-camera
     transform (mono and parallel only: a stereo network has learnt horizontal disparities)."""
     from .predictor import Predictor
-    from .systems import image_views
+    from ..systems import image_views
     if image_views(mode) == 2:
         if not geom.baseline:
             raise ValueError(f"--mode {mode}: needs a stereo baseline (from the checkpoint or --calibration)")
@@ -237,16 +237,16 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
     source: a :class:`FrameSource`, a folder of pairs / TOD-layout folder, or a (left, right) pair of
         image paths.
     mode: "mono", "parallel" or "stereo" (default: the network's, "stereo" for a views=2 net).
-    calibration: a :class:`mvpvnet.rig.StereoRig`, or a calibration file (``right_calibration``: the
+    calibration: a :class:`mvpvnet.predict.rig.StereoRig`, or a calibration file (``right_calibration``: the
         right ROS camera_info file); the frames are then the raw images of that rig.
     network: an exported network (file or module) to run instead of the checkpoint's weights.
     batch: frames per network forward. overlays: write overlays/. overwrite: replace the poses of a
     previous run in a non-empty ``out_dir`` (otherwise ValueError).
     Returns a :class:`PredictRun`. User mistakes raise ValueError with one line naming the argument.
     """
-    from .io.bop import BOPResult, write_bop_results
+    from ..io.bop import BOPResult, write_bop_results
     from .rig import StereoRig
-    from .systems import default_system, image_views, require_system
+    from ..systems import default_system, image_views, require_system
 
     if int(batch) < 1:
         raise ValueError(f"--batch: expected >= 1, got {batch}")

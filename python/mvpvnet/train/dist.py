@@ -1,4 +1,4 @@
-"""torch.distributed helpers of training (:mod:`mvpvnet.train`): this process's rank, joining the
+"""torch.distributed helpers of training (:mod:`mvpvnet.train.trainer`): this process's rank, joining the
 process group under ``torchrun``, and the minimum of a value over the ranks."""
 from __future__ import annotations
 

@@ -17,7 +17,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 __all__ = ["fuse_conv_bn", "inference_copy"]
 
 # attribute pairs (convolution, the batch norm its output goes through next) of modules that are not
-# Sequential: the ResNet block and stem of mvpvnet.nets
+# Sequential: the ResNet block and stem of mvpvnet.nets.pvnet
 _NAMED_PAIRS = (("conv1", "bn1"), ("conv2", "bn2"))
 
 

@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import checkpoint as ckpt
-from .geometry import check_rigid_transform, stereo_right_transform
-from .nets import PVNet, normalize_rgb
-from .priors import enforce_detection, unimodal_mask
-from .systems import SYSTEMS, default_system, image_views, network_views
-from .voting import ransac_voting
+from .. import checkpoint as ckpt
+from ..geometry import check_rigid_transform, stereo_right_transform
+from ..nets.pvnet import PVNet, normalize_rgb
+from ..voting.priors import enforce_detection, unimodal_mask
+from ..systems import SYSTEMS, default_system, image_views, network_views
+from ..voting.ransac import ransac_voting
 
 __all__ = ["PosePrediction", "Predictor", "MODES", "PRIORS"]
 
@@ -129,7 +129,7 @@ class Predictor:
         voting_kwargs: extra keyword arguments of ``ransac_voting`` (``seed`` defaults to 0, so
             predictions are reproducible; ``backend="cpp"`` runs the voting, and the unimodal prior's
             voting, in the extension's CPU kernels).
-        pnp_kwargs: extra keyword arguments of ``mvpvnet.pnp.solve_multiview_pnp`` (defaults:
+        pnp_kwargs: extra keyword arguments of ``mvpvnet.pnp.api.solve_multiview_pnp`` (defaults:
             weighting="mahalanobis", init="lowest_variance", reject_ratio=3.0).
         min_mask_pixels: N_min of the detection prior (the smallest training mask).
         detection_step: probability step of the detection prior.
@@ -147,7 +147,7 @@ class Predictor:
             (``mvpvnet.eval.calibration``; stored in training checkpoints, read by ``from_checkpoint``).
             It weighs no view against another, so the pose is unchanged; the reprojection test and
             ``pose_cov`` use the calibrated covariances.
-        optimize: run a ``PVNet`` as an inference copy (``mvpvnet.fuse.inference_copy``: batch norms
+        optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
 
@@ -238,7 +238,7 @@ class Predictor:
         self.net = net.to(self.device).eval()
         self.optimized = bool(optimize) and isinstance(net, PVNet)
         if self.optimized:
-            from .fuse import inference_copy
+            from ..nets.fuse import inference_copy
             self._forward_net = inference_copy(self.net)
         else:
             self._forward_net = self.net
@@ -248,7 +248,7 @@ class Predictor:
         self.baseline = None if baseline is None else float(baseline)
         self.voting_kwargs = {"seed": 0, **(voting_kwargs or {})}
         if "backend" in self.voting_kwargs:
-            from .voting_stages import check_backend
+            from ..voting.stages import check_backend
             try:
                 check_backend(self.voting_kwargs["backend"], self.device)
             except ValueError as e:
@@ -463,7 +463,7 @@ class Predictor:
         return results if batched else results[0]
 
     def _solve(self, mean, cov, kvalid, masks, ratios=None) -> PosePrediction:
-        from .pnp import solve_multiview_pnp  # the compiled solver loads on first use
+        from ..pnp.api import solve_multiview_pnp  # the compiled solver loads on first use
 
         V = self.views
         scores = _view_scores(cov, kvalid)  # the fallback where the solver does not run

@@ -1,4 +1,4 @@
-"""The stages of :func:`mvpvnet.voting.ransac_voting` (see its module docstring for the algorithm):
+"""The stages of :func:`mvpvnet.voting.ransac.ransac_voting` (see its module docstring for the algorithm):
 object pixels and their votes (``sample_pixels``), hypotheses from pixel pairs (``draw_hypotheses``),
 Eq. 2.2 inlier counts (``count_inliers``, ``inlier_mask``), the least-squares refinement
 (``refine_keypoints``) and the Eq. 2.3-2.4 distribution (``hypothesis_distribution``).
@@ -200,7 +200,7 @@ def check_backend(backend, device) -> str:
 
 
 def _kernels():
-    from . import _mvpnp
+    from .. import _mvpnp
     return _mvpnp.voting
 
 

@@ -8,7 +8,7 @@ Both formats carry the prediction keys of the checkpoint (``keypoints_3d``, ``K`
 ``min_mask_pixels``, ``image_scale``, ``object_name``, ``model_config``) as JSON: in TorchScript
 the extra file ``mvpvnet.json``, in ONNX the model's ``metadata_props["mvpvnet.json"]``.
 
-Input ``image`` (B, 3*views, H, W) float32, ImageNet-normalised (``mvpvnet.nets.normalize_rgb``);
+Input ``image`` (B, 3*views, H, W) float32, ImageNet-normalised (``mvpvnet.nets.pvnet.normalize_rgb``);
 outputs ``seg`` (B, views, 2, H, W) and ``vector_field`` (B, views, K, 2, H, W), as ``PVNet``.
 """
 from __future__ import annotations
@@ -63,7 +63,7 @@ class ExportedNetwork(nn.Module):
             self.register_parameter("_device_anchor", nn.Parameter(torch.zeros(0), requires_grad=False))
 
     def forward(self, x: torch.Tensor):
-        from .nets import PVNetOutput
+        from ..nets.pvnet import PVNetOutput
         if self.session is not None:
             seg, vf = self.session.run(None, {"image": x.detach().float().cpu().contiguous().numpy()})
             return PVNetOutput(torch.from_numpy(seg).to(x.device), torch.from_numpy(vf).to(x.device))
@@ -129,7 +129,7 @@ def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None
 
 def export_checkpoint(checkpoint, out, fmt: str = "torchscript", opset: int = 17) -> Path:
     """``mvpvnet-export``: the network of a training checkpoint -> ``out`` (see :func:`export_network`)."""
-    from . import checkpoint as ckpt
+    from .. import checkpoint as ckpt
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise ValueError(f"--checkpoint: no such file {checkpoint}")

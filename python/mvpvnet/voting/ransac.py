@@ -1,6 +1,6 @@
 """RANSAC voting for PVNet keypoints with their covariance (thesis Eqs. 2.2-2.4), batched plain PyTorch.
 
-Pixel convention (shared with ``mvpvnet.losses``): pixel (row i, column j) has its centre at (u, v) = (j, i).
+Pixel convention (shared with ``mvpvnet.nets.losses``): pixel (row i, column j) has its centre at (u, v) = (j, i).
 
 Algorithm, per image b and keypoint k (all of them at once), each step a public stage:
 1. ``sample_pixels``: keep the object pixels of ``mask`` (a random subset of ``max_pixels`` when there are
@@ -34,7 +34,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .voting_stages import (
+from .stages import (
     BACKENDS,
     FAR_PX,
     GN_ITERS,

@@ -313,7 +313,7 @@ class StereoRig:
         if not (np.all(np.isfinite(P1)) and P1[0, 0] > 0):
             raise CalibrationError(f"{self.source}: cv2.stereoRectify failed (check K1, K2, R, T)")
         self.R1, self.R2, self.P1, self.P2, self.Q = R1, R2, P1, P2, Q
-        from .checkpoint import ImageRescale
+        from ..checkpoint import ImageRescale
         self._rescale = ImageRescale(h, w, self.scale)
         self.K = self._rescale.intrinsics(P1[:3, :3])
         rh, rw = self._rescale.size

@@ -11,7 +11,7 @@ Files in the run folder (``<train.out_dir>/<name>/``, or ``.../<name>/T<k>/`` fo
 (TensorBoard, when the ``tensorboard`` package is installed). Checkpoints (:mod:`mvpvnet.checkpoint`)
 are written atomically and hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs plus the optimiser,
 scheduler, RNG states, epoch and step, so ``resume=True`` continues a killed run exactly. The training
-items (:class:`ViewSampleSet`, from :mod:`mvpvnet.data.views`) are importable from here as before.
+items (:class:`ViewSampleSet`, from :mod:`mvpvnet.train.items`) are importable from here as before.
 """
 from __future__ import annotations
 
@@ -27,13 +27,13 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from . import checkpoint as ckpt
-from .checkpoint import save as save_checkpoint_atomic
-from .config import ConfigError, dump_config, validate
-from .data.views import ViewSampleSet, resize_views, sample_views, split_indices, view_layout
-from .systems import network_views
-from .train_dist import all_reduce_min, dist_info, init_distributed
-from .train_logging import TrainLogger
+from .. import checkpoint as ckpt
+from ..checkpoint import save as save_checkpoint_atomic
+from ..config import ConfigError, dump_config, validate
+from .items import ViewSampleSet, resize_views, sample_views, split_indices, view_layout
+from ..systems import network_views
+from .dist import all_reduce_min, dist_info, init_distributed
+from .logs import TrainLogger
 
 __all__ = ["TrainResult", "ViewSampleSet", "Trainer", "train", "select_precision", "save_checkpoint_atomic",
            "split_indices", "view_layout", "resize_views", "sample_views", "run_dir_for"]
@@ -106,7 +106,7 @@ class Trainer:
         self.autocast_dtype = select_precision(self.cfg["train"]["precision"], self.device)
         d = self.cfg["data"]
         if dataset is None:
-            from .data.tod import TODDataset
+            from ..data.tod import TODDataset
             dataset = TODDataset(d["root"], d["object"], model_path=d["model_path"], keypoints=d["keypoints"])
         self.dataset = dataset
         if self.test_texture not in set(getattr(dataset, "textures", [self.test_texture])):
@@ -132,7 +132,7 @@ class Trainer:
             if torch.cuda.is_available():
                 return torch.device("cuda", self.local_rank)
             return torch.device("cpu")
-        from .predictor import check_device
+        from ..predict.predictor import check_device
         dev = check_device(want, "config key 'train.device'")
         if dev.type == "cuda" and self.world > 1:
             dev = torch.device("cuda", self.local_rank)
@@ -141,7 +141,7 @@ class Trainer:
     # ------------------------------------------------------------------------------------- building
     def build(self):
         """The seeded network, its optimiser and the learning-rate schedule of ``train.*``."""
-        from .nets import PVNet
+        from ..nets.pvnet import PVNet
         cfg, m = self.cfg, self.cfg["model"]
         torch.manual_seed(cfg["seed"])
         views = network_views(cfg["system"])
@@ -258,7 +258,7 @@ class Trainer:
         """The optimiser steps of one epoch (from the resumed batch on). Returns (batches done in this
         epoch, whether train.max_steps was reached)."""
         from tqdm.auto import tqdm
-        from .losses import pvnet_loss
+        from ..nets.losses import pvnet_loss
         t = self.cfg["train"]
         loader = self._loader(run.train_set, epoch, run.skip_batches)
         batch_in_epoch = run.skip_batches
@@ -330,8 +330,8 @@ class Trainer:
 
     def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "TrainLogger") -> None:
         """Validate the weights of ``ck``, log the numbers, and write best.pt when the score improved."""
-        from .eval.calibration import keypoint_cov_scale
-        from .eval.run import validation_metrics, validation_score
+        from ..eval.calibration import keypoint_cov_scale
+        from ..eval.run import validation_metrics, validation_score
         common = dict(mode=self.cfg["system"], priors=self.cfg["eval"]["priors"],
                       image_scale=self.cfg["data"]["image_scale"], device=self.device)
         # the validity rule judges poses against the keypoint covariances: calibrate them first
@@ -412,7 +412,7 @@ def check_out_dir(out_dir) -> None:
 def check_device_config(cfg: dict) -> None:
     """Refuse, before any work starts, a ``train.device`` this machine does not have and fp16 without
     CUDA (ValueError naming the key)."""
-    from .predictor import check_device
+    from ..predict.predictor import check_device
     t = cfg["train"]
     want = t["device"]
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if want == "auto" else \
@@ -432,7 +432,7 @@ def train(cfg: dict, resume: bool = False, dataset=None) -> list[TrainResult]:
     try:
         d = cfg["data"]
         if dataset is None:
-            from .data.tod import TODDataset
+            from ..data.tod import TODDataset
             dataset = TODDataset(d["root"], d["object"], model_path=d["model_path"], keypoints=d["keypoints"])
         textures = sorted(dataset.textures) if d["test_texture"] == "all" else [int(d["test_texture"])]
         results = []

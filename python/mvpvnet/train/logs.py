@@ -1,4 +1,4 @@
-"""Training logs (:mod:`mvpvnet.train`): ``train_log.csv`` (loss per logged step), ``val_log.csv``
+"""Training logs (:mod:`mvpvnet.train.trainer`): ``train_log.csv`` (loss per logged step), ``val_log.csv``
 (metrics per validation) and TensorBoard when installed, written by rank 0 only; a resumed run first
 drops the rows logged after its checkpoint."""
 from __future__ import annotations

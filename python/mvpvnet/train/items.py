@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..augment import Augmenter
+from .augment import Augmenter
 from ..checkpoint import ImageRescale
 from ..systems import image_views, network_views, require_system
 
@@ -98,7 +98,7 @@ class ViewSampleSet(Dataset):
 
     def load_views(self, j: int):
         """Raw (scaled) views of item j: images, masks, keypoints, K, baseline."""
-        from .tod import SampleError
+        from ..data.tod import SampleError
         for attempt in range(len(self.items)):
             i, lay = self.items[(j + attempt) % len(self.items)]
             try:
@@ -112,7 +112,7 @@ class ViewSampleSet(Dataset):
         raise ValueError("every sample of the set is damaged")
 
     def __getitem__(self, j: int) -> dict:
-        from ..nets import normalize_rgb
+        from ..nets.pvnet import normalize_rgb
         imgs, masks, kps, K, baseline = self.load_views(j)
         mask_pixels = masks.reshape(masks.shape[0], -1).sum(1)
         if self.augmenter is not None:
@@ -130,5 +130,5 @@ class ViewSampleSet(Dataset):
 
 def split_indices(dataset, test_texture: int, val_fraction: float, seed: int):
     """(train, val, test) index lists: leave-one-texture-out with a seeded validation share."""
-    from .tod import leave_one_texture_out
+    from ..data.tod import leave_one_texture_out
     return leave_one_texture_out(dataset, test_texture, val_fraction=val_fraction, seed=seed)
