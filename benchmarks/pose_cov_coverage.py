@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     from mvpvnet import checkpoint as ckpt
     from mvpvnet.checkpoint import ImageRescale
     from mvpvnet.data.tod import TODDataset
-    from mvpvnet.eval.run import build_net, make_predictor
+    from mvpvnet.eval.run import build_net, dataset_predictor
     from mvpvnet.systems import image_views, network_variant, system_label
     ck = ckpt.load(args.checkpoint)
     cfg = ck.get("config", {})
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
             s = ds[i]
             rescale = ImageRescale.of(s.left.shape, scale)
             if pred is None:
-                pred = make_predictor(net, dict(ck, baseline=float(s.baseline)), rescale.intrinsics(s.K), mode, True,
+                pred = dataset_predictor(net, dict(ck, baseline=float(s.baseline)), rescale.intrinsics(s.K), mode, True,
                                       torch.device("cpu"))
             images = [rescale.image(s.left)] + ([rescale.image(s.right)] if image_views(mode) == 2 else [])
             p = pred.predict(*images)

@@ -95,7 +95,7 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     root, res = trained
     from mvpvnet.data.tod import TODDataset
     ds = TODDataset(root, "mug_0")
-    monkeypatch.setattr(E, "make_predictor",
+    monkeypatch.setattr(E, "dataset_predictor",
                         lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1 if mode == "mono" else 2))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "o", overlays=0, progress=False,
                                 dataset=ds)
@@ -110,7 +110,7 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     assert rep.summaries["mono"]["average"]["kp_px_median_right"] is None
     assert rep.summaries["parallel"]["average"]["kp_px_p90_right"] == pytest.approx(0.0, abs=1e-3)
     # keypoints 5 px off (3, 4) in both views, pose exact: the stage error is 5 px, the pose metrics unchanged
-    monkeypatch.setattr(E, "make_predictor",
+    monkeypatch.setattr(E, "dataset_predictor",
                         lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "k", overlays=0, progress=False,
                                 dataset=ds, modes=["parallel"])
@@ -120,13 +120,13 @@ def test_oracle_predictions_give_exact_metrics(trained, tmp_path, monkeypatch):
     rows = list(csv.DictReader(open(tmp_path / "k" / "per_sample.csv")))
     assert rows and all(float(r["kp_px_median_left"]) == pytest.approx(5.0, abs=1e-3) for r in rows)
     # a pose 2 m too far is a failed detection (MAE > 1 m): counted, excluded
-    monkeypatch.setattr(E, "make_predictor",
+    monkeypatch.setattr(E, "dataset_predictor",
                         lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1 if mode == "mono" else 2, 2.0))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "f", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
     assert rep.summaries["mono"]["average"]["n_failed"] == 4
     # 3 cm too far: MAE is exactly 0.03 m for every frame
-    monkeypatch.setattr(E, "make_predictor",
+    monkeypatch.setattr(E, "dataset_predictor",
                         lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1, 0.03))
     rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "g", overlays=0, progress=False,
                                 dataset=ds, modes=["mono"])
@@ -162,12 +162,12 @@ def test_validation_scores_every_frame_and_breaks_ties_by_keypoint_error(trained
     ck = E.load_checkpoint(res.best_checkpoint)
     idx = list(range(len(ds)))
     # poses 2 m off: every frame failed, yet the masks are exact and so is the segmentation score
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 2, 2.0))
+    monkeypatch.setattr(E, "dataset_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 2, 2.0))
     m = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="parallel", priors=True, image_scale=None,
                              device="cpu")
     assert m["add_s"] == 0.0 and m["n_failed"] == len(idx) and m["mask_ap70"] == 1.0
     assert m["kp_px"] == pytest.approx(0.0, abs=1e-3)
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1))
+    monkeypatch.setattr(E, "dataset_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_: _Oracle(ds, 1))
     good = E.validation_metrics(E.build_net(ck, "cpu"), ck, ds, idx, mode="mono", priors=True, image_scale=None,
                                 device="cpu")
     assert good["add_s"] == 1.0 and good["mask_ap70"] == 1.0
@@ -210,7 +210,7 @@ def test_every_camera_of_a_trinocular_rig(trained, tmp_path, monkeypatch):
         seen.append((np.shape(K), len(T_cam_ref)))
         return Oracle3(ds, 3)
 
-    monkeypatch.setattr(E, "make_predictor", fake)
+    monkeypatch.setattr(E, "dataset_predictor", fake)
     rep = E.evaluate_checkpoint(res.best_checkpoint, tri, textures=[1], modes=["parallel"], out_dir=tmp_path / "o",
                                 overlays=0, progress=False, dataset=ds, cameras="all")
     assert seen and seen[0] == ((3, 3, 3), 3)
@@ -227,7 +227,7 @@ def test_whitened_keypoint_errors_of_an_evaluation(trained, monkeypatch):
     root, res = trained
     from mvpvnet.data.tod import TODDataset
     ds = TODDataset(root, "mug_0")
-    monkeypatch.setattr(E, "make_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_:
+    monkeypatch.setattr(E, "dataset_predictor", lambda net, ck, K, mode, priors, device, T_cam_ref=None, **_:
                         _Oracle(ds, 2, keypoint_shift_px=(3.0, 4.0)))
     ck = E.load_checkpoint(res.best_checkpoint)
     ev = E.evaluate_indices(None, ck, ds, [0, 1, 2], mode="parallel", device="cpu", progress=False,

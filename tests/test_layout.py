@@ -1,5 +1,9 @@
-"""The package layout: old import paths re-export the moved names, one table of system names, the
-checkpoint's image-rescale and detection-prior rules, and the two table layouts agree on the numbers."""
+"""The package layout: the import graph (no circle, no import from a lower layer to a higher one), one table
+of system names, the checkpoint's image-rescale and detection-prior rules, and the two table layouts agree on
+the numbers."""
+import ast
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -7,34 +11,6 @@ from mvpvnet import checkpoint as ckpt
 from mvpvnet import systems
 from mvpvnet.eval.scoring import Summary
 from mvpvnet.eval.tables import average_row, object_table, summary_markdown, system_tables
-
-
-def test_old_import_paths_re_export_the_moved_names():
-    import mvpvnet
-    import mvpvnet.data
-    import mvpvnet.train.items as views
-    import mvpvnet.eval as E
-    import mvpvnet.eval.outputs as outputs
-    import mvpvnet.eval.run as run
-    import mvpvnet.evaluate as old_evaluate
-    import mvpvnet.metrics as old_metrics
-    import mvpvnet.published as old_published
-    import mvpvnet.report as old_report
-    import mvpvnet.train.trainer as old_train
-    for name in old_metrics.__all__:
-        assert getattr(old_metrics, name) is getattr(E, name), name
-    for name in old_published.__all__ + old_report.__all__:
-        assert getattr(old_published if name in old_published.__all__ else old_report, name) is getattr(E, name)
-    for name in ("SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
-                 "load_checkpoint"):
-        assert getattr(old_evaluate, name) is getattr(run, name) is getattr(E, name), name
-    assert old_evaluate.write_outputs is outputs.write_outputs and old_evaluate.bop_object_id("mug_0") == 7
-    assert old_evaluate.system_label is systems.system_label and old_evaluate.SYSTEM_LABELS == systems.SYSTEM_LABELS
-    assert old_evaluate.systems_for(1) == ("mono", "parallel") and old_evaluate.systems_for(2) == ("stereo",)
-    for name in ("ViewSampleSet", "view_layout", "resize_views", "sample_views", "split_indices"):
-        assert getattr(old_train, name) is getattr(views, name) is getattr(mvpvnet.data, name), name
-    assert old_train.save_checkpoint_atomic is ckpt.save
-    assert mvpvnet.evaluate_pose is E.evaluate_pose and mvpvnet.write_report is E.write_report
 
 
 def test_system_table():
@@ -97,9 +73,117 @@ def test_both_table_layouts_share_rows_and_average():
     assert "| Pr-18 (published) | 74.1 | 58 | 25.5 |" in md and "| Pr-18 (this run) | 50.0 | 30.0 | 50.0 |" in md
 
 
-def test_old_format_summary_table_matches_the_new_tables():
-    from mvpvnet.evaluate import format_summary_table
-    from mvpvnet.eval.scoring import summary_values
-    per = {1: _summary(0.5, n_failed=1), 2: _summary(0.7)}
-    dicts = {"parallel": {**{t: summary_values(s) for t, s in per.items()}, "average": average_row(per)}}
-    assert format_summary_table(dicts, "mug_0") == system_tables({"parallel": per}, "mug_0")
+# ------------------------------------------------------------------------------------------ import graph
+PACKAGE = Path(__file__).resolve().parents[1] / "python" / "mvpvnet"
+# the rooms of the package from the bottom up: a module may import from its own room or from a lower layer
+LAYERS = (
+    ("mvpvnet.lazy", "mvpvnet.systems", "mvpvnet.geometry", "mvpvnet.io", "mvpvnet._mvpnp"),
+    ("mvpvnet.devices", "mvpvnet.config", "mvpvnet.keypoints", "mvpvnet.viz"),
+    ("mvpvnet.data", "mvpvnet.pnp", "mvpvnet.nets", "mvpvnet.voting"),
+    ("mvpvnet.checkpoint",),
+    ("mvpvnet.predict",),
+    ("mvpvnet.eval",),
+    ("mvpvnet.train",),
+    ("mvpvnet.demo", "mvpvnet.cli", "mvpvnet"),
+)
+
+
+def _module_name(path: Path) -> tuple[str, bool]:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    init = parts[-1] == "__init__"
+    return ".".join(parts[:-1] if init else parts), init
+
+
+def _is_module(name: str) -> bool:
+    p = PACKAGE.parent / name.replace(".", "/")
+    return p.with_suffix(".py").is_file() or p.is_dir() or name == "mvpvnet._mvpnp"
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the package modules it imports, at module level or inside functions."""
+    graph = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        name, init = _module_name(path)
+        base = name.split(".") if init else name.split(".")[:-1]
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom):
+                stem = base[:len(base) - node.level + 1] if node.level else []
+                module = ".".join(stem + ([node.module] if node.module else [])) if node.level else node.module
+                if not module or not module.startswith("mvpvnet"):
+                    continue
+                for alias in node.names:  # `from . import x` imports the module x
+                    sub = f"{module}.{alias.name}"
+                    targets.add(sub if _is_module(sub) else module)
+            elif isinstance(node, ast.Import):
+                targets |= {a.name for a in node.names if a.name.startswith("mvpvnet")}
+        graph[name] = targets - {name}
+    return graph
+
+
+def _room(module: str) -> tuple[int, str]:
+    best = max((r for layer in LAYERS for r in layer if module == r or module.startswith(r + ".")), key=len)
+    return next(i for i, layer in enumerate(LAYERS) if best in layer), best
+
+
+def _cycles(graph: dict) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_import_graph_has_no_circle_and_no_upward_import():
+    graph = import_graph()
+    assert len(graph) > 40 and "mvpvnet.predict.validity" in graph["mvpvnet.predict.predictor"]
+    assert _cycles(graph) == []
+    upward = []
+    for a, targets in graph.items():
+        (la, ra) = _room(a)
+        for b in targets:
+            lb, rb = _room(b)
+            if rb != ra and lb >= la:
+                upward.append(f"{a} -> {b}")
+    assert upward == []
+
+
+def test_the_graph_check_finds_circles_and_upward_imports():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _room("mvpvnet.voting.ransac") == (2, "mvpvnet.voting") and _room("mvpvnet.predict") == (4, "mvpvnet.predict")
+    assert _room("mvpvnet.eval.run")[0] > _room("mvpvnet.predict.predictor")[0]
+
+
+def test_no_module_is_long_and_no_package_has_many_top_level_modules():
+    long = [str(p.relative_to(PACKAGE)) for p in PACKAGE.rglob("*.py") if len(p.read_text().splitlines()) > 460]
+    assert long == []
+    assert len(list(PACKAGE.glob("*.py"))) <= 14
+
+
+if __name__ == "__main__":  # print the graph by layer
+    g = import_graph()
+    for m in sorted(g, key=lambda m: (_room(m), m)):
+        print(f"{_room(m)[0]} {m} -> {' '.join(sorted(g[m]))}")

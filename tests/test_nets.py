@@ -115,7 +115,7 @@ def _torchvision_layout_state(backbone="resnet18"):
 
 
 def test_imagenet_weights_load_from_the_hub_cache(tmp_path, monkeypatch):
-    from mvpvnet.nets.pvnet import IMAGENET_URLS
+    from mvpvnet.nets.resnet import IMAGENET_URLS
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
     (tmp_path / "checkpoints").mkdir()
     src = _torchvision_layout_state()
@@ -134,7 +134,7 @@ def test_imagenet_weights_load_from_the_hub_cache(tmp_path, monkeypatch):
 def test_imagenet_offline_fails_at_once_naming_url_and_path_option(tmp_path, monkeypatch):
     import socket
     import time
-    from mvpvnet.nets.pvnet import IMAGENET_URLS
+    from mvpvnet.nets.resnet import IMAGENET_URLS
 
     def unreachable(*a, **k):
         raise OSError("Network is unreachable")

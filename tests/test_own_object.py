@@ -13,7 +13,8 @@ import trimesh
 
 from mvpvnet.cli.synth import main as synth_main
 from mvpvnet.data.synth import ObjectSource, generate, load_object, render_stereo_frame
-from mvpvnet.data.tod import TODDataset, read_tod_model
+from mvpvnet.data.tod import TODDataset
+from mvpvnet.data.tod_labels import read_tod_model
 from mvpvnet.data.tod_proto import parse_key_targets
 from mvpvnet.geometry import kabsch, project, transform
 from mvpvnet.keypoints import fps_keypoints
@@ -126,7 +127,7 @@ def test_trinocular_rig_adds_a_view_and_keeps_the_pair(ring_set, meshes):
 
 def test_a_broken_rig_json_names_the_file_and_field(ring_set, tmp_path):
     import shutil
-    from mvpvnet.data.tod import SampleError
+    from mvpvnet.data.tod_labels import SampleError
     root = tmp_path / "copy"
     shutil.copytree(ring_set, root)
     rig_path = root / "ring" / "texture_0_pose_0" / "rig.json"

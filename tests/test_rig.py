@@ -19,7 +19,8 @@ from mvpvnet.keypoints import fps_keypoints
 from mvpvnet.nets.losses import vector_field_target
 from mvpvnet.nets.pvnet import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput
 from mvpvnet.predict.folder import Frame, FrameSource, predict_folder
-from mvpvnet.predict.rig import CalibrationError, StereoRig
+from mvpvnet.io.calibration import CalibrationError
+from mvpvnet.predict.rig import StereoRig
 
 CAM = rig_camera(0.25)  # the synthetic rectified rig: 320 x 180, f = 168.9 px, b = 0.12 m
 K_SYN = CAM.K

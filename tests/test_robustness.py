@@ -30,7 +30,7 @@ def _one_line_2(capsys, rc, *needles):
     return err
 
 
-# ------------------------------------------------------------------------- item 3: config and CLIs
+# mvpvnet.config, mvpvnet.cli: bad settings and arguments ----------------------------------------------------
 BAD_OVERRIDES = [
     ("model.num_keypoints=0", "model.num_keypoints"),
     ("model.num_keypoints=2", "model.num_keypoints"),
@@ -138,7 +138,7 @@ def test_debug_flag_keeps_the_traceback(tmp_path):
         main(["--debug", "--config", str(DEMO), "train.lr=-1"])
 
 
-# ---------------------------------------------------------------------- item 3: damaged checkpoints
+# mvpvnet.checkpoint: damaged checkpoints --------------------------------------------------------------------
 def _tiny_net(views=1):
     from mvpvnet.nets.pvnet import PVNet
     torch.manual_seed(0)
@@ -227,7 +227,7 @@ def test_resume_from_a_damaged_last_pt(tiny_root, tmp_path, capsys, good_ckpt):
     _one_line_2(capsys, rc, "last.pt", "truncated")
 
 
-# ------------------------------------------------------------------ item 5: failed writes, CSV logs
+# mvpvnet.checkpoint, mvpvnet.data.synth, mvpvnet.train.logs: failed writes ----------------------------------
 def test_checkpoint_save_on_a_full_disk_leaves_no_temp_file(tmp_path, monkeypatch):
     def full(obj, f, *a, **k):
         f.write(b"partial")
@@ -279,7 +279,7 @@ def test_resumed_train_log_has_no_duplicate_steps(tmp_path):
     assert steps == list(range(1, 9))
 
 
-# -------------------------------------------------------------------------------- item 2: any path
+# mvpvnet.data.tod: any path ---------------------------------------------------------------------------------
 def test_dataset_under_a_non_utf8_path(tiny_root, tmp_path):
     root = Path(os.fsdecode(os.fsencode(str(tmp_path)) + b"/d\xff\xfe"))
     shutil.copytree(tiny_root, root)
@@ -311,7 +311,7 @@ def test_unreadable_sequence_folder_is_skipped_and_listed(tiny_root, tmp_path, m
     assert any(str(seq) == p and "cannot read" in r for p, r in ds.skipped)
 
 
-# ------------------------------------------------------------------ item 4: labels that make no sense
+# mvpvnet.data.tod_labels: labels that make no sense ---------------------------------------------------------
 @pytest.mark.parametrize("field,value", [("fx", "inf"), ("cy", "nan"), ("cx", "1e30"), ("u", "1e30"),
                                          ("z", "inf"), ("baseline", "1e9")])
 def test_absurd_label_values_are_skipped_naming_the_field(tiny_root, tmp_path, field, value):
@@ -332,7 +332,7 @@ def test_absurd_label_values_are_skipped_naming_the_field(tiny_root, tmp_path, f
         assert np.all(np.isfinite(lab.K)) and np.linalg.norm(lab.t) < 10
 
 
-# --------------------------------------------------------------------- item 4: what the solver refuses
+# mvpvnet.pnp: what the solver refuses -----------------------------------------------------------------------
 def _pnp_problem():
     rng = np.random.default_rng(3)
     X = rng.uniform(-0.05, 0.05, (8, 3))
@@ -385,7 +385,7 @@ def test_epnp_on_collinear_points_is_a_value_error():
     assert np.all(np.isfinite(res.t)) and abs(res.t[2] - 0.6) < 0.01
 
 
-# ------------------------------------------------------------------ item 1: no garbage pose is valid
+# mvpvnet.predict.validity: no garbage pose is valid ---------------------------------------------------------
 def _ideal():
     import test_predictor as tp
     return tp
@@ -462,7 +462,7 @@ def test_a_mask_over_the_whole_image_is_not_a_valid_pose():
     assert not p.valid and "mask covers" in p.error
 
 
-# ------------------------------------------------------------------------- items 5/6: empty batches
+# mvpvnet.predict.predictor: empty batches, bad images and devices -------------------------------------------
 def test_empty_batches_give_empty_results():
     from mvpvnet.predict.predictor import Predictor
     from mvpvnet.voting.ransac import ransac_voting

@@ -7,14 +7,11 @@ import pytest
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
-from mvpvnet.data.tod import (
-    THESIS_TABLE_4_1,
+from mvpvnet.data.tod import THESIS_TABLE_4_1, TODDataset, iter_valid
+from mvpvnet.data.tod_labels import (
     SampleError,
-    TODDataset,
     TODWarning,
     canonical_axis_rotation,
-    iter_valid,
-    leave_one_texture_out,
     max_pairwise_distance,
     pose_from_keypoints,
     project_mask,
@@ -419,27 +416,6 @@ def test_depth_loaded_only_when_asked(tmp_path):
     s = ds.load(0, depth=True)
     np.testing.assert_array_equal(s.depth_transparent, depth)
     assert s.depth_opaque is None  # absent from this copy
-
-
-# --------------------------------------------------------------------------------------- splits
-def test_leave_one_texture_out(mug_root):
-    root, _, _ = mug_root
-    ds = TODDataset(root, "mug_0")
-    for tex in ds.textures:
-        sp = leave_one_texture_out(ds, tex, val_fraction=0.25, seed=3)
-        assert set(sp.train).isdisjoint(sp.val) and set(sp.train).isdisjoint(sp.test)
-        assert set(sp.val).isdisjoint(sp.test)
-        assert sorted(sp.train + sp.val + sp.test) == list(range(len(ds)))
-        assert all(ds.entries[i][0] == tex for i in sp.test)
-        assert all(ds.entries[i][0] != tex for i in sp.train + sp.val)
-        assert len(sp.val) == round(0.25 * (len(ds) - len(sp.test)))
-        assert sp == leave_one_texture_out(ds, tex, val_fraction=0.25, seed=3)
-    textures = [t for t in range(10) for _ in range(20)]
-    sp = leave_one_texture_out(textures, 4)
-    assert len(sp.test) == 20 and len(sp.val) == 27 and len(sp.train) == 153
-    assert leave_one_texture_out(textures, 4, seed=1).val != sp.val
-    with pytest.raises(ValueError, match="test_texture"):
-        leave_one_texture_out(ds, 9)
 
 
 def test_thesis_table_4_1():

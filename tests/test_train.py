@@ -15,7 +15,8 @@ from mvpvnet.config import load_config
 from mvpvnet.nets.pvnet import PVNet
 from mvpvnet.checkpoint import save as save_checkpoint_atomic
 from mvpvnet.train.items import ViewSampleSet, resize_views, view_layout
-from mvpvnet.train.trainer import select_precision, train
+from mvpvnet.devices import select_precision
+from mvpvnet.train.trainer import train
 
 DEMO = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
 REQUIRED = ("model_config", "model_state", "keypoints_3d", "K", "baseline", "min_mask_pixels", "optimizer_state",
@@ -64,16 +65,16 @@ def test_two_steps_write_a_usable_checkpoint(tiny_root, tmp_path):
     # the checkpoint finds its run's split again: held-out texture 1, val_fraction 0.15, seed 0
     from mvpvnet.checkpoint import training_split
     from mvpvnet.data.tod import TODDataset
-    from mvpvnet.train.items import split_indices
+    from mvpvnet.data.splits import leave_one_texture_out
     ds = TODDataset(tiny_root, "mug_0")
-    again, used = training_split(best, ds), split_indices(ds, 1, 0.15, 0)
+    again, used = training_split(best, ds), leave_one_texture_out(ds, 1, 0.15, 0)
     assert (again.train, again.val, again.test) == (used.train, used.val, used.test) and again.val and again.test
 
 
 def test_a_second_run_of_the_same_name_does_not_overwrite(tiny_root, tmp_path):
     first = train(tiny_cfg(tiny_root, tmp_path, "train.max_steps=1", "name=keep", "train.overwrite=false"))[0]
     before = first.last_checkpoint.read_bytes()
-    with pytest.raises(FileExistsError, match="--resume"):
+    with pytest.raises(FileExistsError, match="resume=True"):
         train(tiny_cfg(tiny_root, tmp_path, "train.max_steps=1", "name=keep", "train.overwrite=false"))
     assert first.last_checkpoint.read_bytes() == before
 

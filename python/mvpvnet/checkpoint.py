@@ -30,12 +30,17 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
+from .data.splits import leave_one_texture_out
 from .geometry import scale_intrinsics
 
-__all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "save", "load", "build_net", "min_mask_pixels", "image_scale",
+__all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "save", "load", "build_net",
+           "min_mask_pixels", "predictor_kwargs", "image_scale",
            "training_split", "ImageRescale", "load_state", "training_checkpoint", "restore_training", "ResumePoint", "rng_state", "set_rng_state"]
 
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
+# what a prediction needs beside the network: a checkpoint's, or an exported network's JSON metadata
+META_KEYS = ("keypoints_3d", "K", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
+             "keypoint_cov_scale")
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
 TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state", "epoch", "batch_in_epoch",
                  "global_step", "best_score", "best_epoch", "history", "min_mask_pixels")
@@ -156,6 +161,19 @@ def min_mask_pixels(ck: dict) -> int | None:
     return int(value) if value else None
 
 
+def predictor_kwargs(ck: dict) -> dict:
+    """The ``Predictor`` keyword arguments a checkpoint (or an exported network's metadata) sets: the
+    detection prior's N_min (:func:`min_mask_pixels`) and the keypoint covariance scale, where recorded.
+    The one rule of every path from a checkpoint to a Predictor; arguments a caller gives win over it."""
+    kwargs = {}
+    n_min = min_mask_pixels(ck)
+    if n_min is not None:
+        kwargs["min_mask_pixels"] = n_min
+    if ck.get("keypoint_cov_scale") is not None:
+        kwargs["keypoint_cov_scale"] = float(ck["keypoint_cov_scale"])
+    return kwargs
+
+
 def image_scale(ck: dict, override: float | None = None) -> float:
     """Resize factor from stored images to the network's: ``override`` when given, else the
     checkpoint's ``image_scale`` (1 when absent)."""
@@ -166,7 +184,6 @@ def training_split(ck: dict, dataset, test_texture: int | None = None):
     """The leave-one-texture-out split (train, val, test) of ``dataset`` that the run of ``ck`` drew: its
     held-out texture (``test_texture`` overrides it), its ``data.val_fraction`` (0.15 when absent) and
     its ``seed`` -- so a script can find the run's seen validation frames again."""
-    from .data.tod import leave_one_texture_out
     cfg = ck.get("config") or {}
     tex = ck.get("test_texture", 0) if test_texture is None else test_texture
     return leave_one_texture_out(dataset, int(tex), val_fraction=float((cfg.get("data") or {}).get("val_fraction", 0.15)),

@@ -2,6 +2,7 @@
 status 2; a bug keeps its traceback. ``--debug`` shows the traceback of user errors too."""
 from __future__ import annotations
 
+import re
 import sys
 
 # what a user can cause: a bad config, argument or file, a damaged dataset or checkpoint, a full disk
@@ -12,7 +13,7 @@ USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, FileNotFoundError, F
 def _user_errors() -> tuple[type[BaseException], ...]:
     extra = []
     try:
-        from ..data.tod import SampleError
+        from ..data.tod_labels import SampleError
         extra.append(SampleError)
     except ImportError:  # pragma: no cover - the dataset reader's dependencies are missing
         pass
@@ -27,19 +28,37 @@ def one_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def report(prog: str, exc: BaseException) -> int:
-    print(f"{prog}: {one_line(exc)}", file=sys.stderr)
+def as_flags(text: str, flags: dict[str, str]) -> str:
+    """A library message in the words of a command line: the parameter it starts with (``checkpoint:``,
+    ``mode 'stereo':``) and keyword hints (``overwrite=True``, ``mode='mono'``) become the tool's flags
+    (``flags``: parameter name -> flag)."""
+    def flag(name, value=None):
+        f = flags.get(name)
+        if f is None:
+            return None
+        return f if value in (None, "True") else f"{f} {value}"
+
+    m = re.match(r"(\w+)(?: '([\w-]+)')?(?=:)", text)
+    if m and flag(m.group(1), m.group(2)):
+        text = flag(m.group(1), m.group(2)) + text[m.end():]
+    return re.sub(r"\b(\w+)=(?:'([\w-]+)'|(True))", lambda k: flag(k.group(1), k.group(2) or k.group(3)) or k.group(0),
+                  text)
+
+
+def report(prog: str, exc: BaseException, flags: dict[str, str] | None = None) -> int:
+    print(f"{prog}: {as_flags(one_line(exc), flags or {})}", file=sys.stderr)
     return 2
 
 
-def run(prog: str, fn, debug: bool) -> int:
-    """``fn()`` -> its exit status; a user error -> one line on stderr and 2 (re-raised with ``debug``)."""
+def run(prog: str, fn, debug: bool, flags: dict[str, str] | None = None) -> int:
+    """``fn()`` -> its exit status; a user error -> one line on stderr and 2 (re-raised with ``debug``).
+    ``flags`` (parameter name -> flag) puts the library's messages in the tool's words (:func:`as_flags`)."""
     try:
         return fn()
     except _user_errors() as exc:
         if debug:
             raise
-        return report(prog, exc)
+        return report(prog, exc, flags)
     except KeyboardInterrupt:
         if debug:
             raise

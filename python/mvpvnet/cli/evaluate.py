@@ -64,7 +64,7 @@ def _main(args) -> int:
     if args.overlays < 0:
         raise ValueError(f"--overlays: expected >= 0, got {args.overlays}")
     if args.device is not None:
-        from ..predict.predictor import check_device
+        from ..devices import check_device
         check_device(args.device, "--device")
     rep = evaluate_checkpoint(args.checkpoint, args.data, object_name=args.object, textures=textures,
                               modes=args.mode, out_dir=args.out, priors=not args.no_priors,

@@ -13,6 +13,10 @@ from pathlib import Path
 from ._errors import run
 
 
+# the library's parameter names -> this tool's flags, for its error messages
+FLAGS = {"checkpoint": "--checkpoint", "fmt": "--format", "out": "--out", "path": "--out", "overwrite": "--overwrite"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mvpvnet-export", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -27,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run("mvpvnet-export", lambda: _main(args), args.debug)
+    return run("mvpvnet-export", lambda: _main(args), args.debug, FLAGS)
 
 
 def _main(args) -> int:

@@ -16,6 +16,13 @@ from ..systems import SYSTEMS
 from ._errors import run
 
 
+# the library's parameter names -> this tool's flags, for its error messages
+FLAGS = {"checkpoint": "--checkpoint", "network": "--network", "mode": "--mode", "left": "--left", "right": "--right",
+         "folder": "--pairs", "pairs": "--pairs", "video": "--video", "sbs": "--sbs", "calibration": "--calibration",
+         "out_dir": "--out", "overwrite": "--overwrite", "model_path": "--model", "batch": "--batch",
+         "obj_id": "--obj-id", "device": "--device", "units": "--calibration-units"}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mvpvnet-predict", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
@@ -56,13 +63,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run("mvpvnet-predict", lambda: _main(args), args.debug)
+    return run("mvpvnet-predict", lambda: _main(args), args.debug, FLAGS)
 
 
 def _main(args) -> int:
     import torch
     from ..predict.folder import open_source, predict_folder
-    from ..predict.predictor import check_device
+    from ..devices import check_device
     if args.device:
         check_device(args.device, "--device")
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")

@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run("mvpvnet-synth", lambda: _main(args), args.debug)
+    return run("mvpvnet-synth", lambda: _main(args), args.debug, {"name": "--name", "model": "--model"})
 
 
 def _main(args) -> int:

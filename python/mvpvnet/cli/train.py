@@ -31,7 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run("mvpvnet-train", lambda: _main(args), args.debug)
+    return run("mvpvnet-train", lambda: _main(args), args.debug, {"resume": "--resume"})
 
 
 def _main(args) -> int:

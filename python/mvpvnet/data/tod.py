@@ -50,26 +50,7 @@ from .tod_labels import (
 from .tod_rig import load_camera_views, read_rig_json
 from .tod_proto import LabelError, parse_data_params, parse_key_targets
 
-__all__ = [
-    "TODModel",
-    "read_tod_model",
-    "max_pairwise_distance",
-    "labelled_keypoints_cam",
-    "pose_from_keypoints",
-    "canonical_axis_rotation",
-    "project_mask",
-    "read_depth_exr",
-    "SampleError",
-    "TODWarning",
-    "FrameLabel",
-    "StereoSample",
-    "TODDataset",
-    "iter_valid",
-    "TextureSplit",
-    "leave_one_texture_out",
-    "THESIS_TABLE_4_1",
-    "LABELLED_KEYPOINT_PERMUTATIONS",
-]
+__all__ = ["FrameLabel", "StereoSample", "TODDataset", "iter_valid", "THESIS_TABLE_4_1", "LABELLED_KEYPOINT_PERMUTATIONS"]
 
 _FOLDER_RE = re.compile(r"^texture_(\d+)_pose_(\d+)$")
 _FRAME_RE = re.compile(r"^(\d{6})_(L\.png|R\.png|L\.pbtxt)$")
@@ -399,33 +380,3 @@ def iter_valid(dataset: TODDataset, indices: Sequence[int] | None = None, depth:
             yield i, dataset.load(i, depth=depth)
         except SampleError:
             continue
-
-
-# ----------------------------------------------------------------------------------------- splits
-class TextureSplit(NamedTuple):
-    """Disjoint sorted index lists into a dataset."""
-    train: list
-    val: list
-    test: list
-
-
-def leave_one_texture_out(dataset, test_texture: int, val_fraction: float = 0.15, seed: int = 0) -> TextureSplit:
-    """Thesis Table 4.1 / §4.3: test = every frame of ``test_texture``; the other textures' frames are
-    shuffled (numpy default_rng(seed)) and round(val_fraction · n) of them form the validation set.
-
-    dataset: a TODDataset, or a sequence of per-sample texture ids.
-    """
-    if hasattr(dataset, "entries"):
-        textures = [int(e[0]) for e in dataset.entries]
-    else:
-        textures = [int(t) for t in dataset]
-    test_texture = int(test_texture)
-    if test_texture not in set(textures):
-        raise ValueError(f"test_texture: {test_texture} not among the textures present {sorted(set(textures))}")
-    if not 0.0 <= float(val_fraction) < 1.0:
-        raise ValueError(f"val_fraction: must be in [0, 1), got {val_fraction}")
-    test = [i for i, t in enumerate(textures) if t == test_texture]
-    rest = np.array([i for i, t in enumerate(textures) if t != test_texture], dtype=np.int64)
-    rest = rest[np.random.default_rng(seed).permutation(len(rest))]
-    n_val = int(round(float(val_fraction) * len(rest)))
-    return TextureSplit(sorted(rest[n_val:].tolist()), sorted(rest[:n_val].tolist()), test)

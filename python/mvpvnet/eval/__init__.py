@@ -19,7 +19,7 @@ from .tables import (ReportPaths, ThesisTable, average_row, collect_results, obj
 # names of the modules that import PyTorch, loaded when first asked for
 _LAZY = {
     "SampleOutcome": ".run", "IndexEvaluation": ".run", "EvaluationReport": ".run", "evaluate_indices": ".run",
-    "evaluate_checkpoint": ".run", "validation_metrics": ".run", "validation_score": ".run", "load_checkpoint": ".run", "make_predictor": ".run",
+    "evaluate_checkpoint": ".run", "validation_metrics": ".run", "validation_score": ".run", "keypoint_cov_scale": ".run", "load_checkpoint": ".run", "dataset_predictor": ".run",
     "build_net": ".run",
     "write_outputs": ".outputs", "bop_object_id": ".outputs",
 }

@@ -13,11 +13,9 @@ show seen textures; on unseen ones the errors are larger still (benchmarks/pose_
 from __future__ import annotations
 
 import math
-from typing import Sequence
-
 import numpy as np
 
-__all__ = ["whitened_keypoint_errors", "keypoint_cov_scale", "MEDIAN_CHI2_2", "SCALE_RANGE"]
+__all__ = ["whitened_keypoint_errors", "scale_from_whitened", "MEDIAN_CHI2_2", "SCALE_RANGE"]
 
 MEDIAN_CHI2_2 = 2.0 * math.log(2.0)
 SCALE_RANGE = (1.0, 1.0e4)  # never more confident than voting says; beyond 1e4 the votes mean nothing
@@ -41,19 +39,10 @@ def whitened_keypoint_errors(pred_px, cov_px2, true_px, valid=None) -> np.ndarra
     return np.einsum("ni,nij,nj->n", r, np.linalg.inv(c), r) if len(r) else np.zeros(0)
 
 
-def keypoint_cov_scale(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
-                       image_scale: float | None = None, device=None) -> float | None:
-    """The covariance scale (module docstring) of ``net`` run as ``mode`` over dataset frames ``indices``,
-    clipped to ``SCALE_RANGE``; None without a usable keypoint. The net is left in the mode it was in."""
-    from .run import evaluate_indices
-    ck1 = {k: v for k, v in ck.items() if k != "keypoint_cov_scale"}  # measure the raw voting covariances
-    was_training = net.training
-    net.eval()
-    try:
-        d2 = evaluate_indices(net, ck1, dataset, indices, mode=mode, priors=priors, image_scale=image_scale,
-                              device=device, progress=False).whitened_keypoint_errors
-    finally:
-        net.train(was_training)
+def scale_from_whitened(d2: np.ndarray) -> float | None:
+    """The covariance scale (module docstring) from whitened keypoint errors ``d2`` (M,): their median over
+    chi-square(2)'s, clipped to ``SCALE_RANGE``; None when there are none."""
+    d2 = np.asarray(d2, np.float64)
     if d2.size == 0:
         return None
     return float(np.clip(np.median(d2) / MEDIAN_CHI2_2, *SCALE_RANGE))

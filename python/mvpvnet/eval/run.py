@@ -34,15 +34,15 @@ import torch
 from .. import checkpoint as ckpt
 from ..checkpoint import ImageRescale
 from ..geometry import project, stereo_right_transform
-from .calibration import whitened_keypoint_errors
+from .calibration import scale_from_whitened, whitened_keypoint_errors
 from .errors import mask_iou
 from ..systems import SYSTEM_LABELS, image_views, network_variant, require_system, system_label, systems_for
 from .scoring import evaluate_pose, is_failed, summarize, summary_values
 from .tables import average_row
 
 __all__ = ["SampleOutcome", "IndexEvaluation", "EvaluationReport", "evaluate_indices", "evaluate_checkpoint",
-           "validation_metrics", "validation_score", "load_checkpoint", "build_net", "make_predictor", "systems_for", "SYSTEM_LABELS",
-           "system_label"]
+           "validation_metrics", "validation_score", "keypoint_cov_scale", "load_checkpoint", "build_net",
+           "dataset_predictor"]
 
 
 @dataclass
@@ -105,7 +105,7 @@ def build_net(ck: dict, device, source="checkpoint"):
 CAMERAS = ("pair", "all")  # evaluate_*(cameras=...): the rectified pair, or every camera of the rig
 
 
-def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device, T_cam_ref=None,
+def dataset_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device, T_cam_ref=None,
                    voting_backend: str = "torch"):
     """Predictor of ``net`` as system ``mode`` for images of intrinsics ``K_scaled`` ((3, 3), or one per
     camera) (the checkpoint's keypoints, baseline and detection-prior N_min); ``T_cam_ref``: a rig's
@@ -113,12 +113,7 @@ def make_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool,
     ``backend``."""
     from ..predict.predictor import Predictor
     kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref,
-                  voting_kwargs={"backend": voting_backend})
-    n_min = ckpt.min_mask_pixels(ck)
-    if n_min is not None:
-        kwargs["min_mask_pixels"] = n_min
-    if ck.get("keypoint_cov_scale") is not None:
-        kwargs["keypoint_cov_scale"] = float(ck["keypoint_cov_scale"])
+                  voting_kwargs={"backend": voting_backend}, **ckpt.predictor_kwargs(ck))
     return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
 
 
@@ -137,7 +132,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
     ("torch" or "cpp"). Damaged frames (SampleError) are skipped and counted.
     """
     from tqdm.auto import tqdm
-    from ..data.tod import SampleError
+    from ..data.tod_labels import SampleError
     require_system(mode, "mode")
     if cameras not in CAMERAS:
         raise ValueError(f"cameras: expected one of {CAMERAS}, got {cameras!r}")
@@ -175,7 +170,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             key = Ks.tobytes() + np.float64(s.baseline).tobytes() + b"".join(T.tobytes() for T in rig or ())
             if key not in predictors:
                 ck_view = dict(ck, baseline=float(s.baseline))
-                predictors[key] = make_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig,
+                predictors[key] = dataset_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig,
                                                  voting_backend=voting_backend)
             pred = predictors[key]
             images = [rescale.image(s.left)]
@@ -229,6 +224,21 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
     bar.close()
     return IndexEvaluation(records, samples, skipped,
                            np.concatenate(whitened) if whitened else np.zeros(0))
+
+
+def keypoint_cov_scale(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
+                       image_scale: float | None = None, device=None) -> float | None:
+    """The covariance scale (module docstring) of ``net`` run as ``mode`` over dataset frames ``indices``,
+    (:mod:`mvpvnet.eval.calibration`), clipped to its ``SCALE_RANGE``; None without a usable keypoint. The net is left in the mode it was in."""
+    ck1 = {k: v for k, v in ck.items() if k != "keypoint_cov_scale"}  # measure the raw voting covariances
+    was_training = net.training
+    net.eval()
+    try:
+        d2 = evaluate_indices(net, ck1, dataset, indices, mode=mode, priors=priors, image_scale=image_scale,
+                              device=device, progress=False).whitened_keypoint_errors
+    finally:
+        net.train(was_training)
+    return scale_from_whitened(d2)
 
 
 def validation_metrics(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool,

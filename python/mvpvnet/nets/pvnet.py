@@ -1,4 +1,4 @@
-"""PVNet networks in plain PyTorch: ResNet18/34 backbones with output stride 8 and the PVNet decoder.
+"""PVNet networks in plain PyTorch: a ResNet18/34 backbone (:mod:`.resnet`) and the PVNet decoder.
 
 ``PVNet(views=1)`` is the mono network (3-channel RGB in, one view out); ``PVNet(views=2)`` the stereo
 network (left and right RGB stacked into 6 channels, segmentation and vector field for both views out).
@@ -8,31 +8,19 @@ a file loads with ``pretrained=path``.
 from __future__ import annotations
 
 import os
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = [
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
-    "normalize_rgb",
-    "IMAGENET_URLS",
-    "imagenet_weights_path",
-    "stage_channels",
-    "PVNetOutput",
-    "ResNetBackbone",
-    "PVNet",
-    "count_parameters",
-]
+from .resnet import BACKBONE_LAYERS, ResNetBackbone, imagenet_weights_path
+
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "normalize_rgb", "PVNetOutput", "PVNet", "count_parameters"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-_BACKBONE_LAYERS = {"resnet18": (2, 2, 2, 2), "resnet34": (3, 4, 6, 3)}
-
 
 _FLOAT_IMAGE_MAX = 1.5  # a float image above this holds 0-255 values, not [0, 1]
 
@@ -105,121 +93,6 @@ class PVNetOutput(NamedTuple):
     vector_field: torch.Tensor
 
 
-class _BasicBlock(nn.Module):
-    expansion = 1
-
-    def __init__(self, inplanes: int, planes: int, stride: int = 1, dilation: int = 1, downsample=None):
-        super().__init__()
-        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, padding=dilation, dilation=dilation, bias=False)
-        self.bn1 = nn.BatchNorm2d(planes)
-        self.relu = nn.ReLU(inplace=True)
-        self.conv2 = nn.Conv2d(planes, planes, 3, 1, padding=dilation, dilation=dilation, bias=False)
-        self.bn2 = nn.BatchNorm2d(planes)
-        self.downsample = downsample
-
-    def forward(self, x):
-        identity = x if self.downsample is None else self.downsample(x)
-        out = self.relu(self.bn1(self.conv1(x)))
-        out = self.bn2(self.conv2(out))
-        return self.relu(out + identity)
-
-
-def stage_channels(width: float) -> tuple[int, int, int, int]:
-    """Channels of the four ResNet stages for a width multiplier (1.0: torchvision's 64, 128, 256, 512)."""
-    return tuple(max(8, int(round(c * width / 8.0)) * 8) for c in (64, 128, 256, 512))
-
-
-class ResNetBackbone(nn.Module):
-    """ResNet18/34 with output stride 8 (default) or 16.
-
-    Stride 8: layer3 and layer4 keep stride 1 and dilate by 2 and 4 (PVNet's backbone). Stride 16: layer3
-    strides as in torchvision and layer4 dilates by 2 -- a quarter of layer4's arithmetic.
-    ``width`` scales every stage's channels (1.0 = torchvision; smaller is the CPU-sized variant).
-    Parameter names match torchvision's ``resnet18`` / ``resnet34`` (without ``fc``). ``forward``
-    returns the features at 1/2 (after conv1), 1/4 (layer1), 1/8 (layer2) and the final layer4 output
-    (1/8 or 1/16).
-    """
-
-    def __init__(self, layers: Sequence[int], in_channels: int = 3, width: float = 1.0, output_stride: int = 8):
-        super().__init__()
-        if output_stride not in (8, 16):
-            raise ValueError(f"output_stride: expected 8 or 16, got {output_stride!r}")
-        c1, c2, c3, c4 = stage_channels(width)
-        self.channels = (c1, c2, c3, c4)
-        self.inplanes = c1
-        self.dilation = 1
-        self.conv1 = nn.Conv2d(in_channels, c1, 7, 2, 3, bias=False)
-        self.bn1 = nn.BatchNorm2d(c1)
-        self.relu = nn.ReLU(inplace=True)
-        self.maxpool = nn.MaxPool2d(3, 2, 1)
-        self.layer1 = self._make_layer(c1, layers[0])
-        self.layer2 = self._make_layer(c2, layers[1], stride=2)
-        self.layer3 = self._make_layer(c3, layers[2], stride=2, dilate=output_stride == 8)
-        self.layer4 = self._make_layer(c4, layers[3], stride=2, dilate=True)
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-
-    def _make_layer(self, planes: int, blocks: int, stride: int = 1, dilate: bool = False) -> nn.Sequential:
-        # torchvision's replace_stride_with_dilation: the first block keeps the previous dilation.
-        previous_dilation = self.dilation
-        if dilate:
-            self.dilation *= stride
-            stride = 1
-        downsample = None
-        if stride != 1 or self.inplanes != planes:
-            downsample = nn.Sequential(
-                nn.Conv2d(self.inplanes, planes, 1, stride, bias=False), nn.BatchNorm2d(planes)
-            )
-        mods = [_BasicBlock(self.inplanes, planes, stride, previous_dilation, downsample)]
-        self.inplanes = planes
-        mods += [_BasicBlock(planes, planes, dilation=self.dilation) for _ in range(1, blocks)]
-        return nn.Sequential(*mods)
-
-    def forward(self, x):
-        x2s = self.relu(self.bn1(self.conv1(x)))
-        x4s = self.layer1(self.maxpool(x2s))
-        x8s = self.layer2(x4s)
-        x32 = self.layer4(self.layer3(x8s))
-        return x2s, x4s, x8s, x32
-
-
-# torchvision's IMAGENET1K_V1 weights; the 8 hex digits are the start of the file's SHA-256 (checked on download)
-IMAGENET_URLS = {
-    "resnet18": "https://download.pytorch.org/models/resnet18-f37072fd.pth",
-    "resnet34": "https://download.pytorch.org/models/resnet34-b627a593.pth",
-}
-
-
-def imagenet_weights_path(backbone: str, timeout_s: float = 10.0) -> str:
-    """Local path of torchvision's ImageNet weights for ``backbone``, downloaded once (hash checked) into
-    ``torch.hub.get_dir()/checkpoints``. Offline, raises ValueError at once naming the URL and the
-    ``model.pretrained=PATH`` alternative."""
-    from urllib.parse import urlparse
-    if backbone not in IMAGENET_URLS:
-        raise ValueError(f"pretrained: no ImageNet weights known for {backbone!r}")
-    url = IMAGENET_URLS[backbone]
-    cached = os.path.join(torch.hub.get_dir(), "checkpoints", os.path.basename(urlparse(url).path))
-    if os.path.isfile(cached):
-        return cached
-    hint = (f"pretrained: could not download the ImageNet weights {url} ({{}}); fetch that file on a machine "
-            f"with internet access and pass model.pretrained=PATH, or put it at {cached}")
-    import socket
-    host = urlparse(url).hostname
-    try:  # a quick reachability test, so an offline machine fails at once instead of hanging
-        socket.create_connection((host, 443), timeout=timeout_s).close()
-    except OSError as exc:
-        raise ValueError(hint.format(f"{host} unreachable: {exc}")) from None
-    try:
-        torch.hub.load_state_dict_from_url(url, map_location="cpu", check_hash=True, progress=True)
-    except Exception as exc:  # urllib/hash errors: report them as the user's next step, not a traceback
-        raise ValueError(hint.format(f"{type(exc).__name__}: {exc}")) from None
-    return cached
-
-
 def _conv_bn_lrelu(cin: int, cout: int, k: int = 3) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, k, 1, k // 2, bias=False), nn.BatchNorm2d(cout), nn.LeakyReLU(0.1, inplace=True)
@@ -253,8 +126,8 @@ class PVNet(nn.Module):
         super().__init__()
         if not isinstance(num_keypoints, int) or num_keypoints < 1:
             raise ValueError(f"num_keypoints: expected a positive int, got {num_keypoints!r}")
-        if backbone not in _BACKBONE_LAYERS:
-            raise ValueError(f"backbone: expected one of {sorted(_BACKBONE_LAYERS)}, got {backbone!r}")
+        if backbone not in BACKBONE_LAYERS:
+            raise ValueError(f"backbone: expected one of {sorted(BACKBONE_LAYERS)}, got {backbone!r}")
         if views not in (1, 2):
             raise ValueError(f"views: expected 1 or 2, got {views!r}")
         if not isinstance(width, (int, float)) or isinstance(width, bool) or not 0.125 <= float(width) <= 1.0:
@@ -268,7 +141,7 @@ class PVNet(nn.Module):
             raise ValueError(f"head_stride: expected 1 or 2, got {head_stride!r}")
         self.head_stride = int(head_stride)
         cin = 3 * views
-        self.backbone = ResNetBackbone(_BACKBONE_LAYERS[backbone], in_channels=cin, width=self.width,
+        self.backbone = ResNetBackbone(BACKBONE_LAYERS[backbone], in_channels=cin, width=self.width,
                                        output_stride=self.output_stride)
         c1, c2, _, c4 = self.backbone.channels
         # the decoder is never narrower than the thesis net's last stage (32): 2 + 2K outputs per pixel

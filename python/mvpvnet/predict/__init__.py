@@ -4,12 +4,13 @@ Names load on first use (the network modules need PyTorch)."""
 from ..lazy import lazy_getattr
 
 _LAZY = {
-    "Predictor": ".predictor", "PosePrediction": ".predictor", "MODES": ".predictor", "PRIORS": ".predictor",
-    "StereoRig": ".rig", "CalibrationError": ".rig", "read_calibration": ".rig",
+    "Predictor": ".predictor", "PosePrediction": ".predictor", "MODES": ".predictor", "PRIORS": ".checks",
+    "StereoRig": ".rig",
     "Frame": ".sources", "FrameSource": ".sources", "pair_source": ".sources", "folder_source": ".sources",
     "video_source": ".sources", "open_source": ".sources", "read_rgb": ".sources",
     "OUTPUT_FILES": ".outputs", "frame_record": ".outputs",
-    "load_model": ".folder", "InputGeometry": ".folder", "PredictRun": ".folder", "predict_folder": ".folder",
+    "load_model": ".folder", "InputGeometry": ".input_geometry", "input_geometry": ".input_geometry",
+    "input_predictor": ".input_geometry", "PredictRun": ".folder", "predict_folder": ".folder",
     "export_checkpoint": ".export", "export_network": ".export", "load_exported": ".export",
     "is_exported": ".export", "ExportedNetwork": ".export", "FORMATS": ".export",
 }

@@ -27,8 +27,6 @@ __all__ = ["FORMATS", "ScriptablePVNet", "ExportedNetwork", "export_network", "e
 
 FORMATS = ("torchscript", "onnx")
 META_NAME = "mvpvnet.json"
-_META_KEYS = ("keypoints_3d", "K", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
-              "keypoint_cov_scale")
 
 
 class ScriptablePVNet(nn.Module):
@@ -95,7 +93,7 @@ def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None
     """Write ``net`` (a ``PVNet``) as TorchScript (``torch.jit.script``) or ONNX with a dynamic batch
     and image size, with ``meta`` (JSON-able prediction keys) inside. Returns the path."""
     if fmt not in FORMATS:
-        raise ValueError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
+        raise ValueError(f"fmt: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     wrapped = ScriptablePVNet(net.cpu().eval()).eval()
@@ -110,7 +108,7 @@ def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None
             torch.jit.save(scripted, str(path), _extra_files={META_NAME: text})
         return path
     if not onnx_available():
-        raise ValueError("--format onnx: needs the optional 'onnx' package (pip install 'mvpvnet[onnx]')")
+        raise ValueError("fmt='onnx': needs the optional 'onnx' package (pip install 'mvpvnet[onnx]')")
     import onnx
     x = torch.zeros(1, 3 * net.views, 64, 96)
     dyn = {"image": {0: "batch", 2: "height", 3: "width"}, "seg": {0: "batch", 3: "height", 4: "width"},
@@ -132,14 +130,14 @@ def export_checkpoint(checkpoint, out, fmt: str = "torchscript", opset: int = 17
     from .. import checkpoint as ckpt
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
-        raise ValueError(f"--checkpoint: no such file {checkpoint}")
+        raise ValueError(f"checkpoint: no such file {checkpoint}")
     try:
         ck = ckpt.load(checkpoint, require=ckpt.PREDICTION_KEYS)
     except Exception as e:  # noqa: BLE001 - any unreadable file is a user error here
-        raise ValueError(f"--checkpoint: {checkpoint} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:120]})") \
+        raise ValueError(f"checkpoint: {checkpoint} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:120]})") \
             from None
     net = ckpt.build_net(ck)
-    meta = {k: ck[k] for k in _META_KEYS if k in ck}
+    meta = {k: ck[k] for k in ckpt.META_KEYS if k in ck}
     meta["model_config"] = dict(ck["model_config"])
     return export_network(net, out, fmt, meta, opset)
 

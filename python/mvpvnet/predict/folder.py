@@ -28,28 +28,11 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from ..io.images import imwrite
-from .outputs import (
-    CSV_HEADER,
-    OUTPUT_FILES,
-    csv_row,
-    draw_frame,
-    frame_record,
-    json_clean,
-    model_box_corners,
-    prepare_out_dir,
-)
-from .sources import (
-    Frame,
-    FrameSource,
-    folder_source,
-    open_source,
-    pair_source,
-    read_rgb,  # noqa: F401 - re-exported from its old path
-    video_source,
-)
+from .input_geometry import input_geometry, input_predictor
+from .outputs import CSV_HEADER, csv_row, draw_frame, frame_record, json_clean, model_box_corners, prepare_out_dir
+from .sources import Frame, FrameSource, folder_source, pair_source
 
-__all__ = ["Frame", "FrameSource", "pair_source", "folder_source", "video_source", "open_source", "load_model",
-           "InputGeometry", "PredictRun", "predict_folder", "frame_record", "OUTPUT_FILES"]
+__all__ = ["load_model", "PredictRun", "predict_folder"]
 
 
 # ------------------------------------------------------------------------------------------ model
@@ -62,142 +45,31 @@ def load_model(path, network=None, map_location="cpu"):
     from .export import is_exported, load_exported
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"--checkpoint: no such file {path}")
+        raise ValueError(f"checkpoint: no such file {path}")
     if is_exported(path):
         net, meta = load_exported(path)
     else:
         try:
             ck = ckpt.load(path, require=ckpt.PREDICTION_KEYS, map_location=map_location)
         except Exception as e:  # noqa: BLE001 - a file torch cannot read is a user error here
-            raise ValueError(f"--checkpoint: {path} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:300]})") \
+            raise ValueError(f"checkpoint: {path} is not an mvpvnet checkpoint ({str(e).splitlines()[0][:300]})") \
                 from None
-        net = ckpt.build_net(ck, source=f"--checkpoint: {path}")
-        meta = {k: v for k, v in ck.items() if k in ("keypoints_3d", "K", "baseline", "min_mask_pixels",
-                                                     "image_scale", "object_name", "config", "system",
-                                                     "keypoint_cov_scale")}
+        net = ckpt.build_net(ck, source=f"checkpoint: {path}")
+        meta = {k: v for k, v in ck.items() if k in ckpt.META_KEYS + ("config",)}  # config: the data, for overlays
     for key in ("keypoints_3d", "K"):
         if meta.get(key) is None:
-            raise ValueError(f"--checkpoint: {path} lacks {key!r}, which prediction needs")
+            raise ValueError(f"checkpoint: {path} lacks {key!r}, which prediction needs")
     if network is not None:
         if isinstance(network, (str, Path)):
             if not Path(network).is_file():
-                raise ValueError(f"--network: no such file {network}")
+                raise ValueError(f"network: no such file {network}")
             net, _ = load_exported(network)
         else:
             net = network
         if net.num_keypoints != len(meta["keypoints_3d"]):
-            raise ValueError(f"--network: predicts {net.num_keypoints} keypoints, the checkpoint has "
+            raise ValueError(f"network: predicts {net.num_keypoints} keypoints, the checkpoint has "
                              f"{len(meta['keypoints_3d'])}")
     return net, meta
-
-
-# ------------------------------------------------------------------------------------------ geometry
-@dataclass
-class InputGeometry:
-    """How input frames become the network's images, and what the outputs are relative to.
-
-    native: rectified images at the input (rig) resolution -- the frame of the reported pixels;
-    network: the same resized so the focal length equals the network's (``rescale``).
-    """
-    K_native: np.ndarray
-    K_net: np.ndarray
-    T_right: np.ndarray
-    baseline: float | None
-    rescale: object  # checkpoint.ImageRescale native -> network
-    rig: object = None  # StereoRig at the native scale
-    rig_net: object = None  # StereoRig rectifying directly to the network's scale
-    layout: str = "horizontal"
-    R_cam_rect: np.ndarray = field(default_factory=lambda: np.eye(3))
-
-    def network_images(self, left, right):
-        if self.rig_net is not None:
-            return self.rig_net.rectify(left, right)
-        return self.rescale.image(left), None if right is None else self.rescale.image(right)
-
-    def native_images(self, left, right):
-        if self.rig is not None:
-            return self.rig.rectify(left, right)
-        return left, right
-
-    def summary(self) -> dict:
-        d = {"K_rectified": self.K_native.tolist(), "rectified_size": [self.rescale.width, self.rescale.height],
-             "K_network": self.K_net.tolist(), "network_size": list(self.rescale.size[::-1]),
-             "baseline_m": self.baseline, "T_right": self.T_right.tolist(), "layout": self.layout}
-        if self.rig is not None:
-            d["calibration"] = self.rig.summary()
-        return d
-
-
-def _implied_size(K) -> tuple[float, float]:
-    """(w, h) of the images a K belongs to, guessed from its principal point (about the centre)."""
-    return 2.0 * (K[0, 2] + 0.5), 2.0 * (K[1, 2] + 0.5)
-
-
-def input_geometry(meta: dict, shape, *, rig=None, camera=None) -> InputGeometry:
-    """Geometry for frames of ``shape`` (H, W, ...) given the checkpoint ``meta`` and either a
-    StereoRig (raw images), a source camera (K, baseline, (w, h)) of rectified images, or neither
-    (rectified images at the network's resolution, or at the stored one before ``image_scale``)."""
-    from ..checkpoint import ImageRescale
-    from ..geometry import scale_intrinsics, stereo_right_transform
-    K_ck = np.asarray(meta["K"], np.float64)
-    f_net = float(K_ck[0, 0])
-    h, w = int(shape[0]), int(shape[1])
-    if rig is not None:
-        rig.check_image(np.empty((h, w, 0)), "left")
-        rig_net = rig.for_network(K_ck)
-        rescale = ImageRescale(rig.rectified_size[1], rig.rectified_size[0], rig_net.scale)
-        return InputGeometry(rig.K, rig_net.K, rig.T_right, rig.baseline, rescale, rig, rig_net, rig.layout, rig.R1.T)
-    baseline = meta.get("baseline")
-    if camera is not None:
-        K_img, baseline, size, where = camera
-        if size != (w, h):
-            raise ValueError(f"{where}: camera is {size[0]}x{size[1]} but the images are {w}x{h}")
-        scale = f_net / float(K_img[0, 0])
-    else:
-        iw, ih = _implied_size(K_ck)
-        s_ck = float(meta.get("image_scale") or 1.0)
-        if abs(w - iw) <= 0.1 * iw + 8 and abs(h - ih) <= 0.1 * ih + 8:
-            scale = 1.0
-            K_img = K_ck
-        elif s_ck != 1.0 and abs(w * s_ck - iw) <= 0.1 * iw + 8 and abs(h * s_ck - ih) <= 0.1 * ih + 8:
-            scale = s_ck
-            K_img = scale_intrinsics(K_ck, 1.0 / s_ck, 1.0 / s_ck)
-        else:
-            raise ValueError(f"input: images are {w}x{h} but the network's K (fx={f_net:.1f}, cx={K_ck[0, 2]:.1f}, "
-                             f"cy={K_ck[1, 2]:.1f}) belongs to images of about {iw:.0f}x{ih:.0f}; pass --calibration "
-                             "for your camera")
-    rescale = ImageRescale(h, w, scale)
-    T_right = stereo_right_transform(float(baseline)) if baseline else np.eye(4)
-    return InputGeometry(np.asarray(K_img, np.float64), rescale.intrinsics(K_img), T_right,
-                         None if baseline is None else float(baseline), rescale)
-
-
-def make_predictor(net, meta: dict, geom: InputGeometry, mode: str, *, device=None, priors=True, **kwargs):
-    """A Predictor for the network images of ``geom``; non-horizontal rigs get their true right-camera
-    transform (mono and parallel only: a stereo network has learnt horizontal disparities)."""
-    from .predictor import Predictor
-    from ..systems import image_views
-    if image_views(mode) == 2:
-        if not geom.baseline:
-            raise ValueError(f"--mode {mode}: needs a stereo baseline (from the checkpoint or --calibration)")
-        if geom.layout != "horizontal" and mode == "stereo":
-            raise ValueError(f"--calibration: the rectified rig is {geom.layout} (camera 2 "
-                             f"{'below/above' if geom.layout == 'vertical' else 'left of'} camera 1); a stereo "
-                             "network is trained on horizontal pairs with the right camera on the right: use "
-                             "--mode parallel or --mode mono" + (", or swap the cameras" if geom.layout !=
-                                                                 "vertical" else ""))
-    n_min = meta.get("min_mask_pixels")
-    if n_min and "min_mask_pixels" not in kwargs:
-        kwargs["min_mask_pixels"] = int(n_min)
-    if meta.get("keypoint_cov_scale") is not None and "keypoint_cov_scale" not in kwargs:
-        kwargs["keypoint_cov_scale"] = float(meta["keypoint_cov_scale"])
-    rig = None
-    if image_views(mode) == 2 and geom.layout != "horizontal":
-        rig = [np.eye(4), np.asarray(geom.T_right, np.float64)]
-    return Predictor(net, np.asarray(meta["keypoints_3d"], np.float64), geom.K_net,
-                     geom.baseline if image_views(mode) == 2 else None, mode=mode, priors=priors, device=device,
-                     T_cam_ref=rig, **kwargs)
-
 
 
 # ------------------------------------------------------------------------------------------ the run
@@ -249,21 +121,21 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
     from ..systems import default_system, image_views, require_system
 
     if int(batch) < 1:
-        raise ValueError(f"--batch: expected >= 1, got {batch}")
+        raise ValueError(f"batch: expected >= 1, got {batch}")
     out_dir = Path(out_dir)
     net, meta = load_model(checkpoint, network)
     if mode is None:
         mode = default_system(net.views)
-    require_system(mode, "--mode")
+    require_system(mode, "mode")
     if net.views != (2 if mode == "stereo" else 1):
-        raise ValueError(f"--mode {mode}: needs a views={2 if mode == 'stereo' else 1} network, this one has "
-                         f"views={net.views} (try --mode {default_system(net.views)})")
+        raise ValueError(f"mode {mode!r}: needs a views={2 if mode == 'stereo' else 1} network, this one has "
+                         f"views={net.views} (try mode={default_system(net.views)!r})")
     rig = calibration
     if calibration is not None and not isinstance(calibration, StereoRig):
         rig = StereoRig.from_file(calibration, right_calibration, units=calibration_units, alpha=alpha)
     views = image_views(mode)
     if source is None:
-        raise ValueError("input: give --left/--right, --pairs or --video")
+        raise ValueError("source: give a FrameSource, a folder of pairs, or a (left, right) pair of image paths")
     if isinstance(source, (str, Path)):
         source = folder_source(source, need_right=views == 2)
     elif isinstance(source, (tuple, list)):
@@ -312,7 +184,7 @@ def predict_folder(checkpoint, source, out_dir, *, mode: str | None = None, cali
                 key = tuple(shape)
                 if key not in geoms:
                     geoms[key] = input_geometry(meta, shape, rig=rig, camera=source.camera if rig is None else None)
-                    predictors[key] = make_predictor(net, meta, geoms[key], mode, device=device, priors=priors,
+                    predictors[key] = input_predictor(net, meta, geoms[key], mode, device=device, priors=priors,
                                                      **(predictor_kwargs or {}))
                 geom, pred = geoms[key], predictors[key]
                 t0 = time.perf_counter()

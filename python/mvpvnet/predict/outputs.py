@@ -12,7 +12,7 @@ import numpy as np
 from .sources import Frame
 
 if TYPE_CHECKING:
-    from .folder import InputGeometry
+    from .input_geometry import InputGeometry
 
 __all__ = ["OUTPUT_FILES", "json_clean", "frame_record", "CSV_HEADER", "csv_row", "model_box_corners", "draw_frame",
            "prepare_out_dir"]
@@ -98,10 +98,10 @@ def model_box_corners(meta: dict, model_path=None) -> np.ndarray:
         candidates.append(Path(root) / "objects" / f"{obj}.obj")
     for c in candidates:
         if c.is_file():
-            from ..data.tod import read_tod_model
+            from ..data.tod_labels import read_tod_model
             return box_corners(read_tod_model(c).vertices)
         if model_path:
-            raise ValueError(f"--model: no such file {c}")
+            raise ValueError(f"model_path: no such file {c}")
     return box_corners(np.asarray(meta["keypoints_3d"], np.float64))
 
 
@@ -137,10 +137,10 @@ def draw_frame(images, rec: dict, p, geom: InputGeometry, corners: np.ndarray, m
 # ------------------------------------------------------------------------------------------ output folder
 def prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
     if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out: {out_dir} exists and is not a folder")
+        raise ValueError(f"out_dir: {out_dir} exists and is not a folder")
     if out_dir.is_dir() and any(out_dir.iterdir()):
         if not overwrite:
-            raise ValueError(f"--out: {out_dir} exists and is not empty; pass --overwrite to replace its poses")
+            raise ValueError(f"out_dir: {out_dir} exists and is not empty; pass overwrite=True to replace its poses")
         for name in OUTPUT_FILES:  # only what a previous run wrote
             p = out_dir / name
             if p.is_dir():

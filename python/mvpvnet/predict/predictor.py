@@ -17,32 +17,19 @@ import numpy as np
 import torch
 
 from .. import checkpoint as ckpt
-from ..geometry import check_rigid_transform, stereo_right_transform
-from ..nets.pvnet import PVNet, normalize_rgb
+from ..devices import check_device
+from ..geometry import stereo_right_transform
+from ..nets.pvnet import PVNet
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
+from .checks import PRIORS, as_image_batch, check_keypoints_3d, check_priors, check_rig
+from .validity import CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule, evidence_error
 from ..voting.ransac import ransac_voting
 
-__all__ = ["PosePrediction", "Predictor", "MODES", "PRIORS"]
+__all__ = ["PosePrediction", "Predictor", "MODES"]
 
 MODES = SYSTEMS  # Predictor(mode=...) takes the systems of mvpvnet.systems (the config's `system`)
-PRIORS = ("detection", "unimodal")
-
-# The validity rule (Predictor docstring, "Validity"). A field of random directions gives a RANSAC
-# winner about 0.05-0.15 of the pixels (a 8 degree cone of 180); a trained network 0.4-1.
-MIN_INLIER_RATIO = 0.2
-MAX_MASK_FRACTION = 0.5  # a mask over most of the image is no single object on a table
-CHI2_QUANTILE = 0.999  # the reprojection test: 99.9 % quantile of chi^2(2N)
 PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # (cx + 0.5) / W and (cy + 0.5) / H of an image that fits its K
-
-
-def chi2_quantile(q: float, dof: int) -> float:
-    """The ``q`` quantile of chi^2(dof) (Wilson-Hilferty; relative error < 1e-3 for dof >= 4)."""
-    from statistics import NormalDist
-    k = float(dof)
-    z = NormalDist().inv_cdf(float(q))
-    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
-
 
 @dataclass
 class PosePrediction:
@@ -82,23 +69,6 @@ class PosePrediction:
     timings_ms: dict = field(default_factory=dict)
     error: str | None = None
     pose_cov: np.ndarray | None = None
-
-
-def check_device(device, name: str = "device") -> torch.device:
-    """``device`` as a torch.device, refused with a ValueError naming ``name`` when it is not a device
-    name or names a CUDA device this machine does not have."""
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        raise ValueError(f"{name}: expected cpu, cuda or cuda:N, got {device!r}") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"{name}: {device!r} asked for, but CUDA is not available on this machine "
-                             f"(use cpu)")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ValueError(f"{name}: {device!r} asked for, but this machine has "
-                             f"{torch.cuda.device_count()} CUDA device(s)")
-    return dev
 
 
 def _view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -151,16 +121,11 @@ class Predictor:
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
 
-    Validity: a prediction is ``valid`` only when the solve converged to a finite pose and, for every
-    view the solver used, (1) the mask holds at least ``min_mask_pixels`` pixels (the detection
-    prior's N_min) and at most ``max_mask_fraction`` of the image, (2) the mean inlier ratio of its
-    voted keypoints is at least ``min_inlier_ratio``, and (3) over all used observations, the
-    whitened reprojection residuals of the solved pose, ``sum r^T Sigma^-1 r`` (Sigma = the keypoint
-    covariance, floor included), do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the
-    number of keypoint observations used: what the residuals of the true pose stay below with that
-    probability when the covariances are right. Images whose size does not fit K (principal point
-    outside the central 30-70 % of the image in u or v: a 2x or 0.5x image, an 8x8 crop) are refused
-    with a ValueError.
+    Validity: a prediction is ``valid`` only when the solve converged to a finite pose and the evidence
+    of every used view supports it (:func:`mvpvnet.predict.validity.evidence_error`: mask size, voting
+    support, keypoints in front of the camera, the chi-square reprojection test against the keypoint
+    covariances). Images whose size does not fit K (principal point outside the central 30-70 % of the
+    image in u or v: a 2x or 0.5x image, an 8x8 crop) are refused with a ValueError.
     """
 
     def __init__(
@@ -193,17 +158,11 @@ class Predictor:
         need_views = network_views(mode)
         if net.views != need_views:
             raise ValueError(f"net: mode {mode!r} needs a views={need_views} PVNet, got views={net.views}")
-        kp3 = np.asarray(keypoints_3d, np.float64)
-        if kp3.ndim != 2 or kp3.shape[1] != 3 or not np.all(np.isfinite(kp3)):
-            raise ValueError(f"keypoints_3d: expected finite (K, 3), got shape {kp3.shape}")
-        if kp3.shape[0] != net.num_keypoints:
-            raise ValueError(f"keypoints_3d: {kp3.shape[0]} keypoints but the net predicts {net.num_keypoints}")
-        if kp3.shape[0] < 4:
-            raise ValueError(f"keypoints_3d: PnP needs >= 4 keypoints, got {kp3.shape[0]}")
+        kp3 = check_keypoints_3d(keypoints_3d, net.num_keypoints)
         self.views = image_views(mode)
         rig = None
         if T_cam_ref is not None:
-            rig = self._check_rig(T_cam_ref, mode)
+            rig = check_rig(T_cam_ref, mode)
             self.views = len(rig)
         Ks = np.asarray(K, np.float64)
         if Ks.shape == (3, 3):
@@ -218,15 +177,7 @@ class Predictor:
             self.T_cam_ref = [np.eye(4), stereo_right_transform(float(baseline))]
         else:
             self.T_cam_ref = [np.eye(4)]
-        if priors is True:
-            self.priors = frozenset(PRIORS)
-        elif priors is False or priors is None:
-            self.priors = frozenset()
-        else:
-            names = frozenset(priors)
-            if not names <= set(PRIORS):
-                raise ValueError(f"priors: expected True, False or names from {PRIORS}, got {sorted(names)}")
-            self.priors = names
+        self.priors = check_priors(priors)
         if int(min_mask_pixels) < 1:
             raise ValueError(f"min_mask_pixels: expected >= 1, got {min_mask_pixels}")
         if not float(cov_floor_px2) > 0:
@@ -271,19 +222,10 @@ class Predictor:
         if self.chi2_quantile is not False and not 0.0 < float(self.chi2_quantile) < 1.0:
             raise ValueError(f"chi2_quantile: expected in (0, 1) or False (no test), got {chi2_quantile}")
 
-    @staticmethod
-    def _check_rig(T_cam_ref, mode: str) -> list:
-        """``T_cam_ref`` checked: a list of (4, 4) rigid transforms, as many as ``mode`` can use."""
-        try:
-            mats = [np.asarray(T, np.float64) for T in T_cam_ref]
-        except (TypeError, ValueError):
-            raise ValueError("T_cam_ref: expected a sequence of (4, 4) camera <- reference transforms") from None
-        if mode == "mono":
-            raise ValueError("T_cam_ref: mode 'mono' uses one camera; pass T_cam_ref=None")
-        if len(mats) < 2 or (mode == "stereo" and len(mats) != 2):
-            need = "2 (the stereo network sees one pair)" if mode == "stereo" else ">= 2"
-            raise ValueError(f"T_cam_ref: mode {mode!r} takes {need} transforms, got {len(mats)}")
-        return [check_rigid_transform(T, f"T_cam_ref[{v}]") for v, T in enumerate(mats)]
+    @property
+    def validity_rule(self) -> ValidityRule:
+        """The thresholds of the validity rule (:mod:`mvpvnet.predict.validity`) this predictor applies."""
+        return ValidityRule(self.min_mask_pixels, self.max_mask_fraction, self.min_inlier_ratio, self.chi2_quantile)
 
     @property
     def view_names(self) -> tuple:
@@ -318,37 +260,12 @@ class Predictor:
                 raise ValueError(f"{name}: not in checkpoint {path}; pass it to from_checkpoint")
         if mode is None:
             mode = default_system(net.views)
-        n_min = ckpt.min_mask_pixels(ck)
-        if "min_mask_pixels" not in kwargs and n_min is not None:
-            kwargs["min_mask_pixels"] = n_min
-        if "keypoint_cov_scale" not in kwargs and ck.get("keypoint_cov_scale") is not None:
-            kwargs["keypoint_cov_scale"] = float(ck["keypoint_cov_scale"])
+        kwargs = {**ckpt.predictor_kwargs(ck), **kwargs}
         pred = cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
         pred._k_source = f"the checkpoint {path}" if k_from_checkpoint else "K"
         return pred
 
     # -- input handling -------------------------------------------------------------------------
-    @staticmethod
-    def _as_batch(images, name):
-        """-> (normalised (B,3,H,W) tensor, batched?)."""
-        if isinstance(images, np.ndarray):
-            if images.ndim not in (3, 4) or images.shape[-1] != 3:
-                raise ValueError(f"{name}: expected numpy (H, W, 3) or (B, H, W, 3) RGB, got shape {images.shape}")
-            if images.dtype != np.uint8:
-                raise ValueError(f"{name}: expected uint8 numpy RGB, got {images.dtype}")
-            batched = images.ndim == 4
-        elif isinstance(images, torch.Tensor):
-            if images.ndim not in (3, 4):
-                raise ValueError(f"{name}: expected (3, H, W) or (B, 3, H, W) tensor, got shape {tuple(images.shape)}")
-            batched = images.ndim == 4
-        else:
-            raise ValueError(f"{name}: expected a numpy array or torch tensor, got {type(images).__name__}")
-        try:
-            x = normalize_rgb(images)
-        except ValueError as e:
-            raise ValueError(f"{name}: {e}") from e
-        return x, batched
-
     def _check_image_size(self, H: int, W: int) -> None:
         """ValueError when an H x W image cannot be the image K belongs to (its principal point
         outside the central part of the image: another resolution, a crop)."""
@@ -397,7 +314,7 @@ class Predictor:
         names = self.view_names
         xs, batched = [], None
         for v, img in enumerate(images):
-            x_v, b_v = self._as_batch(img, names[v])
+            x_v, b_v = as_image_batch(img, names[v])
             if v and (x_v.shape != xs[0].shape or b_v != batched):
                 raise ValueError(f"{names[v]}: shape {tuple(x_v.shape)} does not match left {tuple(xs[0].shape)}")
             xs.append(x_v)
@@ -499,46 +416,14 @@ class Predictor:
         error = None if ok else ("PnP returned a non-finite pose" if not finite else
                                  "PnP did not converge (iteration limit, or a keypoint behind a camera)")
         if ok:
-            error = self._evidence_error(R, t, mean, cov, kvalid, masks, ratios, used)
+            error = evidence_error(R, t, keypoints_3d=self.keypoints_3d, K=self.K, T_cam_ref=self.T_cam_ref,
+                                   keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks,
+                                   views_used=used, rule=self.validity_rule, inlier_ratio=ratios,
+                                   view_names=self.view_names)
             ok = error is None
         # a pose that did not converge or that the evidence does not support is kept for inspection
         return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,
                               error=error, pose_cov=np.asarray(res.cov, np.float64), **common)
-
-    def _evidence_error(self, R, t, mean, cov, kvalid, masks, ratios, used) -> str | None:
-        """Why the evidence does not support pose (R, t) (the Validity rule), or None when it does."""
-        names = self.view_names
-        stat, n_obs = 0.0, 0
-        for v in np.flatnonzero(used):
-            area = int(masks[v].sum())
-            total = masks[v].size
-            if area < self.min_mask_pixels:
-                return f"view {names[v]}: mask of {area} px, fewer than the detection prior's {self.min_mask_pixels}"
-            if area > self.max_mask_fraction * total:
-                return (f"view {names[v]}: mask covers {area / total:.0%} of the image (> "
-                        f"{self.max_mask_fraction:.0%}): no single object")
-            kv = kvalid[v].astype(bool)
-            if ratios is not None:
-                support = float(np.mean(ratios[v][kv]))
-                if support < self.min_inlier_ratio:
-                    return (f"view {names[v]}: mean voting inlier ratio {support:.2f} < {self.min_inlier_ratio:.2f} "
-                            f"(the vector field does not agree on the keypoints)")
-            x = (self.T_cam_ref[v][:3, :3] @ (self.keypoints_3d @ R.T + t).T).T + self.T_cam_ref[v][:3, 3]
-            if np.any(x[kv, 2] <= 0):
-                return f"view {names[v]}: a keypoint lies behind the camera"
-            uv = (x @ self.K[v].T)[:, :2] / (x @ self.K[v].T)[:, 2:]
-            r = (uv - mean[v])[kv]
-            try:
-                stat += float(np.einsum("ni,nij,nj->", r, np.linalg.inv(cov[v][kv]), r))
-            except np.linalg.LinAlgError:
-                return f"view {names[v]}: a singular keypoint covariance"
-            n_obs += int(kv.sum())
-        if self.chi2_quantile is not False and n_obs:
-            bound = chi2_quantile(float(self.chi2_quantile), 2 * n_obs)
-            if not stat <= bound:
-                return (f"reprojection test failed: sum of whitened squared residuals {stat:.3g} > {bound:.3g} (the "
-                        f"{float(self.chi2_quantile):.1%} quantile of chi^2({2 * n_obs}))")
-        return None
 
     def __repr__(self) -> str:
         return (f"Predictor(mode={self.mode!r}, views={self.views}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "

@@ -64,7 +64,7 @@ def pair_source(left, right=None) -> FrameSource:
     """One pair (or, in mono, one left image)."""
     left = Path(left)
     right = None if right is None else Path(right)
-    for p, name in ((left, "--left"), (right, "--right")):
+    for p, name in ((left, "left"), (right, "right")):
         if p is not None and not p.is_file():
             raise ValueError(f"{name}: no such image file {p}")
     stem = re.sub(r"_L$", "", left.stem)
@@ -94,10 +94,10 @@ def folder_source(folder, need_right: bool = True) -> FrameSource:
     their camera (data_params.pbtxt) and BOP ids (scene = sequence folder, image = frame number)."""
     folder = Path(folder)
     if not folder.is_dir():
-        raise ValueError(f"--pairs: no such folder {folder}")
+        raise ValueError(f"folder: no such folder {folder}")
     lefts = sorted(p for p in folder.rglob("*_L.*") if p.suffix.lower() in IMAGE_EXT and p.is_file())
     if not lefts:
-        raise ValueError(f"--pairs: no *_L.png (or .jpg) images under {folder}")
+        raise ValueError(f"folder: no *_L.png (or .jpg) images under {folder}")
     pairs = []
     for p in lefts:
         r = p.with_name(p.name[: -len("_L" + p.suffix)] + "_R" + p.suffix)
@@ -126,13 +126,13 @@ def video_source(left, right=None, sbs: bool = False) -> FrameSource:
     import cv2
     paths = [Path(left)] + ([] if right is None else [Path(right)])
     if sbs and right is not None:
-        raise ValueError("--video: give one side-by-side video with --sbs, or two videos without it")
+        raise ValueError("right: give one side-by-side video with sbs=True, or two videos without it")
     if not sbs and right is None:
-        raise ValueError("--video: give the left and the right video, or one side-by-side video with --sbs")
+        raise ValueError("right: give the left and the right video, or one side-by-side video with sbs=True")
     caps = []
     for p in paths:
         if not p.is_file():
-            raise ValueError(f"--video: no such file {p}")
+            raise ValueError(f"video: no such file {p}")
         cap = cv2.VideoCapture(str(p))
         if not cap.isOpened():
             raise ValueError(f"{p}: not a video OpenCV can read")
@@ -165,20 +165,20 @@ def video_source(left, right=None, sbs: bool = False) -> FrameSource:
 
 def open_source(*, left=None, right=None, pairs=None, video=None, sbs: bool = False, mono: bool = False) -> FrameSource:
     """The one source among ``left``/``right``, ``pairs`` and ``video`` (a path or [left, right])."""
-    given = [n for n, v in (("--left", left), ("--pairs", pairs), ("--video", video)) if v is not None]
+    given = [n for n, v in (("left", left), ("pairs", pairs), ("video", video)) if v is not None]
     if len(given) != 1:
-        raise ValueError("input: give exactly one of --left/--right, --pairs or --video"
+        raise ValueError("input: give exactly one of left/right, pairs or video"
                          + (f" (got {', '.join(given)})" if given else ""))
     if left is not None:
         if right is None and not mono:
-            raise ValueError("--right: a stereo mode needs the right image too (or use --mode mono)")
+            raise ValueError("right: a stereo mode needs the right image too (or mode='mono')")
         return pair_source(left, right)
     if right is not None:
-        raise ValueError("--right: goes with --left")
+        raise ValueError("right: goes with left")
     if pairs is not None:
         return folder_source(pairs, need_right=not mono)
     vids = [video] if isinstance(video, (str, Path)) else list(video)
     if not 1 <= len(vids) <= 2:
-        raise ValueError(f"--video: expected 1 (with --sbs) or 2 videos, got {len(vids)}")
+        raise ValueError(f"video: expected 1 (with sbs=True) or 2 videos, got {len(vids)}")
     return video_source(vids[0], vids[1] if len(vids) == 2 else None, sbs=sbs)
 

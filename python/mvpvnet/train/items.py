@@ -16,7 +16,7 @@ from .augment import Augmenter
 from ..checkpoint import ImageRescale
 from ..systems import image_views, network_views, require_system
 
-__all__ = ["ViewSampleSet", "view_layout", "resize_views", "sample_views", "split_indices"]
+__all__ = ["ViewSampleSet", "view_layout", "resize_views", "sample_views"]
 
 
 def view_layout(system: str) -> tuple[tuple[int, ...], ...]:
@@ -98,7 +98,7 @@ class ViewSampleSet(Dataset):
 
     def load_views(self, j: int):
         """Raw (scaled) views of item j: images, masks, keypoints, K, baseline."""
-        from ..data.tod import SampleError
+        from ..data.tod_labels import SampleError
         for attempt in range(len(self.items)):
             i, lay = self.items[(j + attempt) % len(self.items)]
             try:
@@ -127,8 +127,3 @@ class ViewSampleSet(Dataset):
                 "keypoints": torch.from_numpy(kps.astype(np.float32)),
                 "mask_pixels": torch.from_numpy(mask_pixels.astype(np.int64))}
 
-
-def split_indices(dataset, test_texture: int, val_fraction: float, seed: int):
-    """(train, val, test) index lists: leave-one-texture-out with a seeded validation share."""
-    from ..data.tod import leave_one_texture_out
-    return leave_one_texture_out(dataset, test_texture, val_fraction=val_fraction, seed=seed)

@@ -11,11 +11,10 @@ Files in the run folder (``<train.out_dir>/<name>/``, or ``.../<name>/T<k>/`` fo
 (TensorBoard, when the ``tensorboard`` package is installed). Checkpoints (:mod:`mvpvnet.checkpoint`)
 are written atomically and hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs plus the optimiser,
 scheduler, RNG states, epoch and step, so ``resume=True`` continues a killed run exactly. The training
-items (:class:`ViewSampleSet`, from :mod:`mvpvnet.train.items`) are importable from here as before.
+items are :class:`mvpvnet.train.items.ViewSampleSet`.
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import time
@@ -28,44 +27,17 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from .. import checkpoint as ckpt
-from ..checkpoint import save as save_checkpoint_atomic
 from ..config import ConfigError, dump_config, validate
-from .items import ViewSampleSet, resize_views, sample_views, split_indices, view_layout
+from ..devices import check_device, select_precision
+from ..data.splits import leave_one_texture_out
+from .items import ViewSampleSet, resize_views, sample_views, view_layout
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger
 
-__all__ = ["TrainResult", "ViewSampleSet", "Trainer", "train", "select_precision", "save_checkpoint_atomic",
-           "split_indices", "view_layout", "resize_views", "sample_views", "run_dir_for"]
-
-_Logger = TrainLogger  # the old name, still importable from here
+__all__ = ["TrainResult", "Trainer", "train", "run_dir_for", "check_out_dir", "check_device_config"]
 
 
-# ------------------------------------------------------------------------------------------ precision
-def select_precision(requested: str, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for training: bf16 on CPUs with native bf16 (AVX512-BF16 / AMX), fp16 AMP on CUDA,
-    None (fp32) otherwise. ``requested`` in auto | fp32 | bf16 | fp16."""
-    if requested == "fp32":
-        return None
-    if requested == "bf16":
-        return torch.bfloat16
-    if requested == "fp16":
-        if device.type != "cuda":
-            raise ValueError(f"config key 'train.precision': fp16 needs a CUDA device, the run is on {device.type} "
-                             f"(use bf16 or fp32)")
-        return torch.float16
-    if requested != "auto":
-        raise ValueError(f"train.precision must be auto, fp32, bf16 or fp16, got {requested!r}")
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    cpu = getattr(torch, "cpu", None)
-    native = False
-    for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
-        fn = getattr(cpu, probe, None)
-        if fn is not None:
-            with contextlib.suppress(RuntimeError):
-                native = native or bool(fn())
-    return torch.bfloat16 if native else None
 
 
 def run_dir_for(cfg: dict, test_texture: int) -> Path:
@@ -117,7 +89,7 @@ class Trainer:
         if n_kp and n_kp != self.cfg["model"]["num_keypoints"]:
             raise ConfigError(f"config key 'model.num_keypoints': {self.cfg['model']['num_keypoints']}, but "
                               f"data.keypoints={d['keypoints']} gives {n_kp} keypoints for {d['object']}")
-        self.train_idx, self.val_idx, self.test_idx = split_indices(dataset, self.test_texture, d["val_fraction"],
+        self.train_idx, self.val_idx, self.test_idx = leave_one_texture_out(dataset, self.test_texture, d["val_fraction"],
                                                                     self.cfg["seed"])
         if d["max_train_samples"] is not None:
             self.train_idx = list(self.train_idx)[: d["max_train_samples"]]
@@ -132,7 +104,6 @@ class Trainer:
             if torch.cuda.is_available():
                 return torch.device("cuda", self.local_rank)
             return torch.device("cpu")
-        from ..predict.predictor import check_device
         dev = check_device(want, "config key 'train.device'")
         if dev.type == "cuda" and self.world > 1:
             dev = torch.device("cuda", self.local_rank)
@@ -199,7 +170,7 @@ class Trainer:
         earlier = [p.name for p in (self.last_path, self.best_path) if p.is_file()]
         if earlier and not resume and not t["overwrite"]:
             raise FileExistsError(
-                f"{self.run_dir} already holds a run ({', '.join(earlier)}): pass --resume to continue it, "
+                f"{self.run_dir} already holds a run ({', '.join(earlier)}): pass resume=True to continue it, "
                 f"train.overwrite=true to replace it, or pick another name=")
         if t["threads"] is not None:
             torch.set_num_threads(t["threads"])
@@ -320,18 +291,17 @@ class Trainer:
             if validate_now and self.val_idx:
                 self._validate_epoch(run, ck, epoch, logger)
             elif validate_now and not self.best_path.exists():
-                save_checkpoint_atomic(ck, self.best_path)  # nothing to validate on: the latest is the best
+                ckpt.save(ck, self.best_path)  # nothing to validate on: the latest is the best
             ck.update(best_score=run.best_score, best_epoch=run.best_epoch, history=run.history)
             if stop or last_epoch or (epoch + 1) % t["checkpoint_every"] == 0:
-                save_checkpoint_atomic(ck, self.last_path)
+                ckpt.save(ck, self.last_path)
         if self.world > 1:
             dist.barrier()
         return stop
 
     def _validate_epoch(self, run: "_Run", ck: dict, epoch: int, logger: "TrainLogger") -> None:
         """Validate the weights of ``ck``, log the numbers, and write best.pt when the score improved."""
-        from ..eval.calibration import keypoint_cov_scale
-        from ..eval.run import validation_metrics, validation_score
+        from ..eval.run import keypoint_cov_scale, validation_metrics, validation_score
         common = dict(mode=self.cfg["system"], priors=self.cfg["eval"]["priors"],
                       image_scale=self.cfg["data"]["image_scale"], device=self.device)
         # the validity rule judges poses against the keypoint covariances: calibrate them first
@@ -346,7 +316,7 @@ class Trainer:
         if score > run.best_score:
             run.best_score, run.best_epoch = score, epoch + 1
             ck.update(best_score=run.best_score, best_epoch=run.best_epoch, history=run.history)
-            save_checkpoint_atomic(ck, self.best_path)
+            ckpt.save(ck, self.best_path)
 
     def _checkpoint(self, run: "_Run", min_mask, epoch: int, batch_in_epoch: int) -> dict:
         cfg = self.cfg
@@ -412,7 +382,6 @@ def check_out_dir(out_dir) -> None:
 def check_device_config(cfg: dict) -> None:
     """Refuse, before any work starts, a ``train.device`` this machine does not have and fp16 without
     CUDA (ValueError naming the key)."""
-    from ..predict.predictor import check_device
     t = cfg["train"]
     want = t["device"]
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu") if want == "auto" else \

@@ -212,7 +212,7 @@ def load_object(model, units: str = "m", symmetry: str = "none", material: str =
     name = path.stem if name is None else str(name)
     if not _NAME_RE.fullmatch(name):
         raise ValueError(f"name: {name!r} is not usable as a folder name (letters, digits, '_', '.', '-'); "
-                         f"pass --name")
+                         f"pass name='my_object'")
     if name in KEYPOINTS_M:
         raise ValueError(f"name: {name!r} is a TOD object; choose another name for a model of one's own")
     if not path.is_file():

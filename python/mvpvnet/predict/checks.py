@@ -1,0 +1,75 @@
+"""The checks of a Predictor's arguments and images: each raises a ValueError that names the argument."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..geometry import check_rigid_transform
+from ..nets.pvnet import normalize_rgb
+
+__all__ = ["PRIORS", "check_priors", "check_keypoints_3d", "check_rig", "as_image_batch"]
+
+PRIORS = ("detection", "unimodal")
+
+
+def check_priors(priors) -> frozenset:
+    """``priors`` of a Predictor as a set of names: True (both), False / None (none), or names from ``PRIORS``."""
+    if priors is True:
+        return frozenset(PRIORS)
+    if priors is False or priors is None:
+        return frozenset()
+    names = frozenset(priors)
+    if not names <= set(PRIORS):
+        raise ValueError(f"priors: expected True, False or names from {PRIORS}, got {sorted(names)}")
+    return names
+
+
+def check_keypoints_3d(keypoints_3d, num_keypoints: int) -> np.ndarray:
+    """(K, 3) finite float64 model keypoints, as many as the network predicts and at least the 4 PnP needs."""
+    kp3 = np.asarray(keypoints_3d, np.float64)
+    if kp3.ndim != 2 or kp3.shape[1] != 3 or not np.all(np.isfinite(kp3)):
+        raise ValueError(f"keypoints_3d: expected finite (K, 3), got shape {kp3.shape}")
+    if kp3.shape[0] != num_keypoints:
+        raise ValueError(f"keypoints_3d: {kp3.shape[0]} keypoints but the net predicts {num_keypoints}")
+    if kp3.shape[0] < 4:
+        raise ValueError(f"keypoints_3d: PnP needs >= 4 keypoints, got {kp3.shape[0]}")
+    return kp3
+
+
+def check_rig(T_cam_ref, mode: str) -> list:
+    """``T_cam_ref`` checked: a list of (4, 4) rigid transforms, as many as ``mode`` can use."""
+    try:
+        mats = [np.asarray(T, np.float64) for T in T_cam_ref]
+    except (TypeError, ValueError):
+        raise ValueError("T_cam_ref: expected a sequence of (4, 4) camera <- reference transforms") from None
+    if mode == "mono":
+        raise ValueError("T_cam_ref: mode 'mono' uses one camera; pass T_cam_ref=None")
+    if len(mats) < 2 or (mode == "stereo" and len(mats) != 2):
+        need = "2 (the stereo network sees one pair)" if mode == "stereo" else ">= 2"
+        raise ValueError(f"T_cam_ref: mode {mode!r} takes {need} transforms, got {len(mats)}")
+    return [check_rigid_transform(T, f"T_cam_ref[{v}]") for v, T in enumerate(mats)]
+
+
+def as_image_batch(images, name: str):
+    """RGB images -> (ImageNet-normalised (B, 3, H, W) float tensor, whether they came as a batch).
+
+    images: numpy uint8 (H, W, 3) / (B, H, W, 3), or tensors (3, H, W) / (B, 3, H, W), uint8 or float in [0, 1];
+    ``name`` names the argument in errors.
+    """
+    if isinstance(images, np.ndarray):
+        if images.ndim not in (3, 4) or images.shape[-1] != 3:
+            raise ValueError(f"{name}: expected numpy (H, W, 3) or (B, H, W, 3) RGB, got shape {images.shape}")
+        if images.dtype != np.uint8:
+            raise ValueError(f"{name}: expected uint8 numpy RGB, got {images.dtype}")
+        batched = images.ndim == 4
+    elif isinstance(images, torch.Tensor):
+        if images.ndim not in (3, 4):
+            raise ValueError(f"{name}: expected (3, H, W) or (B, 3, H, W) tensor, got shape {tuple(images.shape)}")
+        batched = images.ndim == 4
+    else:
+        raise ValueError(f"{name}: expected a numpy array or torch tensor, got {type(images).__name__}")
+    try:
+        x = normalize_rgb(images)
+    except ValueError as e:
+        raise ValueError(f"{name}: {e}") from e
+    return x, batched

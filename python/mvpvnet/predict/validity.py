@@ -1,0 +1,89 @@
+"""The validity rule: does the evidence of a frame support the solved pose?
+
+A prediction is valid only when the solve converged to a finite pose and, for every view the solver
+used, (1) the mask holds at least ``min_mask_pixels`` pixels (the detection prior's N_min) and at most
+``max_mask_fraction`` of the image, (2) the mean RANSAC inlier ratio of its voted keypoints is at least
+``min_inlier_ratio``, (3) no keypoint lies behind the camera, and (4) over all used observations the
+whitened reprojection residuals of the pose, ``sum r^T Sigma^-1 r`` (Sigma the keypoint covariance),
+do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the number of keypoint observations used:
+what the residuals of the true pose stay below with that probability when the covariances are right.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple, Sequence
+
+import numpy as np
+
+__all__ = ["ValidityRule", "evidence_error", "chi2_quantile", "MIN_INLIER_RATIO", "MAX_MASK_FRACTION",
+           "CHI2_QUANTILE"]
+
+# A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
+# 180); a trained network 0.4-1.
+MIN_INLIER_RATIO = 0.2
+MAX_MASK_FRACTION = 0.5  # a mask over most of the image is no single object on a table
+CHI2_QUANTILE = 0.999  # the reprojection test: 99.9 % quantile of chi^2(2N)
+
+
+class ValidityRule(NamedTuple):
+    """The thresholds of the rule (module docstring); ``chi2_quantile=False`` switches test (4) off."""
+    min_mask_pixels: int = 50
+    max_mask_fraction: float = MAX_MASK_FRACTION
+    min_inlier_ratio: float = MIN_INLIER_RATIO
+    chi2_quantile: float | bool = CHI2_QUANTILE
+
+
+def chi2_quantile(q: float, dof: int) -> float:
+    """The ``q`` quantile of chi^2(dof) (Wilson-Hilferty; for q <= 0.999 the relative error is below 1.5 % at
+    dof = 4 and below 0.15 % from dof = 36, the 18 keypoint observations of a stereo frame)."""
+    from statistics import NormalDist
+    k = float(dof)
+    z = NormalDist().inv_cdf(float(q))
+    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
+
+
+def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K: np.ndarray, T_cam_ref: Sequence,
+                   keypoints_px: np.ndarray, keypoint_cov_px2: np.ndarray, keypoint_valid: np.ndarray,
+                   masks: np.ndarray, views_used: np.ndarray, rule: ValidityRule,
+                   inlier_ratio: np.ndarray | None = None, view_names: Sequence[str] | None = None) -> str | None:
+    """Why the evidence does not support the pose (R, t) under ``rule``, or None when it does.
+
+    R: (3, 3), t: (3,) m, the object in the reference camera. keypoints_3d: (N, 3) m. K: (V, 3, 3).
+    T_cam_ref: V (4, 4) camera <- reference transforms. keypoints_px: (V, N, 2); keypoint_cov_px2:
+    (V, N, 2, 2); keypoint_valid: (V, N) bool; masks: (V, H, W) bool; views_used: (V,) bool, the views
+    the solver kept (only they are tested); inlier_ratio: (V, N) RANSAC inlier ratios (None: test (2) is
+    skipped); view_names: how messages name the views (default "left", "right", "camera 2", ...).
+    """
+    V = len(T_cam_ref)
+    names = view_names or ("left", "right", *(f"camera {v}" for v in range(2, V)))[:V]
+    stat, n_obs = 0.0, 0
+    for v in np.flatnonzero(views_used):
+        area = int(masks[v].sum())
+        total = masks[v].size
+        if area < rule.min_mask_pixels:
+            return f"view {names[v]}: mask of {area} px, fewer than the detection prior's {rule.min_mask_pixels}"
+        if area > rule.max_mask_fraction * total:
+            return (f"view {names[v]}: mask covers {area / total:.0%} of the image (> "
+                    f"{rule.max_mask_fraction:.0%}): no single object")
+        kv = keypoint_valid[v].astype(bool)
+        if inlier_ratio is not None:
+            support = float(np.mean(inlier_ratio[v][kv]))
+            if support < rule.min_inlier_ratio:
+                return (f"view {names[v]}: mean voting inlier ratio {support:.2f} < {rule.min_inlier_ratio:.2f} "
+                        f"(the vector field does not agree on the keypoints)")
+        x = (T_cam_ref[v][:3, :3] @ (keypoints_3d @ R.T + t).T).T + T_cam_ref[v][:3, 3]
+        if np.any(x[kv, 2] <= 0):
+            return f"view {names[v]}: a keypoint lies behind the camera"
+        uv = (x @ K[v].T)[:, :2] / (x @ K[v].T)[:, 2:]
+        r = (uv - keypoints_px[v])[kv]
+        try:
+            stat += float(np.einsum("ni,nij,nj->", r, np.linalg.inv(keypoint_cov_px2[v][kv]), r))
+        except np.linalg.LinAlgError:
+            return f"view {names[v]}: a singular keypoint covariance"
+        n_obs += int(kv.sum())
+    if rule.chi2_quantile is not False and n_obs:
+        bound = chi2_quantile(float(rule.chi2_quantile), 2 * n_obs)
+        if not stat <= bound:
+            return (f"reprojection test failed: sum of whitened squared residuals {stat:.3g} > {bound:.3g} (the "
+                    f"{float(rule.chi2_quantile):.1%} quantile of chi^2({2 * n_obs}))")
+    return None

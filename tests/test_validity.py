@@ -1,0 +1,72 @@
+"""The validity rule as a pure function: each of its tests refuses what it should, and the true pose of
+ideal keypoints passes."""
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from mvpvnet.geometry import project, stereo_right_transform
+from mvpvnet.predict.validity import ValidityRule, chi2_quantile, evidence_error
+
+K1 = np.array([[600.0, 0, 160], [0, 600.0, 90], [0, 0, 1]])
+
+
+def _frame(noise_px=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-0.04, 0.04, (9, 3))
+    R, t = np.eye(3), np.array([0.01, -0.02, 0.6])
+    T = [np.eye(4), stereo_right_transform(0.12)]
+    uv = np.stack([project(X, K1, Tv[:3, :3] @ R, Tv[:3, :3] @ t + Tv[:3, 3]) for Tv in T])
+    uv = uv + rng.normal(0, noise_px, uv.shape)
+    masks = np.zeros((2, 180, 320), bool)
+    masks[:, 60:120, 100:200] = True
+    return dict(R=R, t=t, keypoints_3d=X, K=np.stack([K1, K1]), T_cam_ref=T, keypoints_px=uv,
+                keypoint_cov_px2=np.tile(np.eye(2), (2, 9, 1, 1)), keypoint_valid=np.ones((2, 9), bool),
+                masks=masks, views_used=np.array([True, True]), inlier_ratio=np.full((2, 9), 0.8))
+
+
+def _error(rule=ValidityRule(), **change):
+    f = dict(_frame(), **change)
+    R, t = f.pop("R"), f.pop("t")
+    return evidence_error(R, t, rule=rule, **f)
+
+
+def test_the_true_pose_of_ideal_keypoints_is_supported():
+    assert _error() is None
+    f = _frame(noise_px=1.0)  # unit-covariance noise: chi^2(36) stays below its 99.9 % quantile
+    R, t = f.pop("R"), f.pop("t")
+    assert evidence_error(R, t, rule=ValidityRule(), **f) is None
+
+
+def test_each_test_refuses_what_it_should():
+    f = _frame()
+    small = f["masks"].copy()
+    small[1] = False
+    small[1, :5, :5] = True
+    assert _error(masks=small).startswith("view right: mask of 25 px")
+    big = np.ones_like(f["masks"])
+    assert "no single object" in _error(masks=big)
+    assert "inlier ratio 0.10 < 0.20" in _error(inlier_ratio=np.full((2, 9), 0.1))
+    assert "behind the camera" in _error(t=np.array([0.01, -0.02, -0.6]))
+    shifted = f["keypoints_px"] + np.array([8.0, 0.0])
+    assert _error(keypoints_px=shifted).startswith("reprojection test failed")
+    singular = np.zeros((2, 9, 2, 2))
+    assert "singular keypoint covariance" in _error(keypoint_cov_px2=singular)
+
+
+def test_only_used_views_are_tested_and_thresholds_come_from_the_rule():
+    f = _frame()
+    bad_right = f["keypoints_px"].copy()
+    bad_right[1] += 50.0
+    assert _error(keypoints_px=bad_right) is not None
+    assert _error(keypoints_px=bad_right, views_used=np.array([True, False])) is None
+    shifted = f["keypoints_px"] + np.array([8.0, 0.0])
+    assert _error(rule=ValidityRule(chi2_quantile=False), keypoints_px=shifted) is None
+    assert _error(rule=ValidityRule(min_inlier_ratio=0.9)) is not None
+    assert _error(rule=ValidityRule(min_mask_pixels=10 ** 5)) is not None
+    assert _error(inlier_ratio=None, rule=ValidityRule(min_inlier_ratio=0.9)) is None
+
+
+@pytest.mark.parametrize("dof, rel", [(4, 0.015), (18, 0.004), (36, 0.0015), (200, 0.0002)])
+def test_chi2_quantile_matches_scipy(dof, rel):
+    for q in (0.5, 0.99, 0.999):
+        assert chi2_quantile(q, dof) == pytest.approx(chi2.ppf(q, dof), rel=rel)
