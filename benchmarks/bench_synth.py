@@ -13,7 +13,7 @@ import tempfile
 import time
 
 from mvpvnet.data.synth import generate, render_stereo_frame
-from mvpvnet.data.synth.render import has_embree
+from mvpvnet.data.synth.raycast import has_embree
 
 
 def main():

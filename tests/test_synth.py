@@ -13,7 +13,7 @@ import trimesh
 from mvpvnet.data.synth import (KEYPOINTS_M, OBJECT_NAMES, REAL_DIAMETER_M, frame_files, generate, make_object,
                                 render_stereo_frame, rig_camera)
 from mvpvnet.data.synth.io import atomic_write_bytes
-from mvpvnet.data.synth.render import fresnel_dielectric, refract
+from mvpvnet.data.synth.optics import fresnel_dielectric, refract
 from mvpvnet.data.tod_proto import parse_data_params, parse_key_targets
 from mvpvnet.geometry import kabsch, stereo_right_transform
 
@@ -83,7 +83,7 @@ def test_fresnel_and_snell():
 
 
 def test_embree_first_hits_match_the_numpy_twin():
-    from mvpvnet.data.synth.render import _Intersector, has_embree
+    from mvpvnet.data.synth.raycast import Intersector, has_embree
 
     if not has_embree():
         pytest.skip("embreex not installed")
@@ -92,8 +92,8 @@ def test_embree_first_hits_match_the_numpy_twin():
     origins = rng.normal(0, 0.02, (400, 3)) + np.array([0.0, -0.3, 0.05])
     target = rng.uniform(mesh.bounds[0], mesh.bounds[1], (400, 3))
     dirs = (target - origins) / np.linalg.norm(target - origins, axis=1, keepdims=True)
-    fast = _Intersector(mesh, use_embree=True).first_hit(origins, dirs)
-    slow = _Intersector(mesh, use_embree=False).first_hit(origins, dirs)
+    fast = Intersector(mesh, use_embree=True).first_hit(origins, dirs)
+    slow = Intersector(mesh, use_embree=False).first_hit(origins, dirs)
     hit = slow[0] >= 0
     assert hit.sum() > 100 and np.mean((fast[0] >= 0) == hit) > 0.99
     both = hit & (fast[0] >= 0)
@@ -102,10 +102,10 @@ def test_embree_first_hits_match_the_numpy_twin():
 
 
 def test_render_without_embree_matches(monkeypatch):
-    from mvpvnet.data.synth import render as render_mod
+    from mvpvnet.data.synth import raycast
 
     fast = render_stereo_frame("ball_0", 2, 0, 0, scale=0.125, antialias=1)
-    monkeypatch.setattr(render_mod, "has_embree", lambda: False)
+    monkeypatch.setattr(raycast, "has_embree", lambda: False)
     import importlib
 
     gen_mod = importlib.import_module("mvpvnet.data.synth.generate")

@@ -29,7 +29,8 @@ from ...geometry import stereo_right_transform, transform
 from ..tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params, format_key_targets
 from .io import atomic_write_bytes, encode_exr_depth, encode_png
 from .objects import OBJECT_NAMES, ObjectSource, load_object, object_for, sidecar_json, tod_obj_text
-from .render import GlassScene, add_sensor_noise, render_view
+from .camera import add_sensor_noise
+from .render import GlassScene, render_view
 from .scenes import NUM_TEXTURES, camera_for_frame, rng_for, sequence_params, texture_pyramid
 
 __all__ = ["TOD_CAMERA", "rig_camera", "texture_seed", "StereoFrame", "ExtraView", "render_stereo_frame", "frame_files",

@@ -18,112 +18,14 @@ import cv2
 import numpy as np
 import trimesh
 
+from .camera import pixel_rays
+from .optics import refract
+from .raycast import Intersector
 from .scenes import TEXTURE_TILE_M, SequenceParams, texture_pyramid
 
-__all__ = ["GlassScene", "ViewRender", "render_view", "add_sensor_noise", "has_embree", "refract",
-           "fresnel_dielectric"]
+__all__ = ["GlassScene", "ViewRender", "render_view"]
 
 _EPS_M = 2e-5  # ray origin offset past a surface
-
-
-def has_embree() -> bool:
-    try:
-        import embreex  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def fresnel_dielectric(cos_i: np.ndarray, n1, n2) -> np.ndarray:
-    """Unpolarised Fresnel reflectance (N,) for incidence cosines cos_i (N,) from index n1 into n2 (1 at TIR)."""
-    cos_i = np.clip(np.asarray(cos_i, np.float64), 0.0, 1.0)
-    eta = np.asarray(n1, np.float64) / np.asarray(n2, np.float64)
-    k = 1 - eta ** 2 * (1 - cos_i ** 2)
-    cos_t = np.sqrt(np.maximum(k, 0))
-    rs = (n1 * cos_i - n2 * cos_t) / (n1 * cos_i + n2 * cos_t)
-    rp = (n1 * cos_t - n2 * cos_i) / (n1 * cos_t + n2 * cos_i)
-    return np.where(k < 0, 1.0, 0.5 * (rs ** 2 + rp ** 2))
-
-
-def refract(d: np.ndarray, n: np.ndarray, n1, n2):
-    """Reflection and refraction of unit rays d (N,3) at unit normals n (N,3) facing the ray (n . d < 0).
-
-    n1, n2: refractive indices (scalars or (N,)) before and after the surface. Returns reflected (N,3),
-    refracted (N,3) unit directions (Snell's law; the reflected one where totally reflected),
-    Fresnel reflectance (N,) and the total-internal-reflection flags (N,).
-    """
-    d, n = np.asarray(d, np.float64), np.asarray(n, np.float64)
-    n1 = np.broadcast_to(np.asarray(n1, np.float64), d.shape[:1])
-    n2 = np.broadcast_to(np.asarray(n2, np.float64), d.shape[:1])
-    cos_i = np.clip(-np.einsum("ij,ij->i", n, d), 0.0, 1.0)
-    eta = n1 / n2
-    k = 1 - eta ** 2 * (1 - cos_i ** 2)
-    tir = k < 0
-    refl = d + 2 * cos_i[:, None] * n
-    refr = eta[:, None] * d + (eta * cos_i - np.sqrt(np.maximum(k, 0)))[:, None] * n
-    refr /= np.maximum(np.linalg.norm(refr, axis=1, keepdims=True), 1e-12)
-    refr = np.where(tir[:, None], refl, refr)
-    return refl, refr, fresnel_dielectric(cos_i, n1, n2), tir
-
-
-class _Intersector:
-    """First hit of rays against a triangle mesh: embree (embreex, as trimesh uses it) when present, else a
-    brute-force numpy Moller-Trumbore (slow: for machines without embreex, and as the test oracle)."""
-
-    def __init__(self, mesh: trimesh.Trimesh, use_embree: bool | None = None):
-        self.mesh = mesh
-        self.embree = has_embree() if use_embree is None else use_embree
-        if self.embree:
-            from embreex import rtcore_scene
-            from embreex.mesh_construction import TriangleMesh
-
-            self._scene = rtcore_scene.EmbreeScene()
-            TriangleMesh(self._scene, np.ascontiguousarray(mesh.triangles, np.float32))
-        else:
-            tri = np.asarray(mesh.triangles, np.float64)
-            self._v0, self._e1, self._e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-
-    def first_hit(self, origins: np.ndarray, dirs: np.ndarray):
-        """(N,3), (N,3) unit -> tri (N,) int (-1 = miss), t (N,) m, barycentric (N,2) of vertices 1 and 2."""
-        n = len(origins)
-        if n == 0:
-            return np.zeros(0, int), np.zeros(0), np.zeros((0, 2))
-        if self.embree:
-            r = self._scene.run(np.ascontiguousarray(origins, np.float32), np.ascontiguousarray(dirs, np.float32),
-                                output=1)
-            tri = r["primID"].astype(np.int64)
-            tri[r["geomID"] < 0] = -1
-            return tri, r["tfar"].astype(np.float64), np.stack([r["u"], r["v"]], 1).astype(np.float64)
-        return self._first_hit_numpy(np.asarray(origins, np.float64), np.asarray(dirs, np.float64))
-
-    def _first_hit_numpy(self, origins, dirs, chunk: int = 128):
-        """Moller-Trumbore against every triangle (no acceleration structure): slow, obvious, exact."""
-        n = len(origins)
-        tri = np.full(n, -1, np.int64)
-        t_out = np.full(n, np.inf)
-        bary = np.zeros((n, 2))
-        v0, e1, e2 = self._v0, self._e1, self._e2
-        for s in range(0, n, chunk):
-            o, d = origins[s:s + chunk, None], dirs[s:s + chunk, None]  # (c,1,3)
-            p = np.cross(d, e2[None])
-            det = np.einsum("cfj,fj->cf", p, e1)
-            ok = np.abs(det) > 1e-14
-            inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-            tv = o - v0[None]
-            u = np.einsum("cfj,cfj->cf", tv, p) * inv
-            q = np.cross(tv, e1[None])
-            v = np.einsum("cj,cfj->cf", d[:, 0], q) * inv
-            t = np.einsum("fj,cfj->cf", e2, q) * inv
-            hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
-            t = np.where(hit, t, np.inf)
-            best = np.argmin(t, axis=1)
-            rows = np.arange(len(best))
-            found = np.isfinite(t[rows, best])
-            sl = slice(s, s + len(best))
-            tri[sl] = np.where(found, best, -1)
-            t_out[sl] = t[rows, best]
-            bary[sl] = np.stack([u[rows, best], v[rows, best]], 1) * found[:, None]
-        return tri, t_out, bary
 
 
 class GlassScene:
@@ -139,7 +41,7 @@ class GlassScene:
         self.mesh = mesh_model.copy()
         self.mesh.apply_transform(seq.world_from_model)
         self.seq = seq
-        self.hit = _Intersector(self.mesh, use_embree)
+        self.hit = Intersector(self.mesh, use_embree)
         self.face_normals = np.asarray(self.mesh.face_normals, np.float64)
         self.vertex_normals = np.asarray(self.mesh.vertex_normals, np.float64)
         self.faces = np.asarray(self.mesh.faces)
@@ -369,15 +271,6 @@ class ViewRender:
     depth_transparent_m: np.ndarray
 
 
-def _pixel_rays(K, T_cam_world, u, v):
-    R, t = T_cam_world[:3, :3], T_cam_world[:3, 3]
-    dc = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], 1)
-    dirs_cam = dc / np.linalg.norm(dc, axis=1, keepdims=True)
-    dw = dirs_cam @ R  # R^T d
-    origin = -R.T @ t
-    return np.broadcast_to(origin, dw.shape).copy(), dw, dirs_cam[:, 2]
-
-
 def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int,
                 antialias: int = 2) -> ViewRender:
     """Render one pinhole view (pixel centres at integer u, v) of ``scene``.
@@ -394,7 +287,7 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
     pixel_rad = 1.0 / K[0, 0]
     vv, uu = np.mgrid[0:H, 0:W]
     u, v = uu.reshape(-1).astype(np.float64), vv.reshape(-1).astype(np.float64)
-    o, d, dz = _pixel_rays(K, T_cam_world, u, v)
+    o, d, dz = pixel_rays(K, T_cam_world, u, v)
     # the object's image rectangle (bounding box corners projected, 2 px margin)
     corners = trimesh.bounds.corners(scene.mesh.bounds)
     Xc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
@@ -433,7 +326,7 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
             image[rest] = scene.background(o[rest], d[rest], np.zeros(len(rest)), pixel_rad)
             offs = (np.arange(n_aa) + 0.5) / n_aa - 0.5
             du, dv = (a.reshape(-1) for a in np.meshgrid(offs, offs))
-            oo, ddd, _ = _pixel_rays(K, T_cam_world, (u[sel][None] + du[:, None]).reshape(-1),
+            oo, ddd, _ = pixel_rays(K, T_cam_world, (u[sel][None] + du[:, None]).reshape(-1),
                                      (v[sel][None] + dv[:, None]).reshape(-1))
             col, _ = scene.trace(oo, ddd, pixel_rad)
             image[sel] = col.reshape(n_aa * n_aa, len(sel), 3).mean(0)
@@ -442,17 +335,3 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
         depth_t = depth_o
     return ViewRender(image.reshape(H, W, 3).astype(np.float32), mask.reshape(H, W),
                       depth_o.reshape(H, W).astype(np.float32), depth_t.reshape(H, W).astype(np.float32))
-
-
-def add_sensor_noise(image: np.ndarray, rng: np.random.Generator, gain: float = 1.0, sigma: float = 0.01,
-                     blur_px: float = 0.4) -> np.ndarray:
-    """Linear RGB (H,W,3) -> uint8 sRGB-ish image: exposure gain, slight optical blur, shot + read noise."""
-    img = np.asarray(image, np.float32) * float(gain)
-    if blur_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur_px)
-    img = np.clip(img, 0, None)
-    # filmic-ish tone curve keeps bright reflections from clipping hard
-    img = img / (1 + 0.25 * img) * 1.25
-    img = np.clip(img, 0, 1) ** (1 / 1.6)
-    noise = rng.normal(0.0, 1.0, img.shape).astype(np.float32) * (sigma * (0.5 + np.sqrt(img)))
-    return np.clip(np.round((img + noise) * 255.0), 0, 255).astype(np.uint8)
