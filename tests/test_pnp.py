@@ -1,4 +1,5 @@
 """Tests of the Ceres multi-view PnP solver against ground truth and an independent scipy reference."""
+import inspect
 import math
 import subprocess
 import sys
@@ -139,17 +140,50 @@ def test_third_view_sees_the_object():
         assert np.all(z[:, 2] > 0.1)
 
 
+def assert_same_result(a, b):
+    for name, x, y in zip(a._fields, a, b):
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
 def test_mono_and_stereo_wrappers_equal_multiview():
+    # One path for every number of views: the wrappers' results are the multi-view solver's, bit for bit.
     rng = np.random.default_rng(7)
     X, R, t, pts, covs = make_problem(rng, RIGS[2])
-    a = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1])
-    b = solve_multiview_pnp(X, pts, K, stereo_rig(BASELINE), covs)
-    np.testing.assert_allclose(a.R, b.R, atol=1e-12)
-    np.testing.assert_allclose(a.t, b.t, atol=1e-12)
+    a = solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1], loss="huber")
+    b = solve_multiview_pnp(X, pts, K, stereo_rig(BASELINE), covs, loss="huber")
+    assert_same_result(a, b)
+    assert_same_result(solve_stereo_pnp(X, pts[0], pts[1], K, BASELINE, covs[0], covs[1]),
+                       solve_multiview_pnp(X, pts, K, stereo_rig(BASELINE), covs))
     c = solve_pnp(X, pts[0], K, covs[0])
     d = solve_multiview_pnp(X, pts[:1], K, [np.eye(4)], covs[:1])
-    np.testing.assert_allclose(c.t, d.t, atol=1e-12)
+    assert_same_result(c, d)
     assert c.rms_px.shape == (1,) and a.rms_px.shape == (2,)
+
+
+def test_options_cross_the_binding_by_name():
+    from mvpvnet import _mvpnp
+    o = _mvpnp.PnPOptions()
+    assert (o.weighting, o.init, o.reject_ratio, o.loss, o.loss_scale_px, o.initial_pose, o.max_iterations) == (
+        "mahalanobis", None, 3.0, "none", 2.0, None, 50)
+    for f in (solve_pnp, solve_stereo_pnp, solve_multiview_pnp, solve_stereo_pnp_batch):
+        params = inspect.signature(f).parameters
+        for name in ("weighting", "reject_ratio", "loss", "loss_scale_px", "max_iterations"):
+            if name in params:  # solve_pnp has one view, nothing to reject
+                assert params[name].kind is inspect.Parameter.KEYWORD_ONLY
+                assert params[name].default == getattr(o, name), (f.__name__, name)
+    X, R, t, pts, covs = make_problem(np.random.default_rng(8), RIGS[2])
+    with pytest.raises(TypeError):
+        _mvpnp.PnPOptions("none")  # options are keyword-only
+    with pytest.raises(TypeError):
+        _mvpnp.solve(X, pts, [K, K], stereo_rig(BASELINE), covs, None, o)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    given = _mvpnp.PnPOptions(weighting="none", init="given", initial_pose=T, max_iterations=7)
+    assert given.init == "given" and given.max_iterations == 7
+    np.testing.assert_array_equal(given.initial_pose, T)
+    assert_same_result(_mvpnp.solve(X, pts, [K, K], stereo_rig(BASELINE), cov=covs, options=given),
+                       solve_multiview_pnp(X, pts, K, stereo_rig(BASELINE), covs, weighting="none", init="given",
+                                           initial_pose=(R, t), max_iterations=7))
 
 
 def test_public_names_and_docs():

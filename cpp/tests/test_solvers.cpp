@@ -8,10 +8,10 @@
 #include <random>
 #include <vector>
 
-#include "epnp.h"
-#include "kabsch.h"
-#include "mvpnp.h"
-#include "p3p.h"
+#include "minimal/epnp.h"
+#include "minimal/kabsch.h"
+#include "minimal/minimal.h"
+#include "minimal/p3p.h"
 
 using Eigen::Matrix3d;
 using Eigen::Vector2d;

@@ -58,15 +58,14 @@ __all__ = [
     "LOSSES",
 ]
 
-# The option names, from the one table in the C++ library (cpp/mvpnp.h); the first is the default.
+# The option names, from the one table in the C++ library (cpp/pnp/mvpnp.h); the first is the default.
 WEIGHTINGS = tuple(_mvpnp.WEIGHTINGS)
 INITS = tuple(_mvpnp.INITS)
 LOSSES = tuple(_mvpnp.LOSSES)
+# The options' defaults, those of the library's options struct (mvpnp::Options).
+_DEFAULTS = _mvpnp.PnPOptions()
 _EYE4 = np.eye(4)
 _EYE4.setflags(write=False)
-
-DEFAULT_LOSS_SCALE_PX = 2.0
-DEFAULT_MAX_ITERATIONS = 50
 
 
 class PnPResult(NamedTuple):
@@ -139,6 +138,16 @@ def _check_pose_init(init, initial_pose):
         raise ValueError(f"initial_pose: only used with init='given' or init=None, not init={init!r}")
 
 
+def _options(weighting, init, reject_ratio, loss, loss_scale_px, initial_pose, max_iterations) -> _mvpnp.PnPOptions:
+    """The options of one solve as the solver takes them: numbers and the pose converted here, the
+    option names then in C++ (each error names its argument; value ranges are checked by the solve)."""
+    return _mvpnp.PnPOptions(
+        weighting=weighting, init=init, reject_ratio=as_number(reject_ratio, "reject_ratio"), loss=loss,
+        loss_scale_px=as_number(loss_scale_px, "loss_scale_px"), initial_pose=pose_matrix(initial_pose),
+        max_iterations=as_iterations(max_iterations),
+    )
+
+
 def stereo_rig(baseline: float) -> list[np.ndarray]:
     """T_cam_ref of a rectified horizontal stereo rig: [I, [I | (-baseline, 0, 0)]], two (4, 4).
 
@@ -158,13 +167,13 @@ def solve_multiview_pnp(
     cov: Sequence | None = None,
     *,
     valid: Sequence | None = None,
-    weighting: str = "mahalanobis",
+    weighting: str = _DEFAULTS.weighting,
     init: str | None = None,
-    reject_ratio: float = 3.0,
-    loss: str = "none",
-    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    reject_ratio: float = _DEFAULTS.reject_ratio,
+    loss: str = _DEFAULTS.loss,
+    loss_scale_px: float = _DEFAULTS.loss_scale_px,
     initial_pose=None,
-    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    max_iterations: int = _DEFAULTS.max_iterations,
 ) -> PnPResult:
     """Joint PnP over V calibrated views (thesis Eq. 3.2 generalised to N cameras).
 
@@ -224,13 +233,11 @@ def solve_multiview_pnp(
                 continue
             if Tv.shape == (4, 4):
                 check_rigid(Tv, f"T_cam_ref[{v}]")
-    out = _mvpnp.solve(
+    return _mvpnp.solve(
         object_points, list(points), Ks, list(T_cam_ref),
-        None if cov is None else list(cov), None if valid is None else list(valid),
-        weighting, init, as_number(reject_ratio, "reject_ratio"), loss, as_number(loss_scale_px, "loss_scale_px"),
-        pose_matrix(initial_pose), as_iterations(max_iterations), False,
+        cov=None if cov is None else list(cov), valid=None if valid is None else list(valid),
+        options=_options(weighting, init, reject_ratio, loss, loss_scale_px, initial_pose, max_iterations),
     )
-    return out
 
 
 def solve_stereo_pnp(
@@ -244,13 +251,13 @@ def solve_stereo_pnp(
     *,
     left_valid=None,
     right_valid=None,
-    weighting: str = "mahalanobis",
+    weighting: str = _DEFAULTS.weighting,
     init: str | None = None,
-    reject_ratio: float = 3.0,
-    loss: str = "none",
-    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    reject_ratio: float = _DEFAULTS.reject_ratio,
+    loss: str = _DEFAULTS.loss,
+    loss_scale_px: float = _DEFAULTS.loss_scale_px,
     initial_pose=None,
-    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    max_iterations: int = _DEFAULTS.max_iterations,
 ) -> PnPResult:
     """Joint left/right PnP on a rectified horizontal stereo pair (thesis Eqs. 3.1 / 3.2).
 
@@ -281,13 +288,11 @@ def solve_stereo_pnp(
         check_real(x, nm)
     check_real(left_cov, "left_cov", allow_none=True)
     check_real(right_cov, "right_cov", allow_none=True)
-    out = _mvpnp.solve_stereo(
+    return _mvpnp.solve_stereo(
         object_points, left_points, right_points, K, as_number(baseline, "baseline"),
-        left_cov, right_cov, left_valid, right_valid,
-        weighting, init, as_number(reject_ratio, "reject_ratio"), loss, as_number(loss_scale_px, "loss_scale_px"),
-        pose_matrix(initial_pose), as_iterations(max_iterations),
+        left_cov=left_cov, right_cov=right_cov, left_valid=left_valid, right_valid=right_valid,
+        options=_options(weighting, init, reject_ratio, loss, loss_scale_px, initial_pose, max_iterations),
     )
-    return out
 
 
 def solve_pnp(
@@ -297,12 +302,12 @@ def solve_pnp(
     cov=None,
     *,
     valid=None,
-    weighting: str = "mahalanobis",
+    weighting: str = _DEFAULTS.weighting,
     init: str | None = None,
-    loss: str = "none",
-    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    loss: str = _DEFAULTS.loss,
+    loss_scale_px: float = _DEFAULTS.loss_scale_px,
     initial_pose=None,
-    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    max_iterations: int = _DEFAULTS.max_iterations,
 ) -> PnPResult:
     """Single-view PnP, with covariances PVNet's uncertainty-driven PnP.
 
@@ -326,13 +331,12 @@ def solve_pnp(
     check_real(points, "points")
     check_real(K, "K")
     check_real(cov, "cov", allow_none=True)
-    out = _mvpnp.solve(
-        object_points, [points], [K], [_EYE4], None if cov is None else [cov],
-        None if valid is None else [valid],
-        weighting, init, 3.0, loss, as_number(loss_scale_px, "loss_scale_px"),
-        pose_matrix(initial_pose), as_iterations(max_iterations), True,
+    # One view: nothing to reject, reject_ratio stays at its default.
+    return _mvpnp.solve(
+        object_points, [points], [K], [_EYE4],
+        cov=None if cov is None else [cov], valid=None if valid is None else [valid], mono=True,
+        options=_options(weighting, init, _DEFAULTS.reject_ratio, loss, loss_scale_px, initial_pose, max_iterations),
     )
-    return out
 
 
 def solve_stereo_pnp_batch(
@@ -346,13 +350,13 @@ def solve_stereo_pnp_batch(
     *,
     left_valid=None,
     right_valid=None,
-    weighting: str = "mahalanobis",
+    weighting: str = _DEFAULTS.weighting,
     init: str | None = None,
-    reject_ratio: float = 3.0,
-    loss: str = "none",
-    loss_scale_px: float = DEFAULT_LOSS_SCALE_PX,
+    reject_ratio: float = _DEFAULTS.reject_ratio,
+    loss: str = _DEFAULTS.loss,
+    loss_scale_px: float = _DEFAULTS.loss_scale_px,
     initial_pose=None,
-    max_iterations: int = DEFAULT_MAX_ITERATIONS,
+    max_iterations: int = _DEFAULTS.max_iterations,
     n_threads: int | None = None,
 ) -> PnPBatchResult:
     """B independent ``solve_stereo_pnp`` problems, solved in C++ on all cores without the GIL.
@@ -406,12 +410,13 @@ def solve_stereo_pnp_batch(
     n_threads = as_number(n_threads, "n_threads", int)
     if not 0 <= n_threads <= 4096:
         raise ValueError(f"n_threads: expected 0..4096 (0 or None = every core), got {n_threads}")
-    out = _mvpnp.solve_stereo_batch(
-        object_points, left, right_points, K, base, left_cov, right_cov, left_valid, right_valid,
-        weighting, init, as_number(reject_ratio, "reject_ratio"), loss, as_number(loss_scale_px, "loss_scale_px"),
-        T0, as_iterations(max_iterations), n_threads,
+    # The starting poses go per problem, beside the shared options.
+    return _mvpnp.solve_stereo_batch(
+        object_points, left, right_points, K, base,
+        left_cov=left_cov, right_cov=right_cov, left_valid=left_valid, right_valid=right_valid,
+        initial_pose=T0, n_threads=n_threads,
+        options=_options(weighting, init, reject_ratio, loss, loss_scale_px, None, max_iterations),
     )
-    return out
 
 
 def epnp(object_points, points, K) -> tuple[np.ndarray, np.ndarray]:

@@ -8,7 +8,7 @@
 #include <string>
 #include <vector>
 
-#include "mvpnp.h"
+#include "pnp/mvpnp.h"
 
 namespace mvpnp {
 namespace detail {
@@ -23,9 +23,7 @@ using RowMat4 = Eigen::Matrix<double, 4, 4, Eigen::RowMajor>;
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kMinDepth = 1e-9;  // m; points closer than this to a camera plane are unusable
 
-// Names in error messages.
-enum class Field { kPoints, kCov, kValid, kK, kT };
-std::string ArgName(Naming naming, Field f, int v);
+// The name of every view's points at once in error messages ("points", "left_points/right_points").
 std::string AllPointsName(Naming naming);
 
 [[noreturn]] void Fail(const std::string& name, const std::string& what);

@@ -1,4 +1,4 @@
-#include "solver.h"
+#include "pnp/solver.h"
 
 #include <ceres/rotation.h>
 #include <ceres/tiny_solver.h>
@@ -9,8 +9,8 @@
 #include <limits>
 #include <string>
 
-#include "init.h"
-#include "residuals.h"
+#include "pnp/init.h"
+#include "pnp/residuals.h"
 
 namespace mvpnp {
 

@@ -1,4 +1,4 @@
-#include "epnp.h"
+#include "minimal/epnp.h"
 
 #include <Eigen/Dense>
 #include <algorithm>
@@ -6,8 +6,8 @@
 #include <limits>
 #include <numeric>
 
-#include "kabsch.h"
-#include "mvpnp.h"
+#include "minimal/kabsch.h"
+#include "minimal/minimal.h"
 
 namespace mvpnp {
 namespace detail {

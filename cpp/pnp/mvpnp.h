@@ -14,6 +14,8 @@
 #include <string>
 #include <vector>
 
+#include "minimal/minimal.h"  // Epnp, P3P4
+
 namespace mvpnp {
 
 // Bad input. what() starts with the name of the offending argument (e.g. "left_cov: ...").
@@ -64,6 +66,11 @@ enum class Naming : int {
   kStereo = 1,  // left_points / right_points, left_cov, ..., baseline
   kMulti = 2,   // points[v], cov[v], valid[v], K[v], T_cam_ref[v]
 };
+
+// The arguments of one view, and the name of view v's in error messages as `naming` spells it
+// ("left_cov", "K[2]", "baseline" for the extrinsics of a rectified pair, ...).
+enum class ViewArg : int { kPoints, kCov, kValid, kK, kT };
+std::string ArgName(Naming naming, ViewArg arg, int v);
 
 // One view. Pointers are row-major float64 (valid: one byte per keypoint, nonzero = usable) and
 // must stay alive during the call. cov / valid may be null (no covariances / all valid).
@@ -118,16 +125,6 @@ struct Result {
 // Solves the N-view problem. object_points: (n, 3) m. Throws InputError on bad input.
 Result Solve(const double* object_points, int n, const std::vector<ViewData>& views,
              const Options& options);
-
-// Classic EPnP (Lepetit et al. 2009) on one view. points (n, 2) px, K (3, 3), n >= 4.
-// Returns false when the configuration is degenerate; otherwise (R, t) maps model -> camera.
-bool Epnp(const double* object_points, const double* points, int n, const Eigen::Matrix3d& K,
-          Eigen::Matrix3d* R, Eigen::Vector3d* t);
-
-// Classic PnP on exactly 4 points: P3P (Grunert) on each triple, disambiguated by the reprojection
-// error on all 4. points (4, 2) px. Returns false when no pose is found.
-bool P3P4(const double* object_points, const double* points, const Eigen::Matrix3d& K, Eigen::Matrix3d* R,
-          Eigen::Vector3d* t);
 
 // B independent problems on n_threads threads (<= 0: all cores). problems[b] is (object_points, views);
 // a problem whose input is bad gets its message in errors[b] and is otherwise left default.

@@ -5,7 +5,7 @@
 #include <string>
 #include <vector>
 
-#include "validate.h"
+#include "pnp/validate.h"
 
 namespace mvpnp {
 namespace detail {

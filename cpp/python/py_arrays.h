@@ -8,7 +8,7 @@
 #include <initializer_list>
 #include <string>
 
-#include "mvpnp.h"
+#include "pnp/mvpnp.h"
 
 namespace mvpnp_py {
 

@@ -1,4 +1,4 @@
-#include "kabsch.h"
+#include "minimal/kabsch.h"
 
 #include <Eigen/Dense>
 

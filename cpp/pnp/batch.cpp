@@ -4,8 +4,8 @@
 #include <exception>
 #include <thread>
 
-#include "mvpnp.h"
-#include "validate.h"
+#include "pnp/mvpnp.h"
+#include "pnp/validate.h"
 
 namespace mvpnp {
 

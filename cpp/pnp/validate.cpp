@@ -1,4 +1,4 @@
-#include "validate.h"
+#include "pnp/validate.h"
 
 #include <Eigen/Dense>
 #include <cmath>
@@ -6,23 +6,24 @@
 #include <utility>
 
 namespace mvpnp {
-namespace detail {
 
-std::string ArgName(Naming naming, Field f, int v) {
+std::string ArgName(Naming naming, ViewArg arg, int v) {
   static const char* base[] = {"points", "cov", "valid", "K", "T_cam_ref"};
-  const std::string b = base[static_cast<int>(f)];
+  const std::string b = base[static_cast<int>(arg)];
   switch (naming) {
     case Naming::kMono:
       return b;
     case Naming::kStereo:
-      if (f == Field::kK) return "K";
-      if (f == Field::kT) return "baseline";
+      if (arg == ViewArg::kK) return "K";
+      if (arg == ViewArg::kT) return "baseline";
       return (v == 0 ? "left_" : "right_") + b;
     case Naming::kMulti:
     default:
       return b + "[" + std::to_string(v) + "]";
   }
 }
+
+namespace detail {
 
 std::string AllPointsName(Naming naming) {
   return naming == Naming::kStereo ? "left_points/right_points" : "points";
@@ -70,19 +71,19 @@ void CheckOptions(const Options& o) {
 View MakeView(const ViewData& d, int v, int n, bool has_cov, const Options& o) {
   const Naming nm = o.naming;
   View view;
-  if (d.K == nullptr) Fail(ArgName(nm, Field::kK, v), "missing");
-  if (d.T_cam_ref == nullptr) Fail(ArgName(nm, Field::kT, v), "missing");
-  if (d.points == nullptr) Fail(ArgName(nm, Field::kPoints, v), "missing");
+  if (d.K == nullptr) Fail(ArgName(nm, ViewArg::kK, v), "missing");
+  if (d.T_cam_ref == nullptr) Fail(ArgName(nm, ViewArg::kT, v), "missing");
+  if (d.points == nullptr) Fail(ArgName(nm, ViewArg::kPoints, v), "missing");
   if (has_cov != (d.cov != nullptr))
-    Fail(ArgName(nm, Field::kCov, v), "covariances must be given for every view or for none");
+    Fail(ArgName(nm, ViewArg::kCov, v), "covariances must be given for every view or for none");
   // Names are built only on failure (they cost a heap allocation each).
-  const auto kname = [&] { return ArgName(nm, Field::kK, v); };
+  const auto kname = [&] { return ArgName(nm, ViewArg::kK, v); };
   if (!AllFinite(d.K, 9)) Fail(kname(), "must be finite");
   view.K = Eigen::Map<const RowMat3>(d.K);
   if (view.K(2, 0) != 0.0 || view.K(2, 1) != 0.0 || view.K(2, 2) != 1.0 || view.K(1, 0) != 0.0)
     Fail(kname(), "must be upper triangular with last row (0, 0, 1)");
   if (!(view.K(0, 0) > 0.0) || !(view.K(1, 1) > 0.0)) Fail(kname(), "focal lengths must be > 0");
-  const auto tname = [&] { return ArgName(nm, Field::kT, v); };
+  const auto tname = [&] { return ArgName(nm, ViewArg::kT, v); };
   if (!AllFinite(d.T_cam_ref, 16)) Fail(tname(), "must be finite");
   const Matrix4d T = Eigen::Map<const RowMat4>(d.T_cam_ref);
   if ((T.row(3) - Eigen::RowVector4d(0, 0, 0, 1)).cwiseAbs().maxCoeff() > 1e-9)
@@ -93,8 +94,8 @@ View MakeView(const ViewData& d, int v, int n, bool has_cov, const Options& o) {
 
   view.points = d.points;
   view.cov = d.cov;
-  const auto pname = [&] { return ArgName(nm, Field::kPoints, v); };
-  const auto cname = [&] { return ArgName(nm, Field::kCov, v); };
+  const auto pname = [&] { return ArgName(nm, ViewArg::kPoints, v); };
+  const auto cname = [&] { return ArgName(nm, ViewArg::kCov, v); };
   view.valid_idx.reserve(n);
   view.trace.reserve(n);
   view.W.reserve(n);

@@ -1,7 +1,8 @@
-// pybind11 face of the multi-view PnP library. Options are passed by name (the tables in mvpnp.h,
-// exported as WEIGHTINGS / INITS / LOSSES); results come back as the named classes Result and
-// BatchResult. Every array is checked (shape, dtype conversion) before the solver runs, and
-// mvpnp::InputError becomes ValueError.
+// pybind11 face of the multi-view PnP library. Every solve takes its arrays by position or name and
+// its settings as one keyword-only PnPOptions: mvpnp::Options, built from option names (the tables in
+// pnp/mvpnp.h, exported as WEIGHTINGS / INITS / LOSSES). Results come back as the named classes
+// Result and BatchResult. Every array is checked (shape, dtype conversion) before the solver runs,
+// and mvpnp::InputError becomes ValueError.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
@@ -11,9 +12,9 @@
 #include <string>
 #include <vector>
 
-#include "mvpnp.h"
-#include "py_arrays.h"
-#include "py_results.h"
+#include "pnp/mvpnp.h"
+#include "python/py_arrays.h"
+#include "python/py_results.h"
 
 namespace py = pybind11;
 using namespace pybind11::literals;
@@ -40,20 +41,28 @@ E ParseOption(py::handle h, const mvpnp::EnumName<E> (&table)[N], E (*parse)(con
   Fail(arg, "expected one of " + choices + ", got " + got);
 }
 
+// The option name of a value, from the same table.
+template <class E, size_t N>
+const char* NameOf(const mvpnp::EnumName<E> (&table)[N], E value) {
+  for (const auto& e : table)
+    if (e.value == value) return e.name;
+  throw std::logic_error("mvpnp: an option value without a name");
+}
+
+// PnPOptions(*, weighting, init, reject_ratio, loss, loss_scale_px, initial_pose, max_iterations): the
+// names and the pose's form are checked here, the value ranges by mvpnp::Solve before it starts. Each
+// solve sets o.naming, the spelling of its own arguments in error messages.
 mvpnp::Options MakeOptions(py::handle weighting, py::handle init, double reject_ratio, py::handle loss,
-                           double loss_scale, py::handle initial_pose, int max_iterations, mvpnp::Naming naming,
-                           std::vector<py::object>* keep) {
+                           double loss_scale_px, py::handle initial_pose, int max_iterations) {
   mvpnp::Options o;
   o.weighting = ParseOption(weighting, mvpnp::kWeightingNames, &mvpnp::ParseWeighting, "weighting");
   o.init = init.is_none() ? mvpnp::Init::kAuto : ParseOption(init, mvpnp::kInitNames, &mvpnp::ParseInit, "init");
   o.reject_ratio = reject_ratio;
   o.loss = ParseOption(loss, mvpnp::kLossNames, &mvpnp::ParseLoss, "loss");
-  o.loss_scale = loss_scale;
+  o.loss_scale = loss_scale_px;
   o.max_iterations = max_iterations;
-  o.naming = naming;
   if (!initial_pose.is_none()) {
     DArr T = AsArray<DArr>(initial_pose, "initial_pose", {4, 4}, "44");
-    keep->push_back(T);
     const double* p = T.data();
     for (int i = 0; i < 16; ++i)
       if (!std::isfinite(p[i])) Fail("initial_pose", "must be finite");
@@ -64,6 +73,28 @@ mvpnp::Options MakeOptions(py::handle weighting, py::handle init, double reject_
     }
   }
   return o;
+}
+
+py::object InitialPose(const mvpnp::Options& o) {
+  if (!o.has_initial_pose) return py::none();
+  py::array_t<double> T({4, 4});
+  double* p = T.mutable_data();
+  for (int r = 0; r < 4; ++r)
+    for (int c = 0; c < 4; ++c) p[4 * r + c] = r < 3 ? (c < 3 ? o.initial_R(r, c) : o.initial_t(r)) : (c == 3);
+  return T;
+}
+
+// None for Init::kAuto, which has no name.
+py::object InitName(const mvpnp::Options& o) {
+  if (o.init == mvpnp::Init::kAuto) return py::none();
+  return py::str(NameOf(mvpnp::kInitNames, o.init));
+}
+
+py::str Repr(const mvpnp::Options& o) {
+  return py::str("PnPOptions(weighting={!r}, init={!r}, reject_ratio={!r}, loss={!r}, loss_scale_px={!r}, "
+                 "initial_pose={!r}, max_iterations={!r})")
+      .format(NameOf(mvpnp::kWeightingNames, o.weighting), InitName(o), o.reject_ratio,
+              NameOf(mvpnp::kLossNames, o.loss), o.loss_scale, InitialPose(o), o.max_iterations);
 }
 
 using mvpnp_py::Build;
@@ -99,19 +130,21 @@ mvpnp::Result Run(const double* X, int n, const std::vector<mvpnp::ViewData>& vi
   return mvpnp::Solve(X, n, views, o);
 }
 
-// N views given as Python lists.
-py::object SolveMulti(py::handle object_points, py::list points, py::list K, py::list T_cam_ref, py::object cov,
-                      py::object valid, py::handle weighting, py::handle init, double reject_ratio, py::handle loss,
-                      double loss_scale, py::object initial_pose, int max_iterations, bool mono) {
-  std::vector<py::object> keep;
-  const auto nm = mono ? mvpnp::Naming::kMono : mvpnp::Naming::kMulti;
-  mvpnp::Options o =
-      MakeOptions(weighting, init, reject_ratio, loss, loss_scale, initial_pose, max_iterations, nm, &keep);
-  DArr X = AsArray<DArr>(object_points, "object_points", {-1, 3}, "N3");
+// A Python list of the given objects.
+py::list List(std::initializer_list<py::handle> items) {
+  py::list l;
+  for (py::handle h : items) l.append(h);
+  return l;
+}
+
+// The path of every single solve: V views as lists (cov and valid: None, or one entry per view, a None
+// valid entry meaning all keypoints usable), converted view by view under the names o.naming gives.
+py::object SolveViews(const DArr& X, const py::list& points, const py::list& K, const py::list& T_cam_ref,
+                      const py::object& cov, const py::object& valid, const mvpnp::Options& o) {
   const int n = static_cast<int>(X.shape(0));
   const py::ssize_t V = static_cast<py::ssize_t>(points.size());
-  const auto name = [&](const char* base, py::ssize_t v) {
-    return nm == mvpnp::Naming::kMono ? std::string(base) : std::string(base) + "[" + std::to_string(v) + "]";
+  const auto name = [&](mvpnp::ViewArg arg, py::ssize_t v) {
+    return mvpnp::ArgName(o.naming, arg, static_cast<int>(v));
   };
   if (V < 1) Fail("points", "at least one view is needed");
   if (static_cast<py::ssize_t>(K.size()) != V)
@@ -130,11 +163,12 @@ py::object SolveMulti(py::handle object_points, py::list points, py::list K, py:
     valids = py::list(valid);
     if (static_cast<py::ssize_t>(valids.size()) != V) Fail("valid", "one entry per view expected");
   }
+  std::vector<py::object> keep;  // the converted arrays, alive until the solve has run
   std::vector<mvpnp::ViewData> views(V);
   for (py::ssize_t v = 0; v < V; ++v) {
-    DArr p = AsArray<DArr>(points[v], name("points", v), {n, 2}, "N2");
-    DArr k = AsArray<DArr>(K[v], name("K", v), {3, 3}, "33");
-    DArr T = AsArray<DArr>(T_cam_ref[v], name("T_cam_ref", v), {4, 4}, "44");
+    DArr p = AsArray<DArr>(points[v], name(mvpnp::ViewArg::kPoints, v), {n, 2}, "N2");
+    DArr k = AsArray<DArr>(K[v], name(mvpnp::ViewArg::kK, v), {3, 3}, "33");
+    DArr T = AsArray<DArr>(T_cam_ref[v], name(mvpnp::ViewArg::kT, v), {4, 4}, "44");
     views[v].points = p.data();
     views[v].K = k.data();
     views[v].T_cam_ref = T.data();
@@ -142,17 +176,25 @@ py::object SolveMulti(py::handle object_points, py::list points, py::list K, py:
     keep.push_back(k);
     keep.push_back(T);
     if (!cov.is_none()) {
-      DArr c = AsArray<DArr>(covs[v], name("cov", v), {n, 2, 2}, "N22");
+      DArr c = AsArray<DArr>(covs[v], name(mvpnp::ViewArg::kCov, v), {n, 2, 2}, "N22");
       views[v].cov = c.data();
       keep.push_back(c);
     }
     if (!valid.is_none() && !valids[v].is_none()) {
-      BArr m = AsArray<BArr>(valids[v], name("valid", v), {n}, "N");
+      BArr m = AsArray<BArr>(valids[v], name(mvpnp::ViewArg::kValid, v), {n}, "N");
       views[v].valid = reinterpret_cast<const std::uint8_t*>(m.data());
       keep.push_back(m);
     }
   }
   return ToPython(Run(X.data(), n, views, o));
+}
+
+// solve: V views given as lists; mono names the arguments as those of one view ("points", not "points[0]").
+py::object SolveMulti(py::handle object_points, const py::list& points, const py::list& K, const py::list& T_cam_ref,
+                      const py::object& cov, const py::object& valid, mvpnp::Options options, bool mono) {
+  options.naming = mono ? mvpnp::Naming::kMono : mvpnp::Naming::kMulti;
+  DArr X = AsArray<DArr>(object_points, "object_points", {-1, 3}, "N3");
+  return SolveViews(X, points, K, T_cam_ref, cov, valid, options);
 }
 
 void StereoRig(double baseline, double* T_right) {
@@ -166,60 +208,30 @@ void CheckBaseline(double b) {
 
 constexpr double kIdentity4[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
 
+// solve_stereo: the two views of a rectified pair, left = reference, T_right = [I | (-baseline, 0, 0)].
 py::object SolveStereo(py::handle object_points, py::handle left_points, py::handle right_points, py::handle K,
-                       double baseline, py::object left_cov, py::object right_cov, py::object left_valid,
-                       py::object right_valid, py::handle weighting, py::handle init, double reject_ratio,
-                       py::handle loss, double loss_scale, py::object initial_pose, int max_iterations) {
-  std::vector<py::object> keep;
-  mvpnp::Options o = MakeOptions(weighting, init, reject_ratio, loss, loss_scale, initial_pose, max_iterations,
-                                 mvpnp::Naming::kStereo, &keep);
+                       double baseline, const py::object& left_cov, const py::object& right_cov,
+                       const py::object& left_valid, const py::object& right_valid, mvpnp::Options options) {
+  options.naming = mvpnp::Naming::kStereo;
   CheckBaseline(baseline);
   DArr X = AsArray<DArr>(object_points, "object_points", {-1, 3}, "N3");
-  const int n = static_cast<int>(X.shape(0));
-  DArr pl = AsArray<DArr>(left_points, "left_points", {n, 2}, "N2");
-  DArr pr = AsArray<DArr>(right_points, "right_points", {n, 2}, "N2");
-  DArr k = AsArray<DArr>(K, "K", {3, 3}, "33");
   if (left_cov.is_none() != right_cov.is_none())
     Fail(left_cov.is_none() ? "left_cov" : "right_cov", "give covariances for both views or for none");
-  double T_right[16];
-  StereoRig(baseline, T_right);
-  std::vector<mvpnp::ViewData> views(2);
-  views[0].points = pl.data();
-  views[1].points = pr.data();
-  views[0].K = views[1].K = k.data();
-  views[0].T_cam_ref = kIdentity4;
-  views[1].T_cam_ref = T_right;
-  if (!left_cov.is_none()) {
-    DArr cl = AsArray<DArr>(left_cov, "left_cov", {n, 2, 2}, "N22");
-    DArr cr = AsArray<DArr>(right_cov, "right_cov", {n, 2, 2}, "N22");
-    views[0].cov = cl.data();
-    views[1].cov = cr.data();
-    keep.push_back(cl);
-    keep.push_back(cr);
-  }
-  if (!left_valid.is_none()) {
-    BArr m = AsArray<BArr>(left_valid, "left_valid", {n}, "N");
-    views[0].valid = reinterpret_cast<const std::uint8_t*>(m.data());
-    keep.push_back(m);
-  }
-  if (!right_valid.is_none()) {
-    BArr m = AsArray<BArr>(right_valid, "right_valid", {n}, "N");
-    views[1].valid = reinterpret_cast<const std::uint8_t*>(m.data());
-    keep.push_back(m);
-  }
-  return ToPython(Run(X.data(), n, views, o));
+  py::array_t<double> T_left({4, 4}, kIdentity4), T_right({4, 4});
+  StereoRig(baseline, T_right.mutable_data());
+  const py::object covs = left_cov.is_none() ? py::object(py::none()) : List({left_cov, right_cov});
+  return SolveViews(X, List({left_points, right_points}), List({K, K}), List({T_left, T_right}), covs,
+                    List({left_valid, right_valid}), options);
 }
 
 // B stereo problems. object_points (B,N,3) or (N,3); points (B,N,2); K (3,3) or (B,3,3); baseline (B,);
-// covs (B,N,2,2) or None; valid (B,N) or None; initial_pose (B,4,4), (4,4) or None.
+// covs (B,N,2,2) or None; valid (B,N) or None; initial_pose (B,4,4), (4,4) or None: when given, it
+// replaces options.initial_pose in every problem (one bad pose is that problem's error, not the batch's).
 py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py::handle right_points,
-                            py::handle K, py::handle baseline, py::object left_cov, py::object right_cov,
-                            py::object left_valid, py::object right_valid, py::handle weighting, py::handle init,
-                            double reject_ratio, py::handle loss, double loss_scale, py::object initial_pose,
-                            int max_iterations, int n_threads) {
-  std::vector<py::object> keep;
-  mvpnp::Options o = MakeOptions(weighting, init, reject_ratio, loss, loss_scale, py::none(), max_iterations,
-                                 mvpnp::Naming::kStereo, &keep);
+                            py::handle K, py::handle baseline, const py::object& left_cov, const py::object& right_cov,
+                            const py::object& left_valid, const py::object& right_valid,
+                            const py::object& initial_pose, mvpnp::Options o, int n_threads) {
+  o.naming = mvpnp::Naming::kStereo;
   DArr pl = AsArray<DArr>(left_points, "left_points", {-1, -1, 2}, "BN2");
   const py::ssize_t B = pl.shape(0), n = pl.shape(1);
   DArr pr = AsArray<DArr>(right_points, "right_points", {B, n, 2}, "BN2");
@@ -384,12 +396,41 @@ PYBIND11_MODULE(_mvpnp, m) {
         mvpnp_py::g_result = mvpnp_py::Register(single, mvpnp_py::kResultFields, "single");
         mvpnp_py::g_batch = mvpnp_py::Register(batch, mvpnp_py::kBatchFields, "batch");
       },
-      "Registers the NamedTuple classes that results are returned in (fields matched by name).");
-  m.def("solve", &SolveMulti);
-  m.def("solve_stereo", &SolveStereo);
-  m.def("solve_stereo_batch", &SolveStereoBatch);
-  m.def("epnp", [](py::handle X, py::handle p, py::handle K) { return ClassicPnP(X, p, K, false); });
-  m.def("p3p4", [](py::handle X, py::handle p, py::handle K) { return ClassicPnP(X, p, K, true); });
-  py::module_ voting = m.def_submodule("voting", "CPU kernels of RANSAC voting (cpp/voting.h).");
+      "single"_a, "batch"_a, "Registers the NamedTuple classes that results are returned in (fields matched by name).");
+
+  const mvpnp::Options defaults;
+  py::class_<mvpnp::Options>(m, "PnPOptions",
+                             "The settings of a solve (option names as in WEIGHTINGS / INITS / LOSSES, init=None: "
+                             "chosen by the solver). Read-only; ranges are checked when a solve runs.")
+      .def(py::init(&MakeOptions), py::kw_only(), "weighting"_a = NameOf(mvpnp::kWeightingNames, defaults.weighting),
+           "init"_a = py::none(), "reject_ratio"_a = defaults.reject_ratio,
+           "loss"_a = NameOf(mvpnp::kLossNames, defaults.loss), "loss_scale_px"_a = defaults.loss_scale,
+           "initial_pose"_a = py::none(), "max_iterations"_a = defaults.max_iterations)
+      .def_property_readonly("weighting",
+                             [](const mvpnp::Options& o) { return NameOf(mvpnp::kWeightingNames, o.weighting); })
+      .def_property_readonly("init", &InitName)
+      .def_property_readonly("reject_ratio", [](const mvpnp::Options& o) { return o.reject_ratio; })
+      .def_property_readonly("loss", [](const mvpnp::Options& o) { return NameOf(mvpnp::kLossNames, o.loss); })
+      .def_property_readonly("loss_scale_px", [](const mvpnp::Options& o) { return o.loss_scale; })
+      .def_property_readonly("initial_pose", &InitialPose, "(4, 4) reference camera <- object, or None")
+      .def_property_readonly("max_iterations", [](const mvpnp::Options& o) { return o.max_iterations; })
+      .def("__repr__", &Repr);
+
+  m.def("solve", &SolveMulti, "object_points"_a, "points"_a, "K"_a, "T_cam_ref"_a, py::kw_only(), "cov"_a = py::none(),
+        "valid"_a = py::none(), "options"_a, "mono"_a = false,
+        "V views: lists of (N, 2) points, (3, 3) K, (4, 4) T_cam_ref; cov / valid None or one entry per view.");
+  m.def("solve_stereo", &SolveStereo, "object_points"_a, "left_points"_a, "right_points"_a, "K"_a, "baseline"_a,
+        py::kw_only(), "left_cov"_a = py::none(), "right_cov"_a = py::none(), "left_valid"_a = py::none(),
+        "right_valid"_a = py::none(), "options"_a,
+        "A rectified pair: the two views of solve, pose in the left camera.");
+  m.def("solve_stereo_batch", &SolveStereoBatch, "object_points"_a, "left_points"_a, "right_points"_a, "K"_a,
+        "baseline"_a, py::kw_only(), "left_cov"_a = py::none(), "right_cov"_a = py::none(), "left_valid"_a = py::none(),
+        "right_valid"_a = py::none(), "initial_pose"_a = py::none(), "options"_a, "n_threads"_a = 0,
+        "B stereo problems without the GIL; initial_pose (4, 4) shared or (B, 4, 4). n_threads 0: every core.");
+  m.def("epnp", [](py::handle X, py::handle p, py::handle K) { return ClassicPnP(X, p, K, false); },
+        "object_points"_a, "points"_a, "K"_a);
+  m.def("p3p4", [](py::handle X, py::handle p, py::handle K) { return ClassicPnP(X, p, K, true); },
+        "object_points"_a, "points"_a, "K"_a);
+  py::module_ voting = m.def_submodule("voting", "CPU kernels of RANSAC voting (cpp/voting/voting.h).");
   mvpnp_py::BindVoting(voting);
 }

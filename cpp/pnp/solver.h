@@ -4,7 +4,7 @@
 
 #include <vector>
 
-#include "validate.h"
+#include "pnp/validate.h"
 
 namespace mvpnp {
 namespace detail {

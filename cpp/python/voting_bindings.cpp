@@ -1,12 +1,12 @@
-// pybind11 face of the voting kernels (cpp/voting.h): float32 arrays in, checked shapes, the GIL
+// pybind11 face of the voting kernels (cpp/voting/voting.h): float32 arrays in, checked shapes, the GIL
 // released while the loops run. mvpvnet.voting_stages calls these for backend="cpp".
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
 #include <string>
 
-#include "py_arrays.h"
-#include "voting.h"
+#include "python/py_arrays.h"
+#include "voting/voting.h"
 
 namespace py = pybind11;
 using namespace pybind11::literals;

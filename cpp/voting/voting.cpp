@@ -1,4 +1,4 @@
-#include "voting.h"
+#include "voting/voting.h"
 
 #include <algorithm>
 #include <cmath>

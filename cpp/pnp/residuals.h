@@ -11,7 +11,7 @@
 #include <cmath>
 #include <limits>
 
-#include "validate.h"
+#include "pnp/validate.h"
 
 namespace mvpnp {
 namespace detail {

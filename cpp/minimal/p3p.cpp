@@ -1,4 +1,4 @@
-#include "p3p.h"
+#include "minimal/p3p.h"
 
 #include <Eigen/Dense>
 #include <algorithm>
@@ -6,7 +6,7 @@
 #include <complex>
 #include <limits>
 
-#include "mvpnp.h"
+#include "minimal/minimal.h"
 
 namespace mvpnp {
 namespace detail {

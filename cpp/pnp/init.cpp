@@ -1,13 +1,13 @@
-#include "init.h"
+#include "pnp/init.h"
 
 #include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
 #include <numeric>
 
-#include "epnp.h"
-#include "kabsch.h"
-#include "p3p.h"
+#include "minimal/epnp.h"
+#include "minimal/kabsch.h"
+#include "minimal/p3p.h"
 
 namespace mvpnp {
 namespace detail {
