@@ -33,7 +33,6 @@ import numpy as np
 from .. import _mvpnp
 from ..geometry import stereo_right_transform
 from .checks import (
-    MAX_ITERATIONS_LIMIT,  # noqa: F401 - re-exported from its old path
     as_iterations,
     as_number,
     check_not_collinear,
