@@ -29,7 +29,7 @@ from mvpvnet.geometry import project
 from mvpvnet.nets.losses import vector_field_target
 from mvpvnet.nets.pvnet import PVNet, PVNetOutput, count_parameters
 from mvpvnet.predict.predictor import Predictor
-from mvpvnet.voting.ransac import ransac_voting, ransac_voting_naive
+from mvpvnet.voting import ransac_voting, ransac_voting_naive
 
 SYSTEMS = [("Mono-18", "mono", "resnet18", 1), ("Parallel-18", "parallel", "resnet18", 1),
            ("Stereo-18", "stereo", "resnet18", 2), ("Stereo-34", "stereo", "resnet34", 2)]

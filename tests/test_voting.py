@@ -3,13 +3,13 @@ import pytest
 import torch
 
 from mvpvnet.nets.losses import vector_field_target
-from mvpvnet.voting.ransac import (
+from mvpvnet.voting.naive import ransac_voting_naive
+from mvpvnet.voting.ransac import ransac_voting
+from mvpvnet.voting.stages import (
     count_inliers,
     draw_hypotheses,
     hypothesis_distribution,
     inlier_mask,
-    ransac_voting,
-    ransac_voting_naive,
     refine_keypoints,
     sample_pixels,
 )
@@ -238,3 +238,16 @@ def test_ransac_voting_is_built_from_the_stages(stage_inputs):
     mean = (refine_keypoints(px, best.double()) + px.centre.double()[:, None]).float()
     assert torch.equal(res.mean, mean)
     assert torch.equal(res.cov, hypothesis_distribution(h, w, 128)[1].float())
+
+
+def test_voting_modules_export_only_what_they_define():
+    import importlib
+
+    import mvpvnet.voting as pkg
+    for name in ("stages", "kernels", "ransac", "naive", "priors"):
+        mod = importlib.import_module(f"mvpvnet.voting.{name}")
+        for attr in mod.__all__:
+            obj = getattr(mod, attr)
+            assert getattr(obj, "__module__", mod.__name__) == mod.__name__, (name, attr)
+    for attr in pkg.__all__:
+        assert hasattr(pkg, attr), attr

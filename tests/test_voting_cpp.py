@@ -1,4 +1,4 @@
-"""The CPU kernels of RANSAC voting (backend="cpp", cpp/voting.h) against the PyTorch stages they
+"""The CPU kernels of RANSAC voting (backend="cpp", cpp/voting/voting.h) against the PyTorch stages they
 replace: the same values bit for bit where the arithmetic is the same, and within float rounding where
 it is not (inlier counts on a cone's edge, the float64 refinement, the unit votes where PyTorch's sqrt is not
 correctly rounded)."""
@@ -7,7 +7,8 @@ import torch
 
 from mvpvnet.voting import stages as vs
 from mvpvnet.nets.losses import vector_field_target
-from mvpvnet.voting.ransac import ransac_voting, ransac_voting_naive
+from mvpvnet.voting.naive import ransac_voting_naive
+from mvpvnet.voting.ransac import ransac_voting
 
 H, W = 90, 160
 KP = torch.tensor([[80.3, 45.6], [101.2, 30.9], [-25.5, 20.25], [230.0, 140.0], [70.0, 50.0]])

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import torch
 
-from .ransac import check_mask_and_field, count_inliers, draw_hypotheses, inlier_mask, sample_pixels
+from .ransac import _generator, check_mask_and_field
+from .stages import count_inliers, draw_hypotheses, inlier_mask, sample_pixels
 
 __all__ = ["enforce_detection", "unimodal_mask"]
 
@@ -100,11 +101,7 @@ def unimodal_mask(
         raise ValueError(f"top_cos, inlier_cos: expected 0 < top_cos <= inlier_cos < 1, got {top_cos}, {inlier_cos}")
     dev = vector_field.device
     mask = mask.to(device=dev, dtype=torch.bool)
-    gen = torch.Generator(device=dev)
-    if seed is None:
-        gen.seed()
-    else:
-        gen.manual_seed(int(seed))
+    gen = _generator(dev, seed)
     cf = vector_field[:, int(centre_index)][:, None]  # (B,1,2,H,W)
     with torch.no_grad():
         px = sample_pixels(mask, cf, int(max_pixels), gen, backend)

@@ -1,74 +1,58 @@
-"""RANSAC voting for PVNet keypoints with their covariance (thesis Eqs. 2.2-2.4), batched plain PyTorch.
+"""RANSAC voting for PVNet keypoints with their covariance (thesis Eqs. 2.2-2.4), batched.
 
 Pixel convention (shared with ``mvpvnet.nets.losses``): pixel (row i, column j) has its centre at (u, v) = (j, i).
 
-Algorithm, per image b and keypoint k (all of them at once), each step a public stage:
+Algorithm, per image b and keypoint k (all of them at once), each step a stage of :mod:`mvpvnet.voting.stages`:
 1. ``sample_pixels``: keep the object pixels of ``mask`` (a random subset of ``max_pixels`` when there are
    more) and their unit vectors; ``draw_hypotheses``: a hypothesis is the intersection of the lines of two
    random object pixels (pairs whose directions are nearly parallel, or a pixel with itself, give none);
 2. ``count_inliers``: weight w_i of hypothesis h_i (Eq. 2.2) = the number of pixels whose vector has
    cosine > ``inlier_cos`` with the direction from the pixel to h_i (``inlier_mask``: which pixels);
-3. ``hypothesis_distribution``: of ``n_hypotheses`` hypotheses, the ``topk`` with most inliers (as in PVNet's uncertainty code; a few
-   ill-conditioned intersections with fair support otherwise dominate the spread) form the distribution:
-   Eq. 2.3 weighted mean mu and Eq. 2.4 covariance ``cov`` = sum_i w_i (h_i - mu)(h_i - mu)^T / sum_i w_i;
+3. ``hypothesis_distribution``: of ``n_hypotheses`` hypotheses, the ``topk`` with most inliers (as in
+   PVNet's uncertainty code; a few ill-conditioned intersections with fair support otherwise dominate the
+   spread) form the distribution: Eq. 2.3 weighted mean mu and Eq. 2.4 covariance ``cov`` =
+   sum_i w_i (h_i - mu)(h_i - mu)^T / sum_i w_i;
 4. RANSAC: the hypothesis with most inliers wins; further rounds of ``round_hypotheses`` run (up to
    ``max_rounds`` rounds in all) only while 1 - (1 - r^2)^n < ``confidence`` (r the winner's inlier ratio,
    n the hypotheses drawn so far), as in the original PVNet;
-5. ``refine_keypoints``: least-squares refinement over the winner's inlier pixels: ``mean`` minimises the squared sines of
-   the angles between the votes and the directions to it (one linear step, then Gauss-Newton; inliers
-   re-selected each step). This is unbiased under angular vote noise, unlike perpendicular distances.
+5. ``refine_keypoints``: least-squares refinement over the winner's inlier pixels: ``mean`` minimises the
+   squared sines of the angles between the votes and the directions to it (one linear step, then
+   Gauss-Newton; inliers re-selected each step). This is unbiased under angular vote noise, unlike
+   perpendicular distances.
 
 Keypoints may lie outside the image. Fewer than ``min_pixels`` object pixels, or no usable hypothesis,
 gives ``valid=False`` with zero mean and covariance, never NaN.
 
-The stages work in the centred coordinates of ``VotePixels`` (pixel minus the object's mean), float32
-except where noted, on whatever device the inputs are on. The inlier test needs no square root: each
-pixel's inlier cone is the intersection of two half-planes, so the tests of a chunk of hypotheses
-against all pixels are one small matrix product per keypoint and a sign-bit AND (``voting_stages.cone_planes``).
+The rounds, the stopping rule, the winner's update and the validity rule are written once (``_ransac``),
+over the few operations of a backend (``_VotingOps``: draw and weigh hypotheses, pick the best, refine,
+spread, wrap the result) and in its array namespace: ``_TorchOps`` (the PyTorch stages, any device) or
+``_KernelOps`` (the extension's CPU kernels glued in numpy: on arrays this small a numpy operation costs
+a microsecond, a PyTorch one tens).
 """
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
 
+from . import kernels
 from .stages import (
-    BACKENDS,
     FAR_PX,
     GN_ITERS,
     PARALLEL_SIN,
-    VotePixels,
     check_backend,
     chunk_size,
     cone_planes,
-    count_inliers,
     count_with_planes,
     draw_hypotheses,
     hypothesis_distribution,
-    inlier_mask,
-    refine_keypoints,
     refine_with_planes,
     sample_pixels,
-    _kernels,
-    _pixel_arrays,
 )
 
-__all__ = [
-    "BACKENDS",
-    "VotePixels",
-    "VotingResult",
-    "check_mask_and_field",
-    "count_inliers",
-    "draw_hypotheses",
-    "hypothesis_distribution",
-    "inlier_mask",
-    "ransac_voting",
-    "ransac_voting_naive",
-    "refine_keypoints",
-    "sample_pixels",
-]
+__all__ = ["VotingResult", "check_mask_and_field", "ransac_voting"]
 
 
 class VotingResult(NamedTuple):
@@ -91,9 +75,8 @@ def check_mask_and_field(mask, vector_field) -> None:
     if not isinstance(mask, torch.Tensor) or mask.ndim != 3:
         raise ValueError(f"mask: expected a (B, H, W) bool tensor, got {getattr(mask, 'shape', type(mask).__name__)}")
     if not isinstance(vector_field, torch.Tensor) or vector_field.ndim != 5 or vector_field.shape[2] != 2:
-        raise ValueError(
-            f"vector_field: expected a (B, K, 2, H, W) tensor, got {getattr(vector_field, 'shape', type(vector_field).__name__)}"
-        )
+        got = getattr(vector_field, "shape", type(vector_field).__name__)
+        raise ValueError(f"vector_field: expected a (B, K, 2, H, W) tensor, got {got}")
     B, H, W = mask.shape
     if vector_field.shape[0] != B or vector_field.shape[3:] != (H, W):
         raise ValueError(f"vector_field: shape {tuple(vector_field.shape)} does not match mask {tuple(mask.shape)}")
@@ -125,13 +108,13 @@ def _empty_result(B: int, K: int, device) -> VotingResult:
 
 
 def _generator(device, seed):
+    """The random source of one vote: a generator on ``device`` seeded with ``seed`` (None: a fresh seed)."""
     gen = torch.Generator(device=device)
     if seed is None:
         gen.seed()
     else:
         gen.manual_seed(int(seed))
     return gen
-
 
 
 def ransac_voting(
@@ -180,230 +163,156 @@ def ransac_voting(
     if B == 0 or mask.shape[1] == 0 or mask.shape[2] == 0:  # nothing to vote on: empty or invalid results
         return _empty_result(B, K, dev)
     gen = _generator(dev, seed)
-    cos = float(inlier_cos)
-    chunk = int(round_hypotheses)
-    if use_cpp:
-        return _ransac_voting_cpp(mask, vector_field, gen, int(n_hypotheses), cos, int(max_rounds), float(confidence),
-                                  chunk, topk, int(max_pixels), int(min_pixels))
-
     with torch.no_grad():
-        px = sample_pixels(mask, vector_field, int(max_pixels), gen)
-        planes = cone_planes(px, cos)
-        count_chunk = chunk_size(px, max(int(n_hypotheses), chunk))
-
-        def draw_and_count(n):
-            h, ok = draw_hypotheses(px, n, gen)
-            return h, count_with_planes(planes, h, count_chunk).long() * ok
-
-        h, w = draw_and_count(int(n_hypotheses))  # (B,K,N) Eq. 2.2 weights
-        best_w, best_i = w.max(dim=2)
-        best_h = torch.gather(h, 2, best_i[..., None, None].expand(B, K, 1, 2))[:, :, 0]
-
-        n_pix = px.count.float()[:, None].expand(B, K)
-        enough = px.count[:, None].expand(B, K) >= int(min_pixels)
-        drawn = int(n_hypotheses)
-        rounds = math.ceil(drawn / chunk)
-        log_fail = math.log1p(-float(confidence))
-
-        def done_mask():
-            r = (best_w.float() / n_pix.clamp_min(1)).clamp(0, 1)
-            # 1 - (1 - r^2)^n >= confidence  <=>  n * log(1 - r^2) <= log(1 - confidence)
-            return (~enough) | (drawn * torch.log1p(-(r * r).clamp(max=1 - 1e-7)) <= log_fail)
-
-        done = done_mask()
-        while rounds < int(max_rounds) and not bool(done.all()):
-            h_r, w_r = draw_and_count(chunk)
-            bw, bi = w_r.max(dim=2)
-            bh = torch.gather(h_r, 2, bi[..., None, None].expand(B, K, 1, 2))[:, :, 0]
-            better = (bw > best_w) & ~done
-            best_w = torch.where(better, bw, best_w)
-            best_h = torch.where(better[..., None], bh, best_h)
-            drawn += chunk
-            rounds += 1
-            done = done_mask()
-
-        mean = refine_with_planes(px, planes, best_h.double(), GN_ITERS)
-        _, cov, wsum = hypothesis_distribution(h, w, topk)
-
-        valid = enough & (best_w >= 2) & (wsum > 0) & torch.isfinite(mean).all(-1) & torch.isfinite(cov).flatten(2).all(-1)
-        mean = mean + px.centre.double()[:, None]
-        mean = torch.where(valid[..., None], mean, 0.0).float()
-        cov = torch.where(valid[..., None, None], cov, 0.0).float()
-        ratio = torch.where(valid, best_w.float() / n_pix.clamp_min(1), 0.0)
-    return VotingResult(mean, cov, ratio, valid)
+        if use_cpp:
+            ops = _KernelOps(mask, vector_field, gen, int(max_pixels), float(inlier_cos))
+        else:
+            ops = _TorchOps(mask, vector_field, gen, int(max_pixels), float(inlier_cos),
+                            max(int(n_hypotheses), int(round_hypotheses)))
+        return _ransac(ops, int(n_hypotheses), int(max_rounds), float(confidence), int(round_hypotheses), topk,
+                       int(min_pixels))
 
 
-def _ransac_voting_cpp(mask, vector_field, gen, n_hypotheses, cos, max_rounds, confidence, chunk, topk, max_pixels,
-                       min_pixels) -> VotingResult:
-    """``ransac_voting``'s flow over the extension's kernels, glued in numpy (tiny arrays: a numpy
-    operation costs a microsecond, a PyTorch one tens). The same draws from ``gen`` as the PyTorch flow,
-    in the same order, so the same seed gives the same pixels and hypotheses."""
-    kern = _kernels()
-    B, K = vector_field.shape[:2]
-    Q = B * K
-    threads = max(torch.get_num_threads(), 1)
-    with torch.no_grad():
-        px = sample_pixels(mask, vector_field, max_pixels, gen, "cpp")
-        uv, direction, usable, count = _pixel_arrays(px)
-        planes = cone_planes(px, cos, "cpp").numpy()
-        rows = np.arange(Q)
+class _VotingOps(Protocol):
+    """What ``_ransac`` needs of a backend. Arrays belong to the namespace ``xp`` (``torch`` or ``numpy``:
+    ``where``, ``clip``, ``log1p``, ``isfinite`` and ``asarray`` mean the same in both, and Python scalars
+    keep float32 arrays float32), with the queries (one per image and keypoint) first in the backend's
+    layout. The hypotheses' layout is the backend's own; one point per query (the winner, the refined
+    keypoint) is (*queries, 2), (x, y) in the centred coordinates of ``VotePixels``."""
 
-        def draw_and_count(n):
-            r = torch.rand((B, K, n, 2), generator=gen, device=vector_field.device).reshape(Q, n, 2).numpy()
-            h, ok = kern.draw_hypotheses(uv, direction, usable, count, r, PARALLEL_SIN, FAR_PX)
-            return h, kern.count_inliers(planes, h, threads) * ok  # (Q,2,n) float32, (Q,n) int32
+    xp: object
+    count: object  # (queries) object pixels kept, integers
+    centre: object  # float64, broadcasts against the points: what turns centred points into image px
 
-        h, w = draw_and_count(n_hypotheses)
-        best_i = w.argmax(1)
-        best_w = w[rows, best_i]
-        best_h = h[rows, :, best_i]  # (Q,2)
-        n_pix = np.repeat(count, K).astype(np.float32)  # (Q,)
-        enough = np.repeat(count, K) >= min_pixels
-        drawn = n_hypotheses
-        rounds = math.ceil(drawn / chunk)
-        log_fail = np.float32(math.log1p(-confidence))
+    def hypotheses(self, n: int):
+        """n fresh hypotheses per query and their Eq. 2.2 weights (0 for no hypothesis): (points, weights)."""
 
-        def done_mask():  # as the PyTorch flow's, in float32
-            r = np.clip(best_w.astype(np.float32) / np.maximum(n_pix, np.float32(1)), 0, 1).astype(np.float32)
-            return ~enough | (np.float32(drawn) * np.log1p(-np.minimum(r * r, np.float32(1 - 1e-7))) <= log_fail)
+    def most_supported(self, points, weights):
+        """(weight, point) per query of its best-supported hypothesis."""
 
-        done = done_mask()
-        while rounds < max_rounds and not done.all():
-            h_r, w_r = draw_and_count(chunk)
-            bi = w_r.argmax(1)
-            bw = w_r[rows, bi]
-            better = (bw > best_w) & ~done
-            best_w = np.where(better, bw, best_w)
-            best_h = np.where(better[:, None], h_r[rows, :, bi], best_h)
-            drawn += chunk
-            rounds += 1
-            done = done_mask()
+    def refine(self, points):
+        """``refine_with_planes`` of one point per query over its inliers: float64 points."""
 
-        mean = kern.refine_keypoints(uv, direction, planes, best_h.astype(np.float64), GN_ITERS, threads)
-        _, cov, wsum = kern.hypothesis_distribution(h, w, -1 if topk is None else int(topk))
-        valid = enough & (best_w >= 2) & (wsum > 0) & np.isfinite(mean).all(-1) & np.isfinite(cov).reshape(Q, 4).all(-1)
-        mean = np.where(valid[:, None], mean + np.repeat(px.centre.double().numpy(), K, axis=0), 0.0)
-        cov = np.where(valid[:, None, None], cov, 0.0)
-        ratio = np.where(valid, best_w.astype(np.float32) / np.maximum(n_pix, np.float32(1)), np.float32(0))
-    return VotingResult(torch.from_numpy(mean.astype(np.float32)).reshape(B, K, 2),
-                        torch.from_numpy(cov.astype(np.float32)).reshape(B, K, 2, 2),
-                        torch.from_numpy(ratio.astype(np.float32)).reshape(B, K),
-                        torch.from_numpy(valid).reshape(B, K))
+    def spread(self, points, weights, topk):
+        """Eq. 2.4 covariance (queries, 2, 2) float64 and weight sum of ``hypothesis_distribution``."""
+
+    def result(self, mean, cov, ratio, valid) -> VotingResult:
+        """The ``VotingResult`` tensors of (B, K) queries."""
 
 
-def ransac_voting_naive(
-    mask,
-    vector_field,
-    *,
-    n_hypotheses: int = 512,
-    inlier_cos: float = 0.99,
-    max_rounds: int = 20,
-    confidence: float = 0.99,
-    round_hypotheses: int = 128,
-    topk: int | None = 128,
-    min_pixels: int = 5,
-    seed: int | None = None,
-) -> VotingResult:
-    """Slow, obvious reference of ``ransac_voting`` (numpy, loops over images, keypoints and hypotheses).
+def _ransac(ops: _VotingOps, n_hypotheses: int, max_rounds: int, confidence: float, round_hypotheses: int,
+            topk: int | None, min_pixels: int) -> VotingResult:
+    """``ransac_voting``'s RANSAC rounds, winner, refinement and validity over a backend's operations."""
+    xp = ops.xp
+    h, w = ops.hypotheses(n_hypotheses)  # the distribution's hypotheses are the first rounds' too
+    best_w, best_h = ops.most_supported(h, w)
+    enough = ops.count >= min_pixels
+    n_pix = xp.clip(xp.asarray(ops.count, dtype=xp.float32), 1, None)
+    drawn = n_hypotheses
+    rounds = math.ceil(drawn / round_hypotheses)
+    log_fail = math.log1p(-confidence)
 
-    Uses every object pixel (no subsampling) and its own random stream, so it agrees with the fast
-    version statistically, not bit for bit. Same arguments and result (CPU tensors).
-    """
-    mask_t = torch.as_tensor(mask)
-    vf_t = torch.as_tensor(vector_field)
-    _check_inputs(mask_t, vf_t, n_hypotheses, inlier_cos, max_rounds, confidence, round_hypotheses, min_pixels)
-    m = mask_t.detach().cpu().numpy().astype(bool)
-    vf = vf_t.detach().cpu().double().numpy()
-    B, K = vf.shape[:2]
-    rng = np.random.default_rng(seed)
-    mean = np.zeros((B, K, 2))
-    cov = np.zeros((B, K, 2, 2))
-    ratio = np.zeros((B, K))
-    valid = np.zeros((B, K), bool)
+    def inlier_ratio():
+        return xp.asarray(best_w, dtype=xp.float32) / n_pix
 
-    def line_intersection(p1, d1, p2, d2):
-        cross = d1[0] * d2[1] - d1[1] * d2[0]
-        if abs(cross) <= PARALLEL_SIN:
-            return None
-        s = ((p2 - p1)[0] * d2[1] - (p2 - p1)[1] * d2[0]) / cross
-        h = p1 + s * d1
-        return h if np.all(np.isfinite(h)) and np.max(np.abs(h - centre)) < FAR_PX else None
+    def converged():  # float32 either way
+        r = xp.clip(inlier_ratio(), 0, 1)
+        # 1 - (1 - r^2)^n >= confidence  <=>  n * log(1 - r^2) <= log(1 - confidence)
+        return ~enough | (drawn * xp.log1p(-xp.clip(r * r, None, 1 - 1e-7)) <= log_fail)
 
-    def supporters(h, pts, dirs):
-        to_h = h[None, :] - pts
-        dist = np.linalg.norm(to_h, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cosine = np.sum(dirs * to_h, axis=1) / dist
-        return usable & (dist > 0) & (cosine > inlier_cos)
+    done = converged()
+    while rounds < max_rounds and not bool(done.all()):
+        bw, bh = ops.most_supported(*ops.hypotheses(round_hypotheses))
+        better = (bw > best_w) & ~done  # a converged query keeps its winner
+        best_w = xp.where(better, bw, best_w)
+        best_h = xp.where(better[..., None], bh, best_h)
+        drawn += round_hypotheses
+        rounds += 1
+        done = converged()
 
-    for b in range(B):
-        rows, cols = np.nonzero(m[b])
-        pts = np.stack([cols, rows], 1).astype(np.float64)
-        n = len(pts)
-        if n < min_pixels:
-            continue
-        centre = pts.mean(0)
-        for k in range(K):
-            vec = vf[b, k][:, rows, cols].T
-            norm = np.linalg.norm(vec, axis=1)
-            usable = np.isfinite(norm) & (norm > 1e-6)
-            dirs = np.where(usable[:, None], vec / np.maximum(norm, 1e-6)[:, None], 0.0)
+    mean = ops.refine(best_h)
+    cov, wsum = ops.spread(h, w, topk)
+    valid = enough & (best_w >= 2) & (wsum > 0) & xp.isfinite(mean).all(-1) & xp.isfinite(cov).all(-1).all(-1)
+    mean = xp.where(valid[..., None], mean + ops.centre, 0.0)
+    cov = xp.where(valid[..., None, None], cov, 0.0)
+    ratio = xp.where(valid, inlier_ratio(), 0.0)
+    return ops.result(mean, cov, ratio, valid)
 
-            def draw():
-                i, j = rng.integers(0, n, size=2)
-                if i == j or not (usable[i] and usable[j]):
-                    return None
-                return line_intersection(pts[i], dirs[i], pts[j], dirs[j])
 
-            hyps, weights = [], []
-            for _ in range(n_hypotheses):
-                h = draw()
-                hyps.append(np.zeros(2) if h is None else h)
-                weights.append(0 if h is None else int(supporters(h, pts, dirs).sum()))
-            hyps, weights = np.array(hyps), np.array(weights, np.float64)
-            best = int(np.argmax(weights))
-            best_h, best_w = hyps[best], weights[best]
-            drawn, rounds = n_hypotheses, math.ceil(n_hypotheses / round_hypotheses)
-            while rounds < max_rounds and 1 - (1 - min(best_w / n, 1.0) ** 2) ** drawn < confidence:
-                for _ in range(round_hypotheses):
-                    h = draw()
-                    if h is not None:
-                        c = int(supporters(h, pts, dirs).sum())
-                        if c > best_w:
-                            best_h, best_w = h, c
-                drawn += round_hypotheses
-                rounds += 1
-            if best_w < 2 or weights.sum() <= 0:
-                continue
-            x = np.array(best_h, np.float64)
-            for it in range(1 + GN_ITERS):
-                sel = supporters(x, pts, dirs)
-                A, g = np.zeros((2, 2)), np.zeros(2)
-                for p, d in zip(pts[sel], dirs[sel]):
-                    nv = np.array([-d[1], d[0]])  # line normal: n . (x - p) = 0 on the vote's line
-                    r = x - p
-                    dist2 = max(float(r @ r), 1.0)
-                    if it == 0:  # nearest point to the lines, weighted by 1 / distance^2
-                        A += np.outer(nv, nv) / dist2
-                        g += nv * (nv @ p) / dist2
-                    else:  # Gauss-Newton on sin(angle) = n . r / |r|
-                        res = (nv @ r) / np.sqrt(dist2)
-                        J = nv / np.sqrt(dist2) - (nv @ r) / dist2**1.5 * r
-                        A += np.outer(J, J)
-                        g += J * res
-                if np.trace(A) > 0 and np.linalg.det(A) > 1e-9 * np.trace(A) ** 2:
-                    x = np.linalg.solve(A, g) if it == 0 else x - np.linalg.solve(A, g)
-            if topk is not None and topk < len(weights):
-                top = np.argsort(-weights, kind="stable")[:topk]
-                hyps, weights = hyps[top], weights[top]
-            mu = (weights[:, None] * hyps).sum(0) / weights.sum()
-            cov[b, k] = sum(w * np.outer(h - mu, h - mu) for w, h in zip(weights, hyps)) / weights.sum()
-            mean[b, k] = x
-            ratio[b, k] = best_w / n
-            valid[b, k] = True
-    return VotingResult(
-        torch.from_numpy(mean).float(),
-        torch.from_numpy(cov).float(),
-        torch.from_numpy(ratio).float(),
-        torch.from_numpy(valid),
-    )
+class _TorchOps:
+    """``_VotingOps`` by the PyTorch stages, on ``vector_field``'s device: queries (B, K), points (B, K, N, 2)."""
+
+    xp = torch
+
+    def __init__(self, mask, vector_field, generator, max_pixels: int, inlier_cos: float, most_hypotheses: int):
+        B, K = vector_field.shape[:2]
+        self.generator = generator
+        self.pixels = sample_pixels(mask, vector_field, max_pixels, generator)
+        self.planes = cone_planes(self.pixels, inlier_cos)
+        self.chunk = chunk_size(self.pixels, most_hypotheses)
+        self.count = self.pixels.count[:, None].expand(B, K)
+        self.centre = self.pixels.centre.double()[:, None]
+
+    def hypotheses(self, n):
+        h, ok = draw_hypotheses(self.pixels, n, self.generator)
+        return h, count_with_planes(self.planes, h, self.chunk).long() * ok
+
+    def most_supported(self, points, weights):
+        w, i = weights.max(dim=2)
+        return w, torch.gather(points, 2, i[..., None, None].expand(*i.shape, 1, 2))[:, :, 0]
+
+    def refine(self, points):
+        return refine_with_planes(self.pixels, self.planes, points.double(), GN_ITERS)
+
+    def spread(self, points, weights, topk):
+        _, cov, wsum = hypothesis_distribution(points, weights, topk)
+        return cov, wsum
+
+    def result(self, mean, cov, ratio, valid):
+        return VotingResult(mean.float(), cov.float(), ratio, valid)
+
+
+class _KernelOps:
+    """``_VotingOps`` by the extension's CPU kernels, in numpy: queries (B*K,), points (B*K, 2, N) (the
+    kernels' layout). The random numbers are drawn from ``generator`` as by ``_TorchOps``, in the same
+    order, so the same seed gives the same pixels and hypotheses."""
+
+    xp = np
+
+    def __init__(self, mask, vector_field, generator, max_pixels: int, inlier_cos: float):
+        B, K = vector_field.shape[:2]
+        self.kern = kernels.extension()
+        self.threads = kernels.threads()
+        self.generator, self.device, self.shape = generator, vector_field.device, (B, K)
+        pixels = sample_pixels(mask, vector_field, max_pixels, generator, "cpp")
+        self.arrays = kernels.pixel_arrays(pixels)  # uv, direction, usable, count
+        self.planes = cone_planes(pixels, inlier_cos, "cpp").numpy()
+        self.rows = np.arange(B * K)
+        self.count = np.repeat(self.arrays[3], K)
+        self.centre = np.repeat(pixels.centre.double().numpy(), K, axis=0)
+
+    def hypotheses(self, n):
+        B, K = self.shape
+        r = torch.rand((B, K, n, 2), generator=self.generator, device=self.device).reshape(B * K, n, 2).numpy()
+        h, ok = self.kern.draw_hypotheses(*self.arrays, r, PARALLEL_SIN, FAR_PX)
+        return h, self.kern.count_inliers(self.planes, h, self.threads) * ok
+
+    def most_supported(self, points, weights):
+        i = weights.argmax(1)
+        return weights[self.rows, i], points[self.rows, :, i]
+
+    def refine(self, points):
+        uv, direction = self.arrays[:2]
+        return self.kern.refine_keypoints(uv, direction, self.planes, points.astype(np.float64), GN_ITERS,
+                                          self.threads)
+
+    def spread(self, points, weights, topk):
+        _, cov, wsum = self.kern.hypothesis_distribution(points, weights, -1 if topk is None else int(topk))
+        return cov, wsum
+
+    def result(self, mean, cov, ratio, valid):
+        B, K = self.shape
+        return VotingResult(torch.from_numpy(mean.astype(np.float32)).reshape(B, K, 2),
+                            torch.from_numpy(cov.astype(np.float32)).reshape(B, K, 2, 2),
+                            torch.from_numpy(ratio.astype(np.float32)).reshape(B, K),
+                            torch.from_numpy(valid).reshape(B, K))

@@ -7,17 +7,19 @@ They work in the centred coordinates of ``VotePixels`` (pixel minus the object's
 where noted, on whatever device the inputs are on. The inlier test needs no square root: each pixel's
 inlier cone is the intersection of two half-planes (``cone_planes``), so the tests of a chunk of
 hypotheses against all pixels are one small matrix product per keypoint and a sign-bit AND
-(``count_with_planes``).
+(``count_with_planes``). With ``backend="cpp"`` a stage runs in the extension's kernels
+(:mod:`mvpvnet.voting.kernels`) on the same random numbers.
 """
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import torch
 
+from . import kernels
+from .pixels import VotePixels
+
 __all__ = [
-    "VotePixels",
     "sample_pixels",
     "draw_hypotheses",
     "cone_planes",
@@ -39,34 +41,15 @@ __all__ = [
 PARALLEL_SIN = 1e-3
 # Hypotheses farther than this from the object pixels (px) are treated as points at infinity.
 FAR_PX = 1e5
+# Gauss-Newton steps of the refinement after its linear step
 GN_ITERS = 3
-# "torch": plain PyTorch on any device; "cpp": the CPU kernels of the extension (cpp/voting.h), with the
-# random numbers still drawn by PyTorch, so the same seed keeps the same pixels and hypotheses. The
+# "torch": plain PyTorch on any device; "cpp": the CPU kernels of the extension (cpp/voting/voting.h), with
+# the random numbers still drawn by PyTorch, so the same seed keeps the same pixels and hypotheses. The
 # kernels evaluate the same float32 half-plane test; a pixel within rounding of a cone's edge may count
 # either way, and the refinement and distribution sum in float64 instead of float32.
 BACKENDS = ("torch", "cpp")
 # pixel-hypothesis pairs per chunk and CPU thread of the inlier counting (2 floats each: 1 MiB)
 _CHUNK_PAIRS = 1 << 17
-
-
-class VotePixels(NamedTuple):
-    """The object pixels of B images with their votes for K keypoints (``sample_pixels``).
-
-    uv: (B, P, 2) pixel centres (u, v) minus ``centre`` (all stages work in these centred coordinates).
-    direction: (B, K, P, 2) unit vote directions, zero where ``usable`` is False.
-    usable: (B, K, P) bool: an object pixel with a finite, non-zero vote.
-    count: (B,) object pixels kept; they are the first ``count`` of the P entries (the rest is padding).
-    centre: (B, 2) px, the mean of the kept object pixels.
-
-    ``uv`` and ``direction`` are stored component-major (their last dimension has the largest stride):
-    ``uv[..., 0]`` and ``direction[..., 0]`` are contiguous, which the stages rely on for speed.
-    """
-
-    uv: torch.Tensor
-    direction: torch.Tensor
-    usable: torch.Tensor
-    count: torch.Tensor
-    centre: torch.Tensor
 
 
 def sample_pixels(
@@ -87,24 +70,15 @@ def sample_pixels(
     B, K, _, H, W = vector_field.shape
     dev = vector_field.device
     flat = mask.to(device=dev, dtype=torch.bool).reshape(B, H * W)
+    cpp = check_backend(backend, dev) == "cpp"
+    n_fg = kernels.count_object_pixels(flat) if cpp else flat.sum(dim=1)
+    P = max(min(int(n_fg.max()), int(max_pixels)), 1)
     # one random key per object pixel (in raster order, image after image); each image keeps the P
     # object pixels with the smallest keys (ties: the earlier pixel), listed in raster order (reading
     # the field in raster order is what keeps the gathering cheap on large images)
-    if check_backend(backend, dev) == "cpp":
-        kern = _kernels()
-        m = flat.contiguous().view(torch.uint8).numpy()
-        n_obj = kern.count_object_pixels(m)
-        P = max(min(int(n_obj.max()), int(max_pixels)), 1)
-        keys = torch.rand(int(n_obj.sum()), generator=generator, device=dev)
-        field = vector_field.detach()
-        field = field if field.dtype == torch.float32 else field.float()
-        uv, centre, direction, usable, count = kern.sample_pixels(m, keys.numpy(), P, field.numpy())
-        uv, direction = torch.from_numpy(uv), torch.from_numpy(direction)
-        return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), torch.from_numpy(usable).view(torch.bool),
-                          torch.from_numpy(count), torch.from_numpy(centre))
-    n_fg = flat.sum(dim=1)
-    P = max(int(min(int(n_fg.max()), int(max_pixels))), 1)
     keys = torch.rand(int(n_fg.sum()), generator=generator, device=dev)
+    if cpp:
+        return VotePixels(*kernels.sample_pixels(flat, keys, P, vector_field))
     obj = flat.nonzero()  # (M, 2): image, pixel
     order = torch.argsort(obj[:, 0].double() + keys.double(), stable=True)  # by image, then key
     start = torch.cumsum(n_fg, 0) - n_fg
@@ -139,8 +113,7 @@ def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | Non
     dev = pixels.uv.device
     r = torch.rand((B, K, n, 2), generator=generator, device=dev)
     if check_backend(backend, dev) == "cpp":
-        pts, ok = _kernels().draw_hypotheses(*_pixel_arrays(pixels), r.reshape(B * K, n, 2).numpy(), PARALLEL_SIN, FAR_PX)
-        return torch.from_numpy(pts).reshape(B, K, 2, n).transpose(2, 3), torch.from_numpy(ok).view(torch.bool).reshape(B, K, n)
+        return kernels.draw_hypotheses(pixels, r, PARALLEL_SIN, FAR_PX)
     c = pixels.count.clamp_min(1).float()[:, None, None, None]
     ij = torch.minimum((r * c).long(), (c - 1).long()).transpose(2, 3).reshape(B, K, 1, 2 * n)  # i's, then j's
     uv = pixels.uv.transpose(1, 2)[:, None].expand(B, K, 2, P)
@@ -171,7 +144,7 @@ def cone_planes(pixels: VotePixels, inlier_cos: float, backend: str = "torch") -
     c = float(inlier_cos)
     t = math.sqrt(max(1.0 - c * c, 0.0)) / c
     if check_backend(backend, pixels.uv.device) == "cpp":
-        return torch.from_numpy(_kernels().cone_planes(*_pixel_arrays(pixels), t))
+        return kernels.cone_planes(pixels, t)
     v = pixels.direction.transpose(2, 3)  # (B,K,2,P)
     tv = t * v
     w = torch.stack([-v[:, :, 1], v[:, :, 0]], 2)
@@ -183,6 +156,7 @@ def cone_planes(pixels: VotePixels, inlier_cos: float, backend: str = "torch") -
 
 
 def chunk_size(pixels: VotePixels, n: int) -> int:
+    """Hypotheses per chunk of ``count_with_planes`` for ``n`` hypotheses against ``pixels`` (at most n)."""
     B, K, P, _ = pixels.direction.shape
     # CPU: keep each thread's share of a chunk's (hypotheses x 2P) floats in its cache; other devices: large chunks
     cpu = pixels.uv.device.type == "cpu"
@@ -197,35 +171,6 @@ def check_backend(backend, device) -> str:
     if backend == "cpp" and torch.device(device).type != "cpu":
         raise ValueError(f"backend: 'cpp' runs on CPU tensors, got tensors on {device}; use backend='torch'")
     return backend
-
-
-def _kernels():
-    from .. import _mvpnp
-    return _mvpnp.voting
-
-
-def _pixel_arrays(pixels: VotePixels):
-    """(uv (B, 2, P), direction (B, K, 2, P), usable (B, K, P) uint8, count (B,) int64) numpy views for the kernels."""
-    uv = pixels.uv.transpose(1, 2).float().contiguous()
-    d = pixels.direction.transpose(2, 3).float().contiguous()
-    return uv.numpy(), d.numpy(), pixels.usable.contiguous().view(torch.uint8).numpy(), pixels.count.long().numpy()
-
-
-def count_with_planes_cpp(planes: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """``count_with_planes`` by the extension's kernel (CPU tensors): (B, K, N) int32."""
-    B, K, N, _ = points.shape
-    pts = points.transpose(2, 3).float().contiguous().reshape(B * K, 2, N)
-    counts = _kernels().count_inliers(planes.contiguous().numpy(), pts.numpy(), max(torch.get_num_threads(), 1))
-    return torch.from_numpy(counts).reshape(B, K, N)
-
-
-def refine_with_planes_cpp(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:
-    """``refine_with_planes`` by the extension's kernel (CPU tensors, sums in float64): (B, K, 2) float64."""
-    B, K = x.shape[:2]
-    uv, d = _pixel_arrays(pixels)[:2]
-    out = _kernels().refine_keypoints(uv, d, planes.contiguous().numpy(), x.double().reshape(B * K, 2).numpy(),
-                                      int(iterations), max(torch.get_num_threads(), 1))
-    return torch.from_numpy(out).reshape(B, K, 2)
 
 
 def _homogeneous(points: torch.Tensor) -> torch.Tensor:
@@ -273,7 +218,7 @@ def count_inliers(
     N = points.shape[2]
     planes = cone_planes(pixels, inlier_cos)
     if check_backend(backend, points.device) == "cpp":
-        counts = count_with_planes_cpp(planes, points).long()
+        counts = kernels.count_with_planes(planes, points).long()
     else:
         counts = count_with_planes(planes, points, chunk_size(pixels, N)).long()
     return counts if ok is None else counts * ok
@@ -319,11 +264,12 @@ def refine_keypoints(
     """
     planes = cone_planes(pixels, inlier_cos)
     if check_backend(backend, points.device) == "cpp":
-        return refine_with_planes_cpp(pixels, planes, points, int(iterations)).to(points.dtype)
+        return kernels.refine_with_planes(pixels, planes, points, int(iterations)).to(points.dtype)
     return refine_with_planes(pixels, planes, points, int(iterations)).to(points.dtype)
 
 
 def refine_with_planes(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor, iterations: int) -> torch.Tensor:
+    """``refine_keypoints`` from x (B, K, 2) with the inlier cones' ``planes`` given: (B, K, 2) float64."""
     # per-pixel terms and their sums in float32 (Gauss-Newton corrects their rounding), x and solves in float64
     x = x.double()
     v = pixels.direction.transpose(2, 3)  # (B,K,2,P) unit votes
@@ -354,7 +300,8 @@ def hypothesis_distribution(points: torch.Tensor, weights: torch.Tensor, topk: i
     """Eq. 2.3 weighted mean and Eq. 2.4 covariance of weighted hypotheses.
 
     points: (B, K, N, 2); weights: (B, K, N) (e.g. ``count_inliers``); ``topk``: use only the ``topk``
-    largest weights (None: all; ties keep the lower index). Returns (mean (B, K, 2), cov (B, K, 2, 2), weight sum (B, K)), float64.
+    largest weights (None: all; ties keep the lower index). Returns (mean (B, K, 2), cov (B, K, 2, 2),
+    weight sum (B, K)), float64.
     """
     hc = points.transpose(2, 3)  # (B,K,2,N)
     if topk is not None and int(topk) < weights.shape[2]:
