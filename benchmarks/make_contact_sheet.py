@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from mvpvnet.data.synth import OBJECT_NAMES, render_stereo_frame
+from mvpvnet.data.synth import render_stereo_frame
+from mvpvnet.data.tod_objects import OBJECT_NAMES
 
 
 def crop(img, mask, size):

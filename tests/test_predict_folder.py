@@ -10,7 +10,8 @@ import torch
 from mvpvnet.cli.predict import main
 from mvpvnet.io.bop import read_bop_results
 from mvpvnet.nets.pvnet import PVNet
-from mvpvnet.predict.folder import folder_source, predict_folder
+from mvpvnet.predict.folder import predict_folder
+from mvpvnet.predict.sources import folder_source
 
 H, W = 48, 64
 K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])

@@ -18,7 +18,8 @@ from mvpvnet.geometry import project
 from mvpvnet.keypoints import fps_keypoints
 from mvpvnet.nets.losses import vector_field_target
 from mvpvnet.nets.pvnet import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput
-from mvpvnet.predict.folder import Frame, FrameSource, predict_folder
+from mvpvnet.predict.folder import predict_folder
+from mvpvnet.predict.sources import Frame, FrameSource
 from mvpvnet.io.calibration import CalibrationError
 from mvpvnet.predict.rig import StereoRig
 

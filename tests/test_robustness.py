@@ -266,8 +266,8 @@ def test_synth_write_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
 
 
 def test_resumed_train_log_has_no_duplicate_steps(tmp_path):
-    from mvpvnet.train.trainer import _Logger
-    log = _Logger(tmp_path, enabled=True, tensorboard=False, append=False)
+    from mvpvnet.train.logs import TrainLogger
+    log = TrainLogger(tmp_path, enabled=True, tensorboard=False, append=False)
     for step in range(1, 8):
         log.step(step, 1, 1.0, 0.5, 0.5, 1e-3)
     log.close()

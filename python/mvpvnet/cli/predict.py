@@ -68,7 +68,8 @@ def main(argv=None) -> int:
 
 def _main(args) -> int:
     import torch
-    from ..predict.folder import open_source, predict_folder
+    from ..predict.folder import predict_folder
+    from ..predict.sources import open_source
     from ..devices import check_device
     if args.device:
         check_device(args.device, "--device")

@@ -7,7 +7,8 @@ import sys
 
 import warnings
 
-from ..data.synth import MATERIALS, OBJECT_NAMES, RIGS, SYMMETRIES, TEXTURE_NAMES, generate
+from ..data.synth import MATERIALS, RIGS, SYMMETRIES, TEXTURE_NAMES, generate
+from ..data.tod_objects import OBJECT_NAMES
 from ._errors import run
 
 

@@ -7,11 +7,9 @@ renders one frame in memory. ``generate(..., model="my_object.stl")`` renders a 
 """
 from .generate import (RIGS, TOD_CAMERA, ExtraView, GenerateReport, StereoFrame, frame_files, generate, render_stereo_frame,
                        rig_camera, rig_transforms)
-from .objects import (KEYPOINTS_M, MATERIALS, OBJECT_NAMES, REAL_DIAMETER_M, SYMMETRIC, SYMMETRIES, ObjectSource, SynthObject,
-                      load_object, make_object, surface_points)
+from .objects import MATERIALS, SYMMETRIES, ObjectSource, SynthObject, load_object, make_object, surface_points
 from .scenes import TEXTURE_NAMES
 
 __all__ = ["generate", "GenerateReport", "render_stereo_frame", "StereoFrame", "frame_files", "rig_camera",
-           "TOD_CAMERA", "make_object", "SynthObject", "surface_points", "OBJECT_NAMES", "KEYPOINTS_M",
-           "REAL_DIAMETER_M", "SYMMETRIC", "TEXTURE_NAMES", "ObjectSource", "load_object", "SYMMETRIES", "MATERIALS",
+           "TOD_CAMERA", "make_object", "SynthObject", "surface_points", "TEXTURE_NAMES", "ObjectSource", "load_object", "SYMMETRIES", "MATERIALS",
            "RIGS", "rig_transforms", "ExtraView"]

@@ -28,7 +28,8 @@ from tqdm import tqdm
 from ...geometry import stereo_right_transform, transform
 from ..tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params, format_key_targets
 from .io import atomic_write_bytes, encode_exr_depth, encode_png
-from .objects import OBJECT_NAMES, ObjectSource, load_object, object_for, sidecar_json, tod_obj_text
+from ..tod_objects import OBJECT_NAMES
+from .objects import ObjectSource, load_object, object_for, sidecar_json, tod_obj_text
 from .camera import add_sensor_noise
 from .render import GlassScene, render_view
 from .scenes import NUM_TEXTURES, camera_for_frame, rng_for, sequence_params, texture_pyramid

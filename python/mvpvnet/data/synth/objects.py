@@ -17,7 +17,7 @@ import trimesh
 from ..tod_objects import KEYPOINTS_M, OBJECT_NAMES, REAL_DIAMETER_M, SYMMETRIC
 from .tod_shapes import build_heart, build_tree, build_vessel
 
-__all__ = ["OBJECT_NAMES", "KEYPOINTS_M", "REAL_DIAMETER_M", "SYMMETRIC", "SynthObject", "make_object",
+__all__ = ["SynthObject", "make_object",
            "tod_obj_text", "write_tod_obj", "ObjectSource", "load_object", "object_for", "SYMMETRIES", "MATERIALS",
            "UNITS", "OBJ_SAMPLES"]
 
