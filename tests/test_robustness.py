@@ -271,7 +271,7 @@ def test_resumed_train_log_has_no_duplicate_steps(tmp_path):
     for step in range(1, 8):
         log.step(step, 1, 1.0, 0.5, 0.5, 1e-3)
     log.close()
-    log = _Logger(tmp_path, enabled=True, tensorboard=False, append=True, resume_step=4)  # last.pt at step 4
+    log = TrainLogger(tmp_path, enabled=True, tensorboard=False, append=True, resume_step=4)  # last.pt at step 4
     for step in range(5, 9):
         log.step(step, 1, 1.0, 0.5, 0.5, 1e-3)
     log.close()

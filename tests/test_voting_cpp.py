@@ -95,7 +95,8 @@ def test_hypothesis_distribution_agrees_with_the_stage(inputs):
     pts = h.transpose(2, 3).contiguous().reshape(15, 2, 300).numpy()
     for topk in (None, 64, 300):
         mu, cov, ws = vs.hypothesis_distribution(h, w, topk)
-        m2, c2, w2 = voting.hypothesis_distribution(pts, w.reshape(15, 300).int().numpy(), -1 if topk is None else topk)
+        m2, c2, w2 = voting.hypothesis_distribution(pts, w.reshape(15, 300).int().numpy(),
+                                                topk=-1 if topk is None else topk)
         assert torch.allclose(mu.reshape(15, 2), torch.from_numpy(m2), rtol=1e-12, atol=1e-9)
         assert torch.allclose(cov.reshape(15, 2, 2), torch.from_numpy(c2), rtol=1e-10, atol=1e-9)
         assert torch.equal(ws.reshape(15), torch.from_numpy(w2))

@@ -178,17 +178,17 @@ void BindVoting(py::module_& m) {
   m.def("gather_votes", &GatherVotes, "idx"_a, "count"_a, "vector_field"_a,
         "(uv (B, 2, P), centre (B, 2), direction (B, K, 2, P), usable (B, K, P)) of pixels idx (B, P) int64.");
   m.def("count_object_pixels", &CountObjectPixels, "mask"_a, "(B,) int64 nonzero entries of each row of mask (B, M) uint8.");
-  m.def("sample_pixels", &SamplePixels, "mask"_a, "keys"_a, "max_pixels"_a, "vector_field"_a,
+  m.def("sample_pixels", &SamplePixels, "mask"_a, "keys"_a, py::kw_only(), "max_pixels"_a, "vector_field"_a,
         "(uv, centre, direction, usable, count) of the kept pixels: mask (B, H*W) uint8, one key per object pixel.");
-  m.def("hypothesis_distribution", &HypothesisDistribution, "points"_a, "weights"_a, "topk"_a,
+  m.def("hypothesis_distribution", &HypothesisDistribution, "points"_a, "weights"_a, py::kw_only(), "topk"_a,
         "(mean (Q, 2), cov (Q, 2, 2), weight_sum (Q,)) float64 of the topk best hypotheses (topk <= 0: all).");
-  m.def("cone_planes", &ConePlanes, "uv"_a, "direction"_a, "usable"_a, "count"_a, "tan_half"_a,
+  m.def("cone_planes", &ConePlanes, "uv"_a, "direction"_a, "usable"_a, "count"_a, py::kw_only(), "tan_half"_a,
         "(B * K, 3, 2P) float32 half-planes of the inlier cones.");
   m.def("draw_hypotheses", &DrawHypotheses, "uv"_a, "direction"_a, "usable"_a, "count"_a, "r"_a,
-        "parallel_sin"_a, "far_px"_a, "(points (Q, 2, N) float32, ok (Q, N) uint8) from uniform numbers r (Q, N, 2).");
-  m.def("count_inliers", &CountInliers, "planes"_a, "points"_a, "threads"_a = 1,
+        py::kw_only(), "parallel_sin"_a, "far_px"_a, "(points (Q, 2, N) float32, ok (Q, N) uint8) from uniform numbers r (Q, N, 2).");
+  m.def("count_inliers", &CountInliers, "planes"_a, "points"_a, py::kw_only(), "threads"_a = 1,
         "(Q, N) int32 inlier counts of points (Q, 2, N) against cone planes (Q, 3, 2P).");
-  m.def("refine_keypoints", &RefineKeypoints, "uv"_a, "direction"_a, "planes"_a, "x"_a, "iterations"_a,
+  m.def("refine_keypoints", &RefineKeypoints, "uv"_a, "direction"_a, "planes"_a, "x"_a, py::kw_only(), "iterations"_a,
         "threads"_a = 1, "Refined (Q, 2) float64 points: uv (B, 2, P), direction (B, K, 2, P), planes (Q, 3, 2P).");
 }
 

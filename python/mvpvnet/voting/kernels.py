@@ -59,7 +59,8 @@ def sample_pixels(mask: torch.Tensor, keys: torch.Tensor, n_keep: int, vector_fi
     bool, vector_field (B, K, 2, H, W) read through its strides (float32; other dtypes are converted)."""
     field = vector_field.detach()
     field = field if field.dtype == torch.float32 else field.float()
-    uv, centre, direction, usable, count = extension().sample_pixels(_bytes(mask), keys.numpy(), n_keep, field.numpy())
+    uv, centre, direction, usable, count = extension().sample_pixels(_bytes(mask), keys.numpy(), max_pixels=n_keep,
+                                                                 vector_field=field.numpy())
     uv, direction = torch.from_numpy(uv), torch.from_numpy(direction)
     return (uv.transpose(1, 2), direction.transpose(2, 3), torch.from_numpy(usable).view(torch.bool),
             torch.from_numpy(count), torch.from_numpy(centre))
@@ -68,21 +69,22 @@ def sample_pixels(mask: torch.Tensor, keys: torch.Tensor, n_keep: int, vector_fi
 def draw_hypotheses(pixels: VotePixels, r: torch.Tensor, parallel_sin: float, far_px: float):
     """``stages.draw_hypotheses`` from its random numbers r (B, K, n, 2): (points (B, K, n, 2), ok (B, K, n) bool)."""
     B, K, n, _ = r.shape
-    pts, ok = extension().draw_hypotheses(*pixel_arrays(pixels), r.reshape(B * K, n, 2).numpy(), parallel_sin, far_px)
+    pts, ok = extension().draw_hypotheses(*pixel_arrays(pixels), r.reshape(B * K, n, 2).numpy(),
+                                       parallel_sin=parallel_sin, far_px=far_px)
     points = torch.from_numpy(pts).reshape(B, K, 2, n).transpose(2, 3)
     return points, torch.from_numpy(ok).view(torch.bool).reshape(B, K, n)
 
 
 def cone_planes(pixels: VotePixels, tan_half: float) -> torch.Tensor:
     """``stages.cone_planes`` for the cone of half-angle arctan(``tan_half``): (B*K, 3, 2P) float32."""
-    return torch.from_numpy(extension().cone_planes(*pixel_arrays(pixels), tan_half))
+    return torch.from_numpy(extension().cone_planes(*pixel_arrays(pixels), tan_half=tan_half))
 
 
 def count_with_planes(planes: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """``stages.count_with_planes``: (B, K, N) int32 inlier counts of points (B, K, N, 2)."""
     B, K, N, _ = points.shape
     pts = points.transpose(2, 3).float().contiguous().reshape(B * K, 2, N)
-    counts = extension().count_inliers(planes.contiguous().numpy(), pts.numpy(), threads())
+    counts = extension().count_inliers(planes.contiguous().numpy(), pts.numpy(), threads=threads())
     return torch.from_numpy(counts).reshape(B, K, N)
 
 
@@ -91,5 +93,5 @@ def refine_with_planes(pixels: VotePixels, planes: torch.Tensor, x: torch.Tensor
     B, K = x.shape[:2]
     uv, d = pixel_arrays(pixels)[:2]
     out = extension().refine_keypoints(uv, d, planes.contiguous().numpy(), x.double().reshape(B * K, 2).numpy(),
-                                       int(iterations), threads())
+                                       iterations=int(iterations), threads=threads())
     return torch.from_numpy(out).reshape(B, K, 2)

@@ -294,8 +294,8 @@ class _KernelOps:
     def hypotheses(self, n):
         B, K = self.shape
         r = torch.rand((B, K, n, 2), generator=self.generator, device=self.device).reshape(B * K, n, 2).numpy()
-        h, ok = self.kern.draw_hypotheses(*self.arrays, r, PARALLEL_SIN, FAR_PX)
-        return h, self.kern.count_inliers(self.planes, h, self.threads) * ok
+        h, ok = self.kern.draw_hypotheses(*self.arrays, r, parallel_sin=PARALLEL_SIN, far_px=FAR_PX)
+        return h, self.kern.count_inliers(self.planes, h, threads=self.threads) * ok
 
     def most_supported(self, points, weights):
         i = weights.argmax(1)
@@ -303,11 +303,11 @@ class _KernelOps:
 
     def refine(self, points):
         uv, direction = self.arrays[:2]
-        return self.kern.refine_keypoints(uv, direction, self.planes, points.astype(np.float64), GN_ITERS,
-                                          self.threads)
+        return self.kern.refine_keypoints(uv, direction, self.planes, points.astype(np.float64),
+                                          iterations=GN_ITERS, threads=self.threads)
 
     def spread(self, points, weights, topk):
-        _, cov, wsum = self.kern.hypothesis_distribution(points, weights, -1 if topk is None else int(topk))
+        _, cov, wsum = self.kern.hypothesis_distribution(points, weights, topk=-1 if topk is None else int(topk))
         return cov, wsum
 
     def result(self, mean, cov, ratio, valid):
