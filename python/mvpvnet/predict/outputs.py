@@ -37,7 +37,7 @@ def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
 
     Keys: index, name, files, valid, reason (None when valid), R (3x3), t (m) in the left camera
     (raw when calibrated), R_rectified / t_rectified, keypoints_px (V,K,2) and keypoint_cov_px2
-    (V,K,2,2) in the rectified images' pixels, keypoint_valid (V,K), view_scores (V), views_used (V),
+    (V,K,2,2) in the rectified images' pixels, keypoint_valid (V,K), view_scores (V), views_used (V), view_errors (V: why a view was left out),
     rms_px (the solver's reprojection RMS), pose_cov / pose_cov_rectified (6x6, the pose covariance of
     ``PosePrediction.pose_cov``: rotation error in rad, then translation in m, in the frame of R, t / of
     R_rectified, t_rectified; None where the solver gives none), timings_ms (read, rectify, network,
@@ -65,6 +65,7 @@ def frame_record(frame: Frame, p, geom: InputGeometry, extra_ms: dict) -> dict:
         "keypoint_valid": np.asarray(p.keypoint_valid, bool).tolist(),
         "view_scores": np.asarray(p.view_scores, np.float64).tolist(),
         "views_used": np.asarray(p.views_used, bool).tolist(),
+        "view_errors": list(getattr(p, "view_errors", None) or [None] * len(p.views_used)),
         "rms_px": np.asarray(p.pnp.rms_px, np.float64).tolist() if getattr(p.pnp, "rms_px", None) is not None
         else None,
         "pose_cov": None if cov_raw is None else cov_raw.tolist(),

@@ -23,7 +23,8 @@ from ..nets.pvnet import PVNet
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
 from .checks import PRIORS, as_image_batch, check_keypoints_3d, check_priors, check_rig
-from .validity import CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule, evidence_error
+from .validity import (CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule, evidence_error,
+                       view_support_error, whitened_residuals)
 from ..voting.ransac import ransac_voting
 
 __all__ = ["PosePrediction", "Predictor", "MODES"]
@@ -54,6 +55,8 @@ class PosePrediction:
     error: why ``valid`` is False, else None.
     pose_cov: (6, 6) the solver's pose covariance ``PnPResult.cov`` (rotation error in rad on the left in the
         left camera frame, then translation in m; NaN where the solver gives none), None when it did not run.
+    view_errors: (V,) why each view the pose does not use was left out (its mask, its voting support, its
+        disagreement with the other views, or the solver's variance test), None for the views it uses.
     """
 
     R: np.ndarray
@@ -69,6 +72,23 @@ class PosePrediction:
     timings_ms: dict = field(default_factory=dict)
     error: str | None = None
     pose_cov: np.ndarray | None = None
+    view_errors: list = field(default_factory=list)
+
+
+def _view_subsets(views: list, scores: np.ndarray, exhaustive_up_to: int = 4):
+    """The sets of views to solve from, in order of preference: more views first, then the lower summed view
+    score (the less variance). Every subset for up to ``exhaustive_up_to`` views; beyond, the views dropped
+    one at a time from the worst score down, then each view alone."""
+    from itertools import combinations
+    n = len(views)
+    if n <= exhaustive_up_to:
+        for size in range(n, 0, -1):
+            yield from (list(c) for c in sorted(combinations(views, size), key=lambda c: float(sum(scores[list(c)]))))
+        return
+    order = sorted(views, key=lambda v: float(scores[v]))
+    for size in range(n, 1, -1):
+        yield order[:size]
+    yield from ([v] for v in order)
 
 
 def _view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -120,6 +140,14 @@ class Predictor:
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
+
+    View rejection: a view whose own evidence fails (its mask or voting support, the tests of the validity
+    rule that need no pose) is dropped before the solve; the others are solved jointly, and when the
+    evidence does not support that pose, the pose is solved again from fewer views -- every subset of up
+    to four views, more views first, then the lower summed view score -- down to one view. The first
+    supported pose is returned, with ``views_used`` and ``view_errors`` saying which views were left out
+    and why; a frame fails only when no set of views gives a supported pose (the solve of them all is
+    then kept for inspection). Within one solve, the solver's own variance test may reject a view too.
 
     Validity: a prediction is ``valid`` only when the solve converged to a finite pose and the evidence
     of every used view supports it (:func:`mvpvnet.predict.validity.evidence_error`: mask size, voting
@@ -380,24 +408,67 @@ class Predictor:
         return results if batched else results[0]
 
     def _solve(self, mean, cov, kvalid, masks, ratios=None) -> PosePrediction:
+        """The pose of one frame from the views whose evidence supports it (see "View rejection")."""
+        V = self.views
+        names = self.view_names
+        scores = _view_scores(cov, kvalid)
+        usable = [v for v in range(V) if kvalid[v].sum() >= 4]
+        if not usable:
+            return PosePrediction(np.full((3, 3), np.nan), np.full(3, np.nan), False, keypoints_px=mean,
+                                  keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks, view_scores=scores,
+                                  views_used=np.zeros(V, bool), pnp=None, error="no view with 4 or more voted keypoints",
+                                  view_errors=[f"view {n}: fewer than 4 voted keypoints" for n in names])
+        view_errors = [None if v in usable else f"view {names[v]}: fewer than 4 voted keypoints" for v in range(V)]
+        for v in usable:
+            view_errors[v] = view_support_error(masks[v], kvalid[v], self.validity_rule,
+                                                None if ratios is None else ratios[v], names[v])
+        supported = [v for v in usable if view_errors[v] is None]
+        first = None
+        for views in _view_subsets(supported, scores):
+            pred = self._solve_views(views, mean, cov, kvalid, masks, ratios, scores)
+            if pred.valid:
+                break
+            first = first or pred
+        else:  # no subset of views gives a supported pose: the solve of them all, kept for inspection
+            pred = first if first is not None else self._solve_views(usable, mean, cov, kvalid, masks, ratios, scores)
+        pred.view_errors = self._left_out_reasons(pred, view_errors, mean, cov, kvalid)
+        return pred
+
+    def _left_out_reasons(self, pred, view_errors, mean, cov, kvalid) -> list:
+        """Why each view the pose does not use was left out (None for the views it uses)."""
+        names = self.view_names
+        out = list(view_errors)
+        for v in range(self.views):
+            if pred.views_used[v]:
+                out[v] = None
+            elif out[v] is None:
+                why = "the solver's variance test rejected it"
+                if pred.valid:
+                    try:
+                        d2 = whitened_residuals(pred.R, pred.t, self.keypoints_3d, self.K[v], self.T_cam_ref[v],
+                                                mean[v], cov[v], kvalid[v])
+                        why = (f"its keypoints do not fit the pose of the other views (mean whitened squared "
+                               f"residual {float(np.mean(d2)):.3g})")
+                    except np.linalg.LinAlgError:
+                        why = "a singular keypoint covariance"
+                out[v] = f"view {names[v]}: left out: {why}"
+        return out
+
+    def _solve_views(self, views, mean, cov, kvalid, masks, ratios, scores) -> PosePrediction:
+        """Solve the joint PnP over ``views`` (indices into the rig) and test the evidence of the views used."""
         from ..pnp.api import solve_multiview_pnp  # the compiled solver loads on first use
 
         V = self.views
-        scores = _view_scores(cov, kvalid)  # the fallback where the solver does not run
-        usable = [v for v in range(V) if kvalid[v].sum() >= 4]
         nan_R, nan_t = np.full((3, 3), np.nan), np.full(3, np.nan)
         common = dict(keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks, view_scores=scores)
-        if not usable:
-            return PosePrediction(nan_R, nan_t, False, views_used=np.zeros(V, bool), pnp=None,
-                                  error="no view with 4 or more voted keypoints", **common)
         try:
             res = solve_multiview_pnp(
                 self.keypoints_3d,
-                [mean[v] for v in usable],
-                [self.K[v] for v in usable],
-                [self.T_cam_ref[v] for v in usable],
-                [cov[v] for v in usable],
-                valid=[kvalid[v] for v in usable],
+                [mean[v] for v in views],
+                [self.K[v] for v in views],
+                [self.T_cam_ref[v] for v in views],
+                [cov[v] for v in views],
+                valid=[kvalid[v] for v in views],
                 **self.pnp_kwargs,
             )
         except ValueError as e:  # degenerate keypoints; the solver validates before Ceres runs
@@ -406,10 +477,10 @@ class Predictor:
         solver_scores = getattr(res, "view_scores", None)
         if solver_scores is not None and not np.all(np.isnan(np.asarray(solver_scores, float))):
             scores = scores.copy()
-            scores[usable] = np.asarray(solver_scores, np.float64)
+            scores[views] = np.asarray(solver_scores, np.float64)
             common["view_scores"] = scores
         used = np.zeros(V, bool)
-        used[usable] = np.asarray(res.views_used, bool)
+        used[views] = np.asarray(res.views_used, bool)
         R, t = np.asarray(res.R, np.float64), np.asarray(res.t, np.float64).reshape(3)
         finite = bool(np.all(np.isfinite(R)) and np.all(np.isfinite(t)))
         ok = finite and bool(res.converged)

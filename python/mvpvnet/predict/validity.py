@@ -15,8 +15,8 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["ValidityRule", "evidence_error", "chi2_quantile", "MIN_INLIER_RATIO", "MAX_MASK_FRACTION",
-           "CHI2_QUANTILE"]
+__all__ = ["ValidityRule", "evidence_error", "view_support_error", "whitened_residuals", "chi2_quantile",
+           "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "CHI2_QUANTILE"]
 
 # A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
 # 180); a trained network 0.4-1.
@@ -42,6 +42,39 @@ def chi2_quantile(q: float, dof: int) -> float:
     return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
 
 
+def view_support_error(mask: np.ndarray, keypoint_valid: np.ndarray, rule: ValidityRule,
+                       inlier_ratio: np.ndarray | None = None, name: str = "left") -> str | None:
+    """Tests (1) and (2) of one view, which need no pose: why its mask (H, W) or its voting support (the
+    RANSAC inlier ratios (N,) of its valid keypoints, None: not tested) rule it out, or None."""
+    area = int(mask.sum())
+    total = mask.size
+    if area < rule.min_mask_pixels:
+        return f"view {name}: mask of {area} px, fewer than the detection prior's {rule.min_mask_pixels}"
+    if area > rule.max_mask_fraction * total:
+        return (f"view {name}: mask covers {area / total:.0%} of the image (> "
+                f"{rule.max_mask_fraction:.0%}): no single object")
+    if inlier_ratio is not None:
+        support = float(np.mean(inlier_ratio[keypoint_valid.astype(bool)]))
+        if support < rule.min_inlier_ratio:
+            return (f"view {name}: mean voting inlier ratio {support:.2f} < {rule.min_inlier_ratio:.2f} "
+                    f"(the vector field does not agree on the keypoints)")
+    return None
+
+
+def whitened_residuals(R: np.ndarray, t: np.ndarray, keypoints_3d: np.ndarray, K: np.ndarray, T_cam_ref: np.ndarray,
+                       keypoints_px: np.ndarray, keypoint_cov_px2: np.ndarray, keypoint_valid: np.ndarray) -> np.ndarray:
+    """r^T Sigma^-1 r (M,) of one view's valid keypoints at the pose (R, t); inf for a keypoint behind the
+    camera. K: (3, 3), T_cam_ref: (4, 4), keypoints_px: (N, 2), keypoint_cov_px2: (N, 2, 2), keypoint_valid:
+    (N,). LinAlgError for a singular covariance."""
+    kv = keypoint_valid.astype(bool)
+    x = (T_cam_ref[:3, :3] @ (keypoints_3d @ R.T + t).T).T + T_cam_ref[:3, 3]
+    if np.any(x[kv, 2] <= 0):
+        return np.full(int(kv.sum()), np.inf)
+    uv = (x @ K.T)[:, :2] / (x @ K.T)[:, 2:]
+    r = (uv - keypoints_px)[kv]
+    return np.einsum("ni,nij,nj->n", r, np.linalg.inv(keypoint_cov_px2[kv]), r)
+
+
 def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K: np.ndarray, T_cam_ref: Sequence,
                    keypoints_px: np.ndarray, keypoint_cov_px2: np.ndarray, keypoint_valid: np.ndarray,
                    masks: np.ndarray, views_used: np.ndarray, rule: ValidityRule,
@@ -58,29 +91,19 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
     names = view_names or ("left", "right", *(f"camera {v}" for v in range(2, V)))[:V]
     stat, n_obs = 0.0, 0
     for v in np.flatnonzero(views_used):
-        area = int(masks[v].sum())
-        total = masks[v].size
-        if area < rule.min_mask_pixels:
-            return f"view {names[v]}: mask of {area} px, fewer than the detection prior's {rule.min_mask_pixels}"
-        if area > rule.max_mask_fraction * total:
-            return (f"view {names[v]}: mask covers {area / total:.0%} of the image (> "
-                    f"{rule.max_mask_fraction:.0%}): no single object")
-        kv = keypoint_valid[v].astype(bool)
-        if inlier_ratio is not None:
-            support = float(np.mean(inlier_ratio[v][kv]))
-            if support < rule.min_inlier_ratio:
-                return (f"view {names[v]}: mean voting inlier ratio {support:.2f} < {rule.min_inlier_ratio:.2f} "
-                        f"(the vector field does not agree on the keypoints)")
-        x = (T_cam_ref[v][:3, :3] @ (keypoints_3d @ R.T + t).T).T + T_cam_ref[v][:3, 3]
-        if np.any(x[kv, 2] <= 0):
-            return f"view {names[v]}: a keypoint lies behind the camera"
-        uv = (x @ K[v].T)[:, :2] / (x @ K[v].T)[:, 2:]
-        r = (uv - keypoints_px[v])[kv]
+        error = view_support_error(masks[v], keypoint_valid[v], rule,
+                                   None if inlier_ratio is None else inlier_ratio[v], names[v])
+        if error is not None:
+            return error
         try:
-            stat += float(np.einsum("ni,nij,nj->", r, np.linalg.inv(keypoint_cov_px2[v][kv]), r))
+            d2 = whitened_residuals(R, t, keypoints_3d, K[v], T_cam_ref[v], keypoints_px[v], keypoint_cov_px2[v],
+                                    keypoint_valid[v])
         except np.linalg.LinAlgError:
             return f"view {names[v]}: a singular keypoint covariance"
-        n_obs += int(kv.sum())
+        if np.isinf(d2).any():
+            return f"view {names[v]}: a keypoint lies behind the camera"
+        stat += float(d2.sum())
+        n_obs += len(d2)
     if rule.chi2_quantile is not False and n_obs:
         bound = chi2_quantile(float(rule.chi2_quantile), 2 * n_obs)
         if not stat <= bound:
