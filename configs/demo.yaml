@@ -58,7 +58,7 @@ synth:
   texture_per_pose: true
   poses: 24             # training textures: 24 one-frame sequences each
   frames: 1
-  test_poses: 2         # held-out texture: 2 sequences of 15 frames
-  test_frames: 15
+  test_poses: 10        # held-out texture: 10 sequences of 3 frames, each a new table instance, placement and light
+  test_frames: 3
   scale: 0.5
   workers: 2

@@ -31,8 +31,10 @@ RIG = [np.eye(4), _T(tx=-0.1), _T(ty=0.08, yaw_deg=4.0)]  # left, right, a camer
 GREYS = (0, 255, 128)  # how the net tells the views apart
 
 
-def _ideal(T, noise_deg=0.0, seed=0):
-    x = (T[:3, :3] @ (KP3 @ R_GT.T + T_GT).T).T + T[:3, 3]
+def _ideal(T, noise_deg=0.0, seed=0, t=T_GT):
+    """Network output of camera T for the object at (R_GT, t): a disc mask and the unit field, rotated by
+    Gaussian noise of noise_deg (about 70 degrees is a field of random directions)."""
+    x = (T[:3, :3] @ (KP3 @ R_GT.T + t).T).T + T[:3, 3]
     kp = project(x, K, np.eye(3), np.zeros(3))
     vv, uu = np.mgrid[0:H, 0:W]
     m = torch.from_numpy((uu - kp[-1, 0]) ** 2 + (vv - kp[-1, 1]) ** 2 < 22.0 ** 2)
