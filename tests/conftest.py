@@ -48,3 +48,23 @@ def tiny_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth")
     generate(root, objects=["mug_0"], textures=[0, 1], poses=1, frames=4, scale=0.1, seed=0)
     return root
+
+
+@pytest.fixture(scope="session")
+def trained_run(tmp_path_factory):
+    """A real, small trained network: the demo recipe (the CPU-sized mono PVNet) for 300 steps on a tiny
+    synthetic bottle_0 set at 1/4 scale (textures 0-2, 4 one-frame sequences each; texture 0 held out).
+    Returns (checkpoint path, data root). About half a minute on two cores."""
+    from mvpvnet.config import load_config
+    from mvpvnet.data.synth import generate
+    from mvpvnet.train.trainer import train
+    root = tmp_path_factory.mktemp("trained_data")
+    generate(root, objects=["bottle_0"], textures=[0, 1, 2], poses=4, frames=1, scale=0.25, seed=1,
+             texture_per_pose=True, progress=False)
+    out = tmp_path_factory.mktemp("trained_runs")
+    cfg = load_config(CONFIGS / "demo.yaml", [
+        f"data.root={root}", f"train.out_dir={out}", "name=tiny", "train.max_steps=300", "train.val_every=1000",
+        "train.batch_size=8", "augment.crop_px=[48, 64]", "data.max_val_samples=2", "train.log_every=100",
+        "train.threads=2", "eval.overlays=0"])
+    res = train(cfg)[0]
+    return res.last_checkpoint, root

@@ -50,3 +50,19 @@ def test_a_frame_fails_only_when_no_view_supports_a_pose():
     assert not p.valid and "inlier ratio" in p.error
     good = _predict([_ideal(PAIR[0]), _ideal(PAIR[1])], PAIR)
     assert good.valid and good.views_used.all() and good.view_errors == [None, None]
+
+
+def test_with_trained_weights_parallel_has_a_pose_wherever_mono_has_one(trained_run):
+    from mvpvnet.data.tod import TODDataset
+    checkpoint, root = trained_run
+    mono = Predictor.from_checkpoint(checkpoint, mode="mono")
+    parallel = Predictor.from_checkpoint(checkpoint, mode="parallel")
+    ds = TODDataset(root, "bottle_0")
+    mono_posed = parallel_posed = 0
+    for i in range(len(ds)):
+        s = ds[i]
+        m, p = mono.predict(s.left), parallel.predict(s.left, s.right)
+        mono_posed += m.valid
+        parallel_posed += p.valid
+        assert p.valid or not m.valid, (i, m.error, p.error, p.view_errors)
+    assert mono_posed >= 3 and parallel_posed >= mono_posed

@@ -1,5 +1,5 @@
 // pybind11 face of the voting kernels (cpp/voting/voting.h): float32 arrays in, checked shapes, the GIL
-// released while the loops run. mvpvnet.voting_stages calls these for backend="cpp".
+// released while the loops run. mvpvnet.voting.kernels calls these for backend="cpp".
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 

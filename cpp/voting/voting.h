@@ -1,6 +1,6 @@
-// The two inner loops of RANSAC voting (python/mvpvnet/voting.py) as tight CPU kernels: the Eq. 2.2
+// The two inner loops of RANSAC voting (python/mvpvnet/voting/ransac.py) as tight CPU kernels: the Eq. 2.2
 // inlier counts of many hypotheses and the least-squares refinement of the winners. Both take the
-// half-plane form of the inlier cones built by mvpvnet.voting_stages.cone_planes, so a pixel supports
+// half-plane form of the inlier cones built by mvpvnet.voting.stages.cone_planes, so a pixel supports
 // a point h iff b1 = n1 . h + o1 < 0 and b2 = n2 . h + o2 < 0 (float32, like the PyTorch path).
 // No Ceres, no Eigen, no Python: plain loops the compiler vectorises.
 #pragma once
@@ -10,7 +10,7 @@
 namespace mvpnp {
 namespace voting {
 
-// SelectPixels, GatherVotes, ConePlanes and DrawHypotheses reproduce mvpvnet.voting_stages' float32
+// SelectPixels, GatherVotes, ConePlanes and DrawHypotheses reproduce mvpvnet.voting.stages' float32
 // arithmetic operation by operation (built without FMA contraction), so for the same inputs they
 // return the PyTorch stages' values bit for bit; CountInliers' three-term sums may round differently
 // from a matrix product's, and RefineKeypoints / HypothesisDistribution sum in float64.
@@ -32,11 +32,11 @@ bool SelectPixels(const uint8_t* mask, const float* keys, int64_t n_keys, int B,
 void GatherVotes(const int64_t* idx, const int64_t* count, int B, int P, const float* field, const int64_t* strides,
                  int K, int W, float* uv, float* centre, float* direction, uint8_t* usable);
 
-// The two half-planes of each pixel's inlier cone (mvpvnet.voting_stages.cone_planes): (B * K, 3, 2P).
+// The two half-planes of each pixel's inlier cone (mvpvnet.voting.stages.cone_planes): (B * K, 3, 2P).
 void ConePlanes(const float* uv, const float* direction, const uint8_t* usable, int B, int K, int P, float tan_half,
                 float* planes);
 
-// Hypotheses from the uniform numbers r (Q, N, 2) in [0, 1) (mvpvnet.voting_stages.draw_hypotheses):
+// Hypotheses from the uniform numbers r (Q, N, 2) in [0, 1) (mvpvnet.voting.stages.draw_hypotheses):
 // points (Q, 2, N) out, ok (Q, N) out. Q = B * K; pixel counts count (B,).
 void DrawHypotheses(const float* uv, const float* direction, const uint8_t* usable, const int64_t* count, int B,
                     int K, int P, const float* r, int N, float parallel_sin, float far_px, float* points, uint8_t* ok);
