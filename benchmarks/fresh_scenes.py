@@ -18,6 +18,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_line  # noqa: E402
 
@@ -73,6 +75,11 @@ def fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=Non
                    kp_left=a.get("kp_px_median_left"), kp_right=a.get("kp_px_median_right"),
                    valid_gt50=sum(e > 0.05 for e in valid_off), valid_gt100=sum(e > 0.10 for e in valid_off),
                    mono_only=len(posed["mono"] - posed[m]) if "mono" in posed and m != "mono" else None)
+        by_views = {}
+        for s in rep.samples[m]:
+            if s.record.detected and len(s.views_used) > 1:
+                by_views.setdefault(s.views_used, []).append(s.record.mae_m)
+        row["by_views"] = {k: (len(v), float(np.median(v)), sum(e > 0.05 for e in v)) for k, v in by_views.items()}
         rows.append(row)
     info = dict(object=obj, texture=tex, scale=scale, synth_s=synth_s, data=str(data), out=str(rep.out_dir))
     return rows, info
@@ -90,6 +97,13 @@ def print_table(rows, info, args) -> None:
               f"{_fmt(r['mae_m'], 1000)} | {_fmt(r['ap70_left'], 1, 2)} / {_fmt(r['ap70_right'], 1, 2)} | "
               f"{_fmt(r['kp_left'])} / {_fmt(r['kp_right'])} | {r['valid_gt50']} / {r['valid_gt100']} | "
               f"{'-' if r['mono_only'] is None else r['mono_only']} |")
+    for r in rows:
+        if r["by_views"]:
+            print(f"\n{r['label']}: the views its poses rest on")
+            print("| views used | frames | MAE median mm | > 50 mm |\n|---|---:|---:|---:|")
+            for k, (n, med, far) in sorted(r["by_views"].items(), reverse=True):
+                names = " + ".join(("left", "right", *(f"camera {v}" for v in range(2, len(k))))[v] for v in range(len(k)) if k[v])
+                print(f"| {names} | {n} | {1000 * med:.0f} | {far} |")
     print(f"files: {info['out']}")
 
 

@@ -5,7 +5,8 @@ import torch
 from mvpvnet.geometry import project
 from mvpvnet.nets.losses import vector_field_target
 from mvpvnet.nets.pvnet import PVNet, PVNetOutput
-from mvpvnet.predict.predictor import PosePrediction, Predictor
+from mvpvnet.predict.frame_pose import PosePrediction
+from mvpvnet.predict.predictor import Predictor
 
 H, W = 120, 200
 K = np.array([[260.0, 0.0, 99.5], [0.0, 260.0, 59.5], [0.0, 0.0, 1.0]])

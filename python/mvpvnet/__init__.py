@@ -19,7 +19,7 @@ _LAZY = {
     "ransac_voting": "mvpvnet.voting.ransac",
     "VotingResult": "mvpvnet.voting.ransac",
     "Predictor": "mvpvnet.predict.predictor",
-    "PosePrediction": "mvpvnet.predict.predictor",
+    "PosePrediction": "mvpvnet.predict.frame_pose",
     "TODDataset": "mvpvnet.data.tod",
     "StereoSample": "mvpvnet.data.tod",
     "SampleError": "mvpvnet.data.tod_labels",

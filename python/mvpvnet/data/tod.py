@@ -34,12 +34,9 @@ from .tod_objects import is_symmetric
 from .tod_labels import (
     LABEL_LIMITS,
     SampleError,
-    TODModel,
     TODWarning,
-    canonical_axis_rotation,
     check_label_values,
     labelled_keypoints_cam,
-    max_pairwise_distance,
     pose_from_keypoints,
     project_mask,
     read_depth_exr,

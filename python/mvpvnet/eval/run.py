@@ -58,6 +58,7 @@ class SampleOutcome:
     keypoints_px: np.ndarray | None  # (V,K,2) voted keypoints in the ORIGINAL image pixels
     masks: np.ndarray | None         # (V,H,W) predicted masks at the original size
     time_ms: float
+    views_used: tuple = ()           # (V,) the views the pose rests on
 
 
 @dataclass
@@ -219,8 +220,10 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             kept_masks = None
             if i in keep and masks is not None:
                 kept_masks = np.stack([rescale.stored_mask(m) for m in masks])
+            used = tuple(bool(u) for u in np.asarray(p.views_used)) if p.valid and getattr(p, "views_used", None) \
+                is not None else ()
             samples.append(SampleOutcome(int(i), int(s.texture), int(s.pose), int(s.frame), rec, R_est, t_est,
-                                         kp, kept_masks, ms))
+                                         kp, kept_masks, ms, used))
     bar.close()
     return IndexEvaluation(records, samples, skipped,
                            np.concatenate(whitened) if whitened else np.zeros(0))

@@ -4,7 +4,7 @@ Names load on first use (the network modules need PyTorch)."""
 from ..lazy import lazy_getattr
 
 _LAZY = {
-    "Predictor": ".predictor", "PosePrediction": ".predictor", "MODES": ".predictor", "PRIORS": ".checks",
+    "Predictor": ".predictor", "PosePrediction": ".frame_pose", "MODES": ".predictor", "PRIORS": ".checks",
     "StereoRig": ".rig",
     "Frame": ".sources", "FrameSource": ".sources", "pair_source": ".sources", "folder_source": ".sources",
     "video_source": ".sources", "open_source": ".sources", "read_rgb": ".sources",

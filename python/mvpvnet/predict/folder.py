@@ -30,7 +30,7 @@ import numpy as np
 from ..io.images import imwrite
 from .input_geometry import input_geometry, input_predictor
 from .outputs import CSV_HEADER, csv_row, draw_frame, frame_record, json_clean, model_box_corners, prepare_out_dir
-from .sources import Frame, FrameSource, folder_source, pair_source
+from .sources import Frame, folder_source, pair_source
 
 __all__ = ["load_model", "PredictRun", "predict_folder"]
 

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import torch
@@ -22,81 +20,15 @@ from ..geometry import stereo_right_transform
 from ..nets.pvnet import PVNet
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
-from .checks import PRIORS, as_image_batch, check_keypoints_3d, check_priors, check_rig
-from .validity import (CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule, evidence_error,
-                       view_support_error, whitened_residuals)
+from .checks import as_image_batch, check_keypoints_3d, check_priors, check_rig
+from .frame_pose import FrameSetup, PosePrediction, solve_frame
+from .validity import CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule
 from ..voting.ransac import ransac_voting
 
-__all__ = ["PosePrediction", "Predictor", "MODES"]
+__all__ = ["Predictor", "MODES"]
 
 MODES = SYSTEMS  # Predictor(mode=...) takes the systems of mvpvnet.systems (the config's `system`)
 PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # (cx + 0.5) / W and (cy + 0.5) / H of an image that fits its K
-
-@dataclass
-class PosePrediction:
-    """Pose of the object in one image (pair).
-
-    R: (3, 3), t: (3,) m, the object in the left camera (``x = R X + t``); see ``valid``.
-    valid: the evidence supports the pose (see ``Predictor``, "Validity"): a converged solve whose every
-        used view has a plausible mask and enough voting support, and whose reprojection passes the
-        chi-square test against the keypoint covariances. False: R, t are NaN, or the solved pose kept
-        for inspection (never an identity pose), and ``error`` says why.
-    keypoints_px: (V, K, 2) voted keypoints per view (V = 1 for mono, 2 for a pair, the rig's cameras in
-        the order of ``T_cam_ref`` for "parallel" with a rig), px.
-    keypoint_cov_px2: (V, K, 2, 2) their covariances (Eq. 2.4 plus ``cov_floor_px2``, times
-        ``keypoint_cov_scale``), px^2.
-    keypoint_valid: (V, K) bool, keypoints voting could place.
-    masks: (V, H, W) bool object masks after the priors.
-    view_scores: (V,) the solver's view scores (``PnPResult.view_scores``: sum of the traces of each view's
-        4 lowest-variance keypoints, px^2; inf with < 4 valid keypoints).
-    views_used: (V,) bool, views the solver kept.
-    pnp: the solver's ``PnPResult`` (None when it did not run).
-    timings_ms: "network", "voting", "priors", "pnp", "total" (batch stages shared evenly by its images).
-    error: why ``valid`` is False, else None.
-    pose_cov: (6, 6) the solver's pose covariance ``PnPResult.cov`` (rotation error in rad on the left in the
-        left camera frame, then translation in m; NaN where the solver gives none), None when it did not run.
-    view_errors: (V,) why each view the pose does not use was left out (its mask, its voting support, its
-        disagreement with the other views, or the solver's variance test), None for the views it uses.
-    """
-
-    R: np.ndarray
-    t: np.ndarray
-    valid: bool
-    keypoints_px: np.ndarray
-    keypoint_cov_px2: np.ndarray
-    keypoint_valid: np.ndarray
-    masks: np.ndarray
-    view_scores: np.ndarray
-    views_used: np.ndarray
-    pnp: Any = None
-    timings_ms: dict = field(default_factory=dict)
-    error: str | None = None
-    pose_cov: np.ndarray | None = None
-    view_errors: list = field(default_factory=list)
-
-
-def _view_subsets(views: list, scores: np.ndarray, exhaustive_up_to: int = 4):
-    """The sets of views to solve from, in order of preference: more views first, then the lower summed view
-    score (the less variance). Every subset for up to ``exhaustive_up_to`` views; beyond, the views dropped
-    one at a time from the worst score down, then each view alone."""
-    from itertools import combinations
-    n = len(views)
-    if n <= exhaustive_up_to:
-        for size in range(n, 0, -1):
-            yield from (list(c) for c in sorted(combinations(views, size), key=lambda c: float(sum(scores[list(c)]))))
-        return
-    order = sorted(views, key=lambda v: float(scores[v]))
-    for size in range(n, 1, -1):
-        yield order[:size]
-    yield from ([v] for v in order)
-
-
-def _view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """(V,) sum of the 4 smallest covariance traces among valid keypoints; inf with fewer than 4."""
-    tr = np.where(valid, np.trace(cov, axis1=-2, axis2=-1), np.inf)
-    tr = np.sort(tr, axis=-1)[..., :4]
-    return np.where(np.isfinite(tr).all(-1), tr.sum(-1), np.inf)
-
 
 class Predictor:
     """Pose from RGB (pairs) with a trained PVNet (see module docstring).
@@ -408,93 +340,9 @@ class Predictor:
         return results if batched else results[0]
 
     def _solve(self, mean, cov, kvalid, masks, ratios=None) -> PosePrediction:
-        """The pose of one frame from the views whose evidence supports it (see "View rejection")."""
-        V = self.views
-        names = self.view_names
-        scores = _view_scores(cov, kvalid)
-        usable = [v for v in range(V) if kvalid[v].sum() >= 4]
-        if not usable:
-            return PosePrediction(np.full((3, 3), np.nan), np.full(3, np.nan), False, keypoints_px=mean,
-                                  keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks, view_scores=scores,
-                                  views_used=np.zeros(V, bool), pnp=None, error="no view with 4 or more voted keypoints",
-                                  view_errors=[f"view {n}: fewer than 4 voted keypoints" for n in names])
-        view_errors = [None if v in usable else f"view {names[v]}: fewer than 4 voted keypoints" for v in range(V)]
-        for v in usable:
-            view_errors[v] = view_support_error(masks[v], kvalid[v], self.validity_rule,
-                                                None if ratios is None else ratios[v], names[v])
-        supported = [v for v in usable if view_errors[v] is None]
-        first = None
-        for views in _view_subsets(supported, scores):
-            pred = self._solve_views(views, mean, cov, kvalid, masks, ratios, scores)
-            if pred.valid:
-                break
-            first = first or pred
-        else:  # no subset of views gives a supported pose: the solve of them all, kept for inspection
-            pred = first if first is not None else self._solve_views(usable, mean, cov, kvalid, masks, ratios, scores)
-        pred.view_errors = self._left_out_reasons(pred, view_errors, mean, cov, kvalid)
-        return pred
-
-    def _left_out_reasons(self, pred, view_errors, mean, cov, kvalid) -> list:
-        """Why each view the pose does not use was left out (None for the views it uses)."""
-        names = self.view_names
-        out = list(view_errors)
-        for v in range(self.views):
-            if pred.views_used[v]:
-                out[v] = None
-            elif out[v] is None:
-                why = "the solver's variance test rejected it"
-                if pred.valid:
-                    try:
-                        d2 = whitened_residuals(pred.R, pred.t, self.keypoints_3d, self.K[v], self.T_cam_ref[v],
-                                                mean[v], cov[v], kvalid[v])
-                        why = (f"its keypoints do not fit the pose of the other views (mean whitened squared "
-                               f"residual {float(np.mean(d2)):.3g})")
-                    except np.linalg.LinAlgError:
-                        why = "a singular keypoint covariance"
-                out[v] = f"view {names[v]}: left out: {why}"
-        return out
-
-    def _solve_views(self, views, mean, cov, kvalid, masks, ratios, scores) -> PosePrediction:
-        """Solve the joint PnP over ``views`` (indices into the rig) and test the evidence of the views used."""
-        from ..pnp.api import solve_multiview_pnp  # the compiled solver loads on first use
-
-        V = self.views
-        nan_R, nan_t = np.full((3, 3), np.nan), np.full(3, np.nan)
-        common = dict(keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks, view_scores=scores)
-        try:
-            res = solve_multiview_pnp(
-                self.keypoints_3d,
-                [mean[v] for v in views],
-                [self.K[v] for v in views],
-                [self.T_cam_ref[v] for v in views],
-                [cov[v] for v in views],
-                valid=[kvalid[v] for v in views],
-                **self.pnp_kwargs,
-            )
-        except ValueError as e:  # degenerate keypoints; the solver validates before Ceres runs
-            return PosePrediction(nan_R, nan_t, False, views_used=np.zeros(V, bool), pnp=None,
-                                  error=f"PnP: {e}", **common)
-        solver_scores = getattr(res, "view_scores", None)
-        if solver_scores is not None and not np.all(np.isnan(np.asarray(solver_scores, float))):
-            scores = scores.copy()
-            scores[views] = np.asarray(solver_scores, np.float64)
-            common["view_scores"] = scores
-        used = np.zeros(V, bool)
-        used[views] = np.asarray(res.views_used, bool)
-        R, t = np.asarray(res.R, np.float64), np.asarray(res.t, np.float64).reshape(3)
-        finite = bool(np.all(np.isfinite(R)) and np.all(np.isfinite(t)))
-        ok = finite and bool(res.converged)
-        error = None if ok else ("PnP returned a non-finite pose" if not finite else
-                                 "PnP did not converge (iteration limit, or a keypoint behind a camera)")
-        if ok:
-            error = evidence_error(R, t, keypoints_3d=self.keypoints_3d, K=self.K, T_cam_ref=self.T_cam_ref,
-                                   keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks,
-                                   views_used=used, rule=self.validity_rule, inlier_ratio=ratios,
-                                   view_names=self.view_names)
-            ok = error is None
-        # a pose that did not converge or that the evidence does not support is kept for inspection
-        return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,
-                              error=error, pose_cov=np.asarray(res.cov, np.float64), **common)
+        setup = FrameSetup(self.keypoints_3d, self.K, self.T_cam_ref, self.pnp_kwargs, self.validity_rule,
+                           self.view_names)
+        return solve_frame(setup, mean, cov, kvalid, masks, ratios)
 
     def __repr__(self) -> str:
         return (f"Predictor(mode={self.mode!r}, views={self.views}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "

@@ -30,7 +30,7 @@ from .. import checkpoint as ckpt
 from ..config import ConfigError, dump_config, validate
 from ..devices import check_device, select_precision
 from ..data.splits import leave_one_texture_out
-from .items import ViewSampleSet, resize_views, sample_views, view_layout
+from .items import ViewSampleSet
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from ..tod_objects import KEYPOINTS_M, REAL_DIAMETER_M
+from ..tod_objects import KEYPOINTS_M
 
 __all__ = ["build_vessel", "build_heart", "build_tree"]
 
