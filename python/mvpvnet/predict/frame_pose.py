@@ -121,6 +121,7 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
     pred.view_errors = left_out_reasons(setup, pred, view_errors, mean, cov, kvalid)
     return pred
 
+
 def left_out_reasons(setup: FrameSetup, pred, view_errors, mean, cov, kvalid) -> list:
     """Why each view the pose does not use was left out (None for the views it uses)."""
     names = setup.view_names
