@@ -51,6 +51,13 @@ def test_each_test_refuses_what_it_should():
     assert _error(keypoints_px=shifted).startswith("reprojection test failed")
     singular = np.zeros((2, 9, 2, 2))
     assert "singular keypoint covariance" in _error(keypoint_cov_px2=singular)
+    far = f["keypoints_px"].copy()
+    far[1, 3] = [-400.0, 90.0]  # more than an image width left of a 320-px image
+    assert "more than an image size outside the 320x180 image" in _error(keypoints_px=far)
+    # votes that agree on nothing: covariances as large as the image would let the chi^2 test pass anything
+    huge = np.tile(np.eye(2) * 1e6, (2, 9, 1, 1))
+    assert "median keypoint standard deviation 1414 px" in _error(keypoint_cov_px2=huge)
+    assert _error(keypoint_cov_px2=huge, rule=ValidityRule(max_keypoint_std_fraction=10.0)) is None
 
 
 def test_only_used_views_are_tested_and_thresholds_come_from_the_rule():

@@ -66,3 +66,22 @@ def test_with_trained_weights_parallel_has_a_pose_wherever_mono_has_one(trained_
         parallel_posed += p.valid
         assert p.valid or not m.valid, (i, m.error, p.error, p.view_errors)
     assert mono_posed >= 3 and parallel_posed >= mono_posed
+
+
+def test_with_trained_weights_garbage_is_never_valid(trained_run):
+    checkpoint, _ = trained_run
+    H, W = 180, 320  # the size the tiny run was trained at
+    rng = np.random.default_rng(0)
+    garbage = {"black": np.zeros((H, W, 3), np.uint8), "white": np.full((H, W, 3), 255, np.uint8),
+               "noise": rng.integers(0, 256, (H, W, 3), dtype=np.uint8),
+               "checkerboard": (np.indices((H, W)).sum(0) // 16 % 2 * 255).astype(np.uint8)[..., None].repeat(3, -1)}
+    for mode in ("mono", "parallel"):
+        for seed in range(6):
+            pred = Predictor.from_checkpoint(checkpoint, mode=mode, voting_kwargs={"seed": seed})
+            for name, img in garbage.items():
+                p = pred.predict(img) if mode == "mono" else pred.predict(img, img)
+                assert not p.valid, (mode, seed, name, p.view_errors)
+        batch = np.stack(list(garbage.values()) * 4)
+        pred = Predictor.from_checkpoint(checkpoint, mode=mode)
+        ps = pred.predict(batch) if mode == "mono" else pred.predict(batch, batch[::-1].copy())
+        assert not any(p.valid for p in ps), mode

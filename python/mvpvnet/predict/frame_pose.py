@@ -108,7 +108,7 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
     view_errors = [None if v in usable else f"view {names[v]}: fewer than 4 voted keypoints" for v in range(V)]
     for v in usable:
         view_errors[v] = view_support_error(masks[v], kvalid[v], setup.rule,
-                                            None if ratios is None else ratios[v], names[v])
+                                            None if ratios is None else ratios[v], names[v], mean[v], cov[v])
     supported = [v for v in usable if view_errors[v] is None]
     first = None
     for views in view_subsets(supported, scores):

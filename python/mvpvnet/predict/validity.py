@@ -3,7 +3,11 @@
 A prediction is valid only when the solve converged to a finite pose and, for every view the solver
 used, (1) the mask holds at least ``min_mask_pixels`` pixels (the detection prior's N_min) and at most
 ``max_mask_fraction`` of the image, (2) the mean RANSAC inlier ratio of its voted keypoints is at least
-``min_inlier_ratio``, (3) no keypoint lies behind the camera, and (4) over all used observations the
+``min_inlier_ratio``, its voted keypoints lie within one image size of the image and their median
+standard deviation (the root of the covariance's trace) is at most ``max_keypoint_std_fraction`` of the
+image's larger side -- votes that agree on nothing place keypoints thousands of pixels away with
+covariances larger than the image, and such covariances would let the reprojection test pass anything --
+(3) no keypoint lies behind the camera, and (4) over all used observations the
 whitened reprojection residuals of the pose, ``sum r^T Sigma^-1 r`` (Sigma the keypoint covariance),
 do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the number of keypoint observations used:
 what the residuals of the true pose stay below with that probability when the covariances are right.
@@ -16,12 +20,14 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 __all__ = ["ValidityRule", "evidence_error", "view_support_error", "whitened_residuals", "chi2_quantile",
-           "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "CHI2_QUANTILE"]
+           "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "MAX_KEYPOINT_STD_FRACTION", "CHI2_QUANTILE"]
 
 # A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
 # 180); a trained network 0.4-1.
 MIN_INLIER_RATIO = 0.2
 MAX_MASK_FRACTION = 0.5  # a mask over most of the image is no single object on a table
+# the used views of a trained network: median keypoint std 3-7 px on 640x360 images; garbage: 3000-16000 px
+MAX_KEYPOINT_STD_FRACTION = 0.1
 CHI2_QUANTILE = 0.999  # the reprojection test: 99.9 % quantile of chi^2(2N)
 
 
@@ -31,6 +37,7 @@ class ValidityRule(NamedTuple):
     max_mask_fraction: float = MAX_MASK_FRACTION
     min_inlier_ratio: float = MIN_INLIER_RATIO
     chi2_quantile: float | bool = CHI2_QUANTILE
+    max_keypoint_std_fraction: float = MAX_KEYPOINT_STD_FRACTION
 
 
 def chi2_quantile(q: float, dof: int) -> float:
@@ -43,9 +50,13 @@ def chi2_quantile(q: float, dof: int) -> float:
 
 
 def view_support_error(mask: np.ndarray, keypoint_valid: np.ndarray, rule: ValidityRule,
-                       inlier_ratio: np.ndarray | None = None, name: str = "left") -> str | None:
+                       inlier_ratio: np.ndarray | None = None, name: str = "left", keypoints_px: np.ndarray | None = None,
+                       keypoint_cov_px2: np.ndarray | None = None) -> str | None:
     """Tests (1) and (2) of one view, which need no pose: why its mask (H, W) or its voting support (the
-    RANSAC inlier ratios (N,) of its valid keypoints, None: not tested) rule it out, or None."""
+    RANSAC inlier ratios (N,) of its valid keypoints, the keypoints (N, 2) px and their covariances
+    (N, 2, 2) px^2; each None: not tested) rule it out, or None."""
+    kv = keypoint_valid.astype(bool)
+    H, W = mask.shape
     area = int(mask.sum())
     total = mask.size
     if area < rule.min_mask_pixels:
@@ -54,10 +65,19 @@ def view_support_error(mask: np.ndarray, keypoint_valid: np.ndarray, rule: Valid
         return (f"view {name}: mask covers {area / total:.0%} of the image (> "
                 f"{rule.max_mask_fraction:.0%}): no single object")
     if inlier_ratio is not None:
-        support = float(np.mean(inlier_ratio[keypoint_valid.astype(bool)]))
+        support = float(np.mean(inlier_ratio[kv]))
         if support < rule.min_inlier_ratio:
             return (f"view {name}: mean voting inlier ratio {support:.2f} < {rule.min_inlier_ratio:.2f} "
                     f"(the vector field does not agree on the keypoints)")
+    if keypoints_px is not None and kv.any():
+        u, v = keypoints_px[kv, 0], keypoints_px[kv, 1]
+        if np.any((u < -W) | (u > 2 * W) | (v < -H) | (v > 2 * H)):
+            return f"view {name}: voted keypoints more than an image size outside the {W}x{H} image"
+    if keypoint_cov_px2 is not None and kv.any():
+        std = float(np.sqrt(max(np.median(np.trace(keypoint_cov_px2[kv], axis1=-2, axis2=-1)), 0.0)))
+        if not std <= rule.max_keypoint_std_fraction * max(H, W):
+            return (f"view {name}: median keypoint standard deviation {std:.0f} px > "
+                    f"{rule.max_keypoint_std_fraction:.0%} of the image (the votes agree on nothing)")
     return None
 
 
@@ -92,7 +112,8 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
     stat, n_obs = 0.0, 0
     for v in np.flatnonzero(views_used):
         error = view_support_error(masks[v], keypoint_valid[v], rule,
-                                   None if inlier_ratio is None else inlier_ratio[v], names[v])
+                                   None if inlier_ratio is None else inlier_ratio[v], names[v], keypoints_px[v],
+                                   keypoint_cov_px2[v])
         if error is not None:
             return error
         try:
