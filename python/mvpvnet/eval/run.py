@@ -220,8 +220,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             kept_masks = None
             if i in keep and masks is not None:
                 kept_masks = np.stack([rescale.stored_mask(m) for m in masks])
-            used = tuple(bool(u) for u in np.asarray(p.views_used)) if p.valid and getattr(p, "views_used", None) \
-                is not None else ()
+            used = tuple(np.asarray(getattr(p, "views_used", ()), bool).tolist()) if p.valid else ()
             samples.append(SampleOutcome(int(i), int(s.texture), int(s.pose), int(s.frame), rec, R_est, t_est,
                                          kp, kept_masks, ms, used))
     bar.close()
@@ -231,8 +230,9 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
 
 def keypoint_cov_scale(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
                        image_scale: float | None = None, device=None) -> float | None:
-    """The covariance scale (module docstring) of ``net`` run as ``mode`` over dataset frames ``indices``,
-    (:mod:`mvpvnet.eval.calibration`), clipped to its ``SCALE_RANGE``; None without a usable keypoint. The net is left in the mode it was in."""
+    """The keypoint covariance scale (:mod:`mvpvnet.eval.calibration`) of ``net`` run as ``mode`` over
+    dataset frames ``indices``, clipped to ``SCALE_RANGE``; None without a usable keypoint. The net is
+    left in the mode it was in."""
     ck1 = {k: v for k, v in ck.items() if k != "keypoint_cov_scale"}  # measure the raw voting covariances
     was_training = net.training
     net.eval()
