@@ -24,13 +24,18 @@ def test_an_ideal_view_and_a_random_field_give_the_ideal_views_pose():
 
 
 def test_a_confidently_wrong_view_is_dropped_when_the_views_disagree():
-    # the wrong view is also the noisier one (larger keypoint covariances): alone, each view passes the
-    # rule, and the pose of the lower-variance one wins
+    # alone, each view passes the rule: the pose of the reference camera's view is kept (what Mono gives) and
+    # the other is named as supporting another pose
     outs = [_ideal(PAIR[0]), _ideal(PAIR[1], 8.0, 5, t=WRONG_T)]
     joint = _predict(outs, PAIR, pnp_kwargs={"reject_ratio": np.inf})
     assert joint.valid and joint.views_used.tolist() == [True, False]
-    assert "do not fit the pose of the other views" in joint.view_errors[1]
+    assert "it supports alone a pose 4" in joint.view_errors[1] and "line of sight" in joint.view_errors[1]
     assert np.linalg.norm(joint.t - T_GT) < 2e-3
+    # the same when the wrong view is the lower-variance one (a right image of another scene, sharp)
+    outs = [_ideal(PAIR[0], 1.0, 5), _ideal(PAIR[1], t=WRONG_T)]
+    sharp_wrong = _predict(outs, PAIR, pnp_kwargs={"reject_ratio": np.inf})
+    assert sharp_wrong.valid and sharp_wrong.views_used.tolist() == [True, False], sharp_wrong.error
+    assert np.linalg.norm(sharp_wrong.t - T_GT) < 5e-3
     # either view may be the wrong one: the lost left view is replaced by the right one
     right_only = _predict([_ideal(PAIR[0], 70.0, 2), _ideal(PAIR[1])], PAIR)
     assert right_only.valid and right_only.views_used.tolist() == [False, True], right_only.error
@@ -43,6 +48,17 @@ def test_any_number_of_cameras():
     assert p.valid and p.views_used.tolist() == [True, True, False], p.error
     assert p.view_errors[2].startswith("view camera 2: left out")
     assert np.linalg.norm(p.t - T_GT) < 1e-3
+
+
+def test_two_views_that_support_different_poses_without_the_reference_camera_are_not_valid():
+    outs = [_ideal(RIG[0], 70.0, 3), _ideal(RIG[1]), _ideal(RIG[2], t=WRONG_T)]
+    p = _predict(outs, RIG, pnp_kwargs={"reject_ratio": np.inf})
+    assert not p.valid and p.error.startswith("the views disagree: view camera 2 supports alone a pose"), p.error
+    # views that agree across the line of sight, the other one off in depth only, are one pose
+    along = T_GT * 1.03
+    p = _predict([_ideal(RIG[0], 70.0, 3), _ideal(RIG[1]), _ideal(RIG[2], t=along)], RIG,
+                 pnp_kwargs={"reject_ratio": np.inf})
+    assert p.valid, (p.error, p.view_errors)
 
 
 def test_a_frame_fails_only_when_no_view_supports_a_pose():

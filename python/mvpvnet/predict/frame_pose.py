@@ -69,18 +69,20 @@ class PosePrediction:
 
 
 def view_subsets(views: list, scores: np.ndarray, exhaustive_up_to: int = 4):
-    """The sets of views to solve from, in order of preference: more views first, then the lower summed view
-    score (the less variance). Every subset for up to ``exhaustive_up_to`` views; beyond, the views dropped
-    one at a time from the worst score down, then each view alone."""
+    """The sets of views to solve from, in order of preference: more views first, then those holding the
+    reference camera (view 0, the camera of the pose and of Mono: a frame Mono solves is never lost), then the
+    lower summed view score (the less variance). Every subset for up to ``exhaustive_up_to`` views; beyond,
+    the views dropped one at a time from the worst score down, then each view alone."""
     n = len(views)
     if n <= exhaustive_up_to:
         for size in range(n, 0, -1):
-            yield from (list(c) for c in sorted(combinations(views, size), key=lambda c: float(sum(scores[list(c)]))))
+            yield from (list(c) for c in sorted(combinations(views, size),
+                                                key=lambda c: (0 not in c, float(sum(scores[list(c)])))))
         return
     order = sorted(views, key=lambda v: float(scores[v]))
     for size in range(n, 1, -1):
         yield order[:size]
-    yield from ([v] for v in order)
+    yield from ([v] for v in sorted(order, key=lambda v: v != 0))
 
 
 def view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -118,9 +120,49 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
         first = first or pred
     else:  # no subset of views gives a supported pose: the solve of them all, kept for inspection
         pred = first if first is not None else solve_views(setup, usable, mean, cov, kvalid, masks, ratios, scores)
+    if pred.valid:
+        for w, why in disagreeing_views(setup, pred, supported, mean, cov, kvalid, masks, ratios, scores):
+            view_errors[w] = f"view {names[w]}: left out: it {why}"
     pred.view_errors = left_out_reasons(setup, pred, view_errors, mean, cov, kvalid)
     return pred
 
+
+def object_diameter(keypoints_3d: np.ndarray) -> float:
+    """The largest distance between two model keypoints (K, 3), m."""
+    d = keypoints_3d[:, None, :] - keypoints_3d[None, :, :]
+    return float(np.sqrt((d ** 2).sum(-1)).max())
+
+
+def lateral_distance(t: np.ndarray, t_ref: np.ndarray) -> float:
+    """The distance (m) of the point ``t`` (3,) from the line of sight through ``t_ref`` (3,)."""
+    ray = t_ref / np.linalg.norm(t_ref)
+    return float(np.linalg.norm(t - (t @ ray) * ray))
+
+
+def disagreeing_views(setup: FrameSetup, pred: PosePrediction, supported, mean, cov, kvalid, masks, ratios,
+                             scores) -> list:
+    """The views ``pred`` left out that support, alone, another pose: (view, why) pairs. Two sets of views that
+    each support a pose of their own (a right image of another scene, a false detection that votes
+    consistently) leave nothing to say which one is right: the pose of the set that holds the reference
+    camera is kept (what Mono gives), and without it ``pred`` is marked invalid. The poses are compared
+    across the line of sight (:func:`lateral_distance`), where one view places an object well, not in depth,
+    where it does not; closer than ``views_agree_fraction`` of the object's diameter (the keypoints' extent),
+    they count as one."""
+    tol = setup.rule.views_agree_fraction * object_diameter(setup.keypoints_3d)
+    used = ", ".join(setup.view_names[v] for v in np.flatnonzero(pred.views_used))
+    found = []
+    for w in supported:
+        if pred.views_used[w]:
+            continue
+        alone = solve_views(setup, [w], mean, cov, kvalid, masks, ratios, scores)
+        dist = lateral_distance(alone.t, pred.t) if alone.valid else 0.0
+        if dist > tol:
+            found.append((w, f"supports alone a pose {dist * 1e3:.0f} mm across the line of sight from "
+                             f"that of view(s) {used}"))
+    if found and not pred.views_used[0]:
+        pred.valid = False
+        pred.error = f"the views disagree: view {setup.view_names[found[0][0]]} {found[0][1]}"
+    return found
 
 def left_out_reasons(setup: FrameSetup, pred, view_errors, mean, cov, kvalid) -> list:
     """Why each view the pose does not use was left out (None for the views it uses)."""

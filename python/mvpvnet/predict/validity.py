@@ -20,7 +20,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 __all__ = ["ValidityRule", "evidence_error", "view_support_error", "whitened_residuals", "chi2_quantile",
-           "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "MAX_KEYPOINT_STD_FRACTION", "CHI2_QUANTILE"]
+           "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "MAX_KEYPOINT_STD_FRACTION", "CHI2_QUANTILE",
+           "VIEWS_AGREE_FRACTION"]
 
 # A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
 # 180); a trained network 0.4-1.
@@ -29,6 +30,7 @@ MAX_MASK_FRACTION = 0.5  # a mask over most of the image is no single object on 
 # the used views of a trained network: median keypoint std 3-7 px on 640x360 images; garbage: 3000-16000 px
 MAX_KEYPOINT_STD_FRACTION = 0.1
 CHI2_QUANTILE = 0.999  # the reprojection test: 99.9 % quantile of chi^2(2N)
+VIEWS_AGREE_FRACTION = 0.5  # two single-view poses farther apart than this times the object's size disagree
 
 
 class ValidityRule(NamedTuple):
@@ -38,6 +40,7 @@ class ValidityRule(NamedTuple):
     min_inlier_ratio: float = MIN_INLIER_RATIO
     chi2_quantile: float | bool = CHI2_QUANTILE
     max_keypoint_std_fraction: float = MAX_KEYPOINT_STD_FRACTION
+    views_agree_fraction: float = VIEWS_AGREE_FRACTION
 
 
 def chi2_quantile(q: float, dof: int) -> float:
