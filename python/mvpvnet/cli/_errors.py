@@ -23,9 +23,15 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 def one_line(exc: BaseException) -> str:
     """The first line of an exception's message (its type name when the message is empty)."""
     text = str(exc).strip()
-    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
-        text = f"{exc.filename}: {exc.strerror}"
+    if isinstance(exc, OSError) and exc.strerror:  # without the "[Errno 28]" of str(exc)
+        text = exc.strerror if exc.filename is None else f"{exc.filename}: {exc.strerror}"
     return text.splitlines()[0] if text else type(exc).__name__
+
+
+def printable(text) -> str:
+    """``text`` (a path) safe to print on any terminal: bytes of a non-UTF-8 file name (Python's surrogate
+    escapes) shown as \\udcXX instead of failing the print."""
+    return str(text).encode("utf-8", "backslashreplace").decode("utf-8")
 
 
 def as_flags(text: str, flags: dict[str, str]) -> str:

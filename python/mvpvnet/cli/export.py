@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ._errors import run
+from ._errors import printable, run
 
 
 # the library's parameter names -> this tool's flags, for its error messages
@@ -42,7 +42,7 @@ def _main(args) -> int:
     if out.is_dir():
         raise ValueError(f"--out: {out} is a folder; give a file name (net.ts / net.onnx)")
     path = export_checkpoint(args.checkpoint, out, args.format, opset=args.opset)
-    print(f"wrote {path} ({args.format}, network only: priors, voting and PnP run in mvpvnet.Predictor)")
+    print(f"wrote {printable(path)} ({args.format}, network only: priors, voting and PnP run in mvpvnet.Predictor)")
     return 0
 
 if __name__ == "__main__":

@@ -6,6 +6,11 @@
     mvpvnet-predict --checkpoint best.pt --video sbs.mp4 --sbs --calibration left.yaml right.yaml --out poses/
 
 Writes poses.jsonl, poses.csv, bop_results.csv, run.json (and overlays/ with --overlays) into --out.
+
+Before anything is written, every listed image is checked (readable, an image, left and right of one size,
+a size the calibration or the network's K fits) and the first frame is read. The outputs appear in --out
+only when every frame is done: a run that stops with an error (a damaged frame, a full disk, Ctrl-C)
+leaves --out as it was.
 """
 from __future__ import annotations
 
@@ -13,7 +18,7 @@ import argparse
 import sys
 
 from ..systems import SYSTEMS
-from ._errors import run
+from ._errors import printable, run
 
 
 # the library's parameter names -> this tool's flags, for its error messages
@@ -48,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--overwrite", action="store_true", help="replace the outputs of a previous run in --out")
     out.add_argument("--overlays", action="store_true", help="write overlays/<name>_L.png, _R.png")
     out.add_argument("--model", help="object .obj for the overlay box (default: the training data's, else the keypoints' box)")
-    out.add_argument("--obj-id", type=int, default=1, help="obj_id in bop_results.csv (default 1)")
+    out.add_argument("--obj-id", type=int, default=1,
+                     help="the object's BOP id (>= 1) in bop_results.csv (default 1)")
     run = p.add_argument_group("run")
     run.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda when available)")
     run.add_argument("--batch", type=int, default=1, help="frames per network forward (default 1)")
@@ -92,7 +98,8 @@ def _main(args) -> int:
                           model_path=args.model, obj_id=args.obj_id, alpha=args.alpha,
                           predictor_kwargs={"voting_kwargs": {"backend": args.voting_backend}})
     n_ov = len(run_.files.get("overlays", []))
-    print(f"{run_.n_valid} of {run_.n_frames} frames with a valid pose; outputs in {run_.out_dir}: poses.jsonl, "
+    print(f"{run_.n_valid} of {run_.n_frames} frames with a valid pose; outputs in {printable(run_.out_dir)}: "
+          f"poses.jsonl, "
           f"poses.csv, bop_results.csv, run.json" + (f", overlays/ ({n_ov} PNGs)" if args.overlays else ""))
     return 0
 

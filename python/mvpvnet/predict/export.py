@@ -13,6 +13,7 @@ outputs ``seg`` (B, views, 2, H, W) and ``vector_field`` (B, views, K, 2, H, W),
 """
 from __future__ import annotations
 
+import io
 import json
 import zipfile
 from pathlib import Path
@@ -91,21 +92,33 @@ def _json_meta(meta: dict) -> str:
 
 def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None, opset: int = 17) -> Path:
     """Write ``net`` (a ``PVNet``) as TorchScript (``torch.jit.script``) or ONNX with a dynamic batch
-    and image size, with ``meta`` (JSON-able prediction keys) inside. Returns the path."""
+    and image size, with ``meta`` (JSON-able prediction keys) inside. Returns the path.
+
+    The file is made in memory and written through a temporary file in the same folder, then renamed:
+    a failed write (a full disk, a read-only folder) raises OSError and leaves no partial file; any path
+    the operating system takes works (torch's and ONNX's writers take a UTF-8 name)."""
+    from ..data.synth.io import atomic_write_bytes
     if fmt not in FORMATS:
         raise ValueError(f"fmt: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+        why = f"{blocker} is a file" if blocker is not None else exc.strerror
+        raise ValueError(f"path: cannot make the folder {path.parent} ({why})") from None
     wrapped = ScriptablePVNet(net.cpu().eval()).eval()
     meta = dict(meta or {}, views=int(net.views), num_keypoints=int(net.num_keypoints),
                 backbone=getattr(net, "backbone_name", "resnet18"), format=fmt)
     text = _json_meta(meta)
+    buf = io.BytesIO()
     if fmt == "torchscript":
         import warnings
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             scripted = torch.jit.script(wrapped)
-            torch.jit.save(scripted, str(path), _extra_files={META_NAME: text})
+            torch.jit.save(scripted, buf, _extra_files={META_NAME: text})
+        atomic_write_bytes(path, buf.getvalue())
         return path
     if not onnx_available():
         raise ValueError("fmt='onnx': needs the optional 'onnx' package (pip install 'mvpvnet[onnx]')")
@@ -116,12 +129,12 @@ def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None
     import warnings
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(wrapped, (x,), str(path), input_names=["image"], output_names=["seg", "vector_field"],
+        torch.onnx.export(wrapped, (x,), buf, input_names=["image"], output_names=["seg", "vector_field"],
                           dynamic_axes=dyn, opset_version=opset, dynamo=False)
-    model = onnx.load(str(path))
+    model = onnx.load_model_from_string(buf.getvalue())
     entry = model.metadata_props.add()
     entry.key, entry.value = META_NAME, text
-    onnx.save(model, str(path))
+    atomic_write_bytes(path, model.SerializeToString())
     return path
 
 
@@ -164,21 +177,23 @@ def load_exported(path, device=None) -> tuple[ExportedNetwork, dict]:
         except ImportError:
             raise ValueError(f"{path}: running an ONNX network needs the 'onnxruntime' package") from None
         import onnx
-        model = onnx.load(str(path), load_external_data=False)
+        data = path.read_bytes()  # through bytes: the readers take a UTF-8 name
+        model = onnx.load_model_from_string(data)
         props = {p.key: p.value for p in model.metadata_props}
         if META_NAME not in props:
             raise ValueError(f"{path}: an ONNX file without mvpvnet metadata (not written by mvpvnet-export)")
         meta = json.loads(props[META_NAME])
-        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
         net = ExportedNetwork(None, meta["views"], meta["num_keypoints"], meta.get("backbone", "exported"),
                               session=session, meta=meta)
     else:
         extra = {META_NAME: ""}
         import warnings
+        data = io.BytesIO(path.read_bytes())  # through bytes: torch.jit.load takes a UTF-8 name
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", DeprecationWarning)
-                module = torch.jit.load(str(path), map_location=device or "cpu", _extra_files=extra)
+                module = torch.jit.load(data, map_location=device or "cpu", _extra_files=extra)
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"{path}: not a TorchScript network ({str(e).splitlines()[0][:120]})") from None
         if not extra[META_NAME]:

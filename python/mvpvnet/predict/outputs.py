@@ -1,9 +1,12 @@
 """Output records of :func:`mvpvnet.predict.folder.predict_folder`: the poses.jsonl object and poses.csv row
-of a frame, the overlay pictures, and the output folder (what a previous run wrote is replaced)."""
+of a frame, the overlay pictures, and the output folder (outputs appear there only when a run is complete;
+what a previous run wrote is then replaced)."""
 from __future__ import annotations
 
 import math
+import os
 import shutil
+import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -15,9 +18,11 @@ if TYPE_CHECKING:
     from .input_geometry import InputGeometry
 
 __all__ = ["OUTPUT_FILES", "json_clean", "frame_record", "CSV_HEADER", "csv_row", "model_box_corners", "draw_frame",
-           "prepare_out_dir"]
+           "StagedOutputs", "check_out_dir"]
 
-OUTPUT_FILES = ("poses.jsonl", "poses.csv", "bop_results.csv", "run.json", "overlays")
+# run.json last: it is moved into place after the others, so a run.json says the outputs beside it are complete
+OUTPUT_FILES = ("poses.jsonl", "poses.csv", "bop_results.csv", "overlays", "run.json")
+STAGING_PREFIX = ".mvpvnet-predict-"  # + pid: the hidden folder in out_dir a run writes into
 
 
 # ------------------------------------------------------------------------------------------ records
@@ -136,17 +141,88 @@ def draw_frame(images, rec: dict, p, geom: InputGeometry, corners: np.ndarray, m
 
 
 # ------------------------------------------------------------------------------------------ output folder
-def prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
+class StagedOutputs:
+    """The outputs of one run, written into a hidden folder inside ``out_dir`` (:meth:`path`) and moved into
+    place by :meth:`commit` when the run is complete. Leaving the ``with`` block by an error (or Ctrl-C)
+    removes them: ``out_dir`` stays as it was, a folder the run created is removed again.
+
+    ``out_dir`` must be new or empty unless ``overwrite``; then the commit replaces what a previous run
+    wrote there (``OUTPUT_FILES``) and nothing else. Staging folders of runs that were killed are removed."""
+
+    def __init__(self, out_dir: Path, overwrite: bool):
+        out_dir = Path(out_dir)
+        check_out_dir(out_dir, overwrite)
+        if out_dir.is_dir():
+            _remove_stale_staging(out_dir)
+        self.out_dir = out_dir
+        self.created = [p for p in (out_dir, *out_dir.parents) if not p.exists()]  # deepest first
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            self.dir = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}-", dir=out_dir))
+        except OSError as exc:
+            self._remove_created()
+            raise OSError(exc.errno, f"out_dir: cannot write into {out_dir} ({exc.strerror})") from None
+
+    def path(self, name: str) -> Path:
+        return self.dir / name
+
+    def commit(self) -> None:
+        """Move the outputs into ``out_dir``, run.json last; the previous run's go to the staging folder,
+        which is then removed. A rename that fails puts everything back as it was."""
+        old = self.dir / "previous"
+        old.mkdir()
+        moved = []  # (from, to) in order, to undo
+        try:
+            for name in sorted(OUTPUT_FILES, key=lambda n: n != "run.json"):  # no stale run.json meanwhile
+                if (self.out_dir / name).exists():
+                    os.replace(self.out_dir / name, old / name)
+                    moved.append((self.out_dir / name, old / name))
+            for name in OUTPUT_FILES:
+                if (self.dir / name).exists():
+                    os.replace(self.dir / name, self.out_dir / name)
+                    moved.append((self.dir / name, self.out_dir / name))
+        except BaseException:
+            for src, dst in reversed(moved):
+                os.replace(dst, src)
+            raise
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def discard(self) -> None:
+        shutil.rmtree(self.dir, ignore_errors=True)
+        self._remove_created()
+
+    def _remove_created(self) -> None:
+        for d in self.created:
+            try:
+                d.rmdir()
+            except OSError:
+                break
+
+    def __enter__(self) -> "StagedOutputs":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.discard()
+
+
+def check_out_dir(out_dir: Path, overwrite: bool) -> None:
+    """``out_dir`` can take a run's outputs: new, empty, or (``overwrite``) any folder."""
     if out_dir.exists() and not out_dir.is_dir():
         raise ValueError(f"out_dir: {out_dir} exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()):
-        if not overwrite:
-            raise ValueError(f"out_dir: {out_dir} exists and is not empty; pass overwrite=True to replace its poses")
-        for name in OUTPUT_FILES:  # only what a previous run wrote
-            p = out_dir / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if not overwrite and out_dir.is_dir() and any(not p.name.startswith(STAGING_PREFIX) for p in out_dir.iterdir()):
+        raise ValueError(f"out_dir: {out_dir} exists and is not empty; pass overwrite=True to replace its poses")
 
+
+def _remove_stale_staging(out_dir: Path) -> None:
+    """Remove the staging folders in ``out_dir`` of runs whose process is gone (killed mid-run)."""
+    for p in out_dir.glob(STAGING_PREFIX + "*"):
+        pid = p.name[len(STAGING_PREFIX):].split("-")[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(p, ignore_errors=True)
+        except OSError:  # alive, someone else's
+            pass

@@ -2,17 +2,22 @@
 TOD-layout folder, whose data_params.pbtxt gives the camera), or stereo / side-by-side videos."""
 from __future__ import annotations
 
+import os
 import re
+import shutil
+import sys
+import tempfile
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
-from ..io.images import imread
+from ..io.images import image_size, imread
 
 __all__ = ["Frame", "FrameSource", "read_rgb", "pair_source", "tod_camera", "folder_source", "video_source",
-           "open_source", "IMAGE_EXT"]
+           "open_source", "check_frame", "check_files", "IMAGE_EXT"]
 
 IMAGE_EXT = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -37,6 +42,7 @@ class FrameSource:
     length: int | None
     description: str
     camera: object = None  # (K (3,3), baseline m) of the images when the source knows it (TOD data_params)
+    images: tuple = ()  # (left, right or None) image paths of each frame of a file source, for check_files
 
     def __iter__(self) -> Iterator[Frame]:
         return iter(self.frames)
@@ -72,7 +78,7 @@ def pair_source(left, right=None) -> FrameSource:
     def gen():
         yield Frame(0, stem, read_rgb(left), None if right is None else read_rgb(right), 0, 0,
                     (str(left),) + (() if right is None else (str(right),)))
-    return FrameSource(gen(), 1, f"pair {left.name}")
+    return FrameSource(gen(), 1, f"pair {left.name}", images=((left, right),))
 
 
 def tod_camera(folder: Path):
@@ -118,7 +124,55 @@ def folder_source(folder, need_right: bool = True) -> FrameSource:
             im_id = int(stem) if stem.isdigit() else i
             yield Frame(i, name, read_rgb(lp), None if rp is None else read_rgb(rp), scenes[lp.parent], im_id,
                         (str(lp),) + (() if rp is None else (str(rp),)))
-    return FrameSource(gen(), len(pairs), f"{len(pairs)} pairs in {folder}", camera=tod_camera(folder))
+    return FrameSource(gen(), len(pairs), f"{len(pairs)} pairs in {folder}", camera=tod_camera(folder),
+                       images=tuple(pairs))
+
+
+@contextmanager
+def _quiet_fd2():
+    """File descriptor 2 sent to /dev/null: OpenCV's video backends print their own messages there (FFmpeg's
+    "moov atom not found"), which our one-line errors say better. (Silences other threads' fd 2 meanwhile.)"""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
+def _open_video(path: Path):
+    """``cv2.VideoCapture`` of ``path``, or ValueError naming it. OpenCV takes the name as a UTF-8 C string
+    (and crashes on other bytes): such a path is opened through a temporary link with an ASCII name, removed
+    again once the file is open."""
+    import cv2
+    name = str(path)
+    try:
+        name.encode("utf-8")
+        link_dir = None
+    except UnicodeEncodeError:
+        link_dir = tempfile.mkdtemp(prefix="mvpvnet-video-")
+        suffix = path.suffix if path.suffix.isascii() else ""
+        name = os.path.join(link_dir, "video" + suffix)
+        try:
+            os.symlink(path.absolute(), name)
+        except OSError as exc:
+            shutil.rmtree(link_dir, ignore_errors=True)
+            raise ValueError(f"{path}: OpenCV cannot open a video under this name, and a link to it failed "
+                             f"({exc.strerror}); rename it to UTF-8") from None
+    try:
+        with _quiet_fd2():
+            cap = cv2.VideoCapture(name)
+            opened = cap.isOpened()
+    finally:
+        if link_dir is not None:
+            shutil.rmtree(link_dir, ignore_errors=True)
+    if not opened:
+        raise ValueError(f"{path}: not a video OpenCV can read")
+    return cap
 
 
 def video_source(left, right=None, sbs: bool = False) -> FrameSource:
@@ -129,14 +183,17 @@ def video_source(left, right=None, sbs: bool = False) -> FrameSource:
         raise ValueError("right: give one side-by-side video with sbs=True, or two videos without it")
     if not sbs and right is None:
         raise ValueError("right: give the left and the right video, or one side-by-side video with sbs=True")
-    caps = []
     for p in paths:
         if not p.is_file():
             raise ValueError(f"video: no such file {p}")
-        cap = cv2.VideoCapture(str(p))
-        if not cap.isOpened():
-            raise ValueError(f"{p}: not a video OpenCV can read")
-        caps.append(cap)
+    caps = []
+    try:
+        for p in paths:
+            caps.append(_open_video(p))
+    except BaseException:
+        for c in caps:
+            c.release()
+        raise
     counts = [int(c.get(cv2.CAP_PROP_FRAME_COUNT)) for c in caps]
     length = min(counts) if all(n > 0 for n in counts) else None
 
@@ -146,7 +203,8 @@ def video_source(left, right=None, sbs: bool = False) -> FrameSource:
             while True:
                 imgs = []
                 for c in caps:
-                    ok, img = c.read()
+                    with _quiet_fd2():
+                        ok, img = c.read()
                     if not ok:
                         return
                     imgs.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
@@ -182,3 +240,32 @@ def open_source(*, left=None, right=None, pairs=None, video=None, sbs: bool = Fa
         raise ValueError(f"video: expected 1 (with sbs=True) or 2 videos, got {len(vids)}")
     return video_source(vids[0], vids[1] if len(vids) == 2 else None, sbs=sbs)
 
+
+
+# ------------------------------------------------------------------------------------------ checks
+def _size_mismatch(right, right_wh, left_wh) -> ValueError:
+    return ValueError(f"{right}: right image is {right_wh[0]}x{right_wh[1]}, left {left_wh[0]}x{left_wh[1]}")
+
+
+def check_frame(frame: Frame, views: int, mode: str) -> None:
+    """A frame a run can use: with a right image when ``views`` is 2, of the left image's size."""
+    if views == 2 and frame.right is None:
+        raise ValueError(f"{frame.files[0] if frame.files else frame.name}: no right image for mode {mode!r}")
+    if frame.right is not None and frame.right.shape != frame.left.shape:
+        (h, w), (rh, rw) = frame.left.shape[:2], frame.right.shape[:2]
+        raise _size_mismatch(frame.files[-1] if frame.files else frame.name, (rw, rh), (w, h))
+
+
+def check_files(source: FrameSource) -> dict:
+    """Every image file of ``source`` looked at before a run, as cheaply as its format allows
+    (:func:`mvpvnet.io.images.image_size`): a file that is empty or holds no image, or a pair whose left and
+    right sizes differ, raises ValueError naming the file. Returns the frame shapes (H, W, 3) found, in
+    order of appearance, each with its first left image (a JPEG's size is known only once it is decoded)."""
+    shapes: dict = {}
+    for left, right in source.images:
+        sizes = [image_size(p) for p in (left, right) if p is not None]
+        if len(sizes) == 2 and None not in sizes and sizes[0] != sizes[1]:
+            raise _size_mismatch(right, sizes[1], sizes[0])
+        if sizes[0] is not None:
+            shapes.setdefault((sizes[0][1], sizes[0][0], 3), left)
+    return shapes
