@@ -11,7 +11,7 @@
 # on CPUs with and without bf16.
 name: demo
 system: mono
-seed: 0
+seed: 0                 # 0 .. 2**32-1 (every numeric key's range: docs/training.md, Ranges)
 model:
   backbone: resnet18
   num_keypoints: 9
@@ -45,10 +45,10 @@ train:
 augment:
   enabled: true
   scale_range: [0.8, 1.2]
-  rotation_deg: 15.0
+  rotation_deg: 15.0     # 0..180
   blur_p: 0.2
   background_p: 0.5
-  crop_px: [96, 128]    # object-centred crops (and 30% anywhere): a twentieth of a 640x360 image per step
+  crop_px: [96, 128]    # ints in [16, 4096]; object-centred crops (and 30% anywhere): a twentieth of a 640x360 image per step
 eval:
   priors: true
   overlays: 4
@@ -60,5 +60,5 @@ synth:
   frames: 1
   test_poses: 10        # held-out texture: 10 sequences of 3 frames, each a new table instance, placement and light
   test_frames: 3
-  scale: 0.5
+  scale: 0.5            # 0.05..4 of TOD's 1280x720
   workers: 2

@@ -4,7 +4,7 @@
 # original PVNet code (Adam, lr 1e-3 halved every 20 epochs from epoch 20).
 name: stereo18
 system: stereo
-seed: 0
+seed: 0                 # 0 .. 2**32-1 (every numeric key's range: docs/training.md, Ranges)
 model:
   backbone: resnet18
   num_keypoints: 9
@@ -31,9 +31,9 @@ augment:
   saturation: 0.25
   hue: 0.04
   blur_p: 0.3
-  blur_sigma_px: [0.5, 1.5]
+  blur_sigma_px: [0.5, 1.5]  # px, each in (0, 20]
   scale_range: [0.8, 1.2]
-  rotation_deg: 0.0
+  rotation_deg: 0.0     # 0..180
   background_p: 0.5
   background_dir: null
 eval:

@@ -4,14 +4,16 @@ A configuration is a nested dict whose every leaf is declared in :data:`SCHEMA` 
 types and default. :func:`load_config` merges, in order, the defaults, the YAML file and the
 command-line overrides (dotted keys, values parsed as YAML scalars: ``train.lr=1e-4``,
 ``data.test_texture=all``, ``augment.background_dir=null``). An unknown key anywhere raises
-:class:`ConfigError` naming it and listing the valid keys; a value of the wrong type raises naming the
-key, the expected types and the value.
+:class:`ConfigError` naming it and listing the valid keys; a value of the wrong type, or a number
+outside the key's documented range (:data:`RANGES`), raises naming the key, what it must be and the value.
 """
 from __future__ import annotations
 
 import copy
 import math
+import numbers
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
@@ -19,8 +21,8 @@ import yaml
 
 from .systems import SYSTEMS
 
-__all__ = ["ConfigError", "SCHEMA", "default_config", "load_config", "apply_overrides", "validate",
-           "get", "flatten", "dump_config"]
+__all__ = ["ConfigError", "SCHEMA", "RANGES", "Range", "check_range", "default_config", "load_config",
+           "apply_overrides", "validate", "get", "flatten", "dump_config"]
 
 
 class ConfigError(ValueError):
@@ -111,6 +113,115 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "synth.workers": ((int,), 2, "rendering processes"),
 }
 
+@dataclass(frozen=True)
+class Range:
+    """The documented values of a numeric setting: ``low`` to ``high``, each end closed unless marked
+    open; an infinite ``high`` admits every finite number (inf and NaN are never in a range)."""
+    low: float
+    high: float = math.inf
+    low_open: bool = False
+    high_open: bool = False
+
+    def __contains__(self, x) -> bool:
+        if not _is_number(x) or (not isinstance(x, numbers.Integral) and not math.isfinite(x)):
+            return False
+        above = x > self.low if self.low_open else x >= self.low
+        below = x < self.high if self.high_open else x <= self.high
+        return above and below
+
+    def __str__(self) -> str:
+        if self.high == math.inf:
+            return f"{'>' if self.low_open else '>='} {_fmt(self.low)}"
+        return f"{'(' if self.low_open else '['}{_fmt(self.low)}, {_fmt(self.high)}{')' if self.high_open else ']'}"
+
+
+def _fmt(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else repr(float(x))
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
+_POSITIVE, _NON_NEGATIVE, _COUNT, _SIZE = Range(0, low_open=True), Range(0), Range(1), Range(0)
+_UNIT = Range(0, 1)
+
+# dotted key -> its documented range (docs/training.md, "Ranges"), checked by validate(). The upper ends
+# keep a run's sizes and counts within what the machine and torch can hold: 2**32 - 1 is numpy's
+# largest seed, 4 x TOD's 1280x720 the largest image, 4096 the largest crop.
+RANGES: dict[str, Range] = {
+    "seed": Range(0, 2 ** 32 - 1),
+    "model.num_keypoints": Range(4, 256),
+    "model.width": Range(0.125, 1.0),
+    "data.test_texture": Range(0, 99),
+    "data.val_fraction": Range(0, 1, high_open=True),
+    "data.image_scale": Range(0.05, 4.0),
+    "data.max_train_samples": _COUNT,
+    "data.max_val_samples": _COUNT,
+    "data.max_test_samples": _COUNT,
+    "data.num_workers": Range(0, 256),
+    "train.epochs": _COUNT,
+    "train.max_steps": _COUNT,
+    "train.max_minutes": _NON_NEGATIVE,
+    "train.batch_size": Range(1, 65536),
+    "train.lr": Range(0, 1, low_open=True),
+    "train.weight_decay": _UNIT,
+    "train.lr_gamma": Range(0, 1, low_open=True),
+    "train.warmup_fraction": Range(0, 1, high_open=True),
+    "train.grad_clip": _POSITIVE,
+    "train.val_every": _COUNT,
+    "train.checkpoint_every": _COUNT,
+    "train.log_every": _COUNT,
+    "train.threads": Range(1, 1024),
+    "augment.brightness": _UNIT,
+    "augment.contrast": _UNIT,
+    "augment.saturation": _UNIT,
+    "augment.hue": Range(0, 0.5),
+    "augment.blur_p": _UNIT,
+    "augment.blur_sigma_px": Range(0, 20, low_open=True),
+    "augment.scale_range": Range(0.1, 10),
+    "augment.rotation_deg": Range(0, 180),
+    "augment.background_p": _UNIT,
+    "augment.crop_px": Range(16, 4096),
+    "eval.overlays": _SIZE,
+    "synth.poses": _SIZE,
+    "synth.frames": _SIZE,
+    "synth.scale": Range(0.05, 4.0),
+    "synth.test_poses": _SIZE,
+    "synth.test_frames": _SIZE,
+    "synth.workers": Range(1, 256),
+}
+# list settings: each item in the key's range; what the list is
+_PAIRS = {"augment.blur_sigma_px": "[low, high] with low <= high, each",
+          "augment.scale_range": "[low, high] with low <= high, each",
+          "augment.crop_px": "null or [height, width], ints"}
+_INT_ITEMS = ("augment.crop_px",)
+
+
+def check_range(key: str, value, name: str) -> None:
+    """Raise ConfigError ``"<name>: must be in <range>, got <value>"`` when ``value`` lies outside the
+    documented range of config key ``key`` (:data:`RANGES`): the one rule for a library parameter or
+    command-line flag that sets what the key sets (``name`` names it)."""
+    if value not in RANGES[key] or (_integer(key) and not isinstance(value, numbers.Integral)):
+        raise ConfigError(f"{name}: must be {_range_text(key)}, got {value!r}")
+
+
+def _range_text(key: str) -> str:
+    r = RANGES[key]
+    if r.high != math.inf:
+        return f"in {r}"
+    return str(r) if _integer(key) else f"a finite number {r}"
+
+
+def _integer(key: str) -> bool:
+    return int in SCHEMA[key][0] and float not in SCHEMA[key][0]
+
+
+def _run_name_ok(name: str) -> bool:
+    """One path component: the run folder stays inside train.out_dir."""
+    return name not in ("", ".", "..") and not any(c in name for c in ("/", "\\", "\0"))
+
+
 _CHOICES = {
     "system": SYSTEMS,
     "model.backbone": ("resnet18", "resnet34"),
@@ -169,7 +280,10 @@ def _check_value(key: str, value: Any, source: str) -> Any:
     if isinstance(value, bool) and bool not in types:
         ok = False
     elif isinstance(value, int) and not isinstance(value, bool) and float in types:
-        value, ok = float(value), True
+        try:
+            value, ok = float(value), True
+        except OverflowError:  # an int past the floats: no setting reaches it
+            raise ConfigError(f"config key {key!r} ({source}) must be {_range_text(key)}, got {value}") from None
     else:
         ok = isinstance(value, types)
     if not ok:
@@ -177,7 +291,19 @@ def _check_value(key: str, value: Any, source: str) -> Any:
         raise ConfigError(f"config key {key!r} ({source}) must be {names}, got {value!r}")
     if key in _CHOICES and value not in _CHOICES[key]:
         raise ConfigError(f"config key {key!r} ({source}) must be one of {list(_CHOICES[key])}, got {value!r}")
+    if key in _PAIRS and key not in _INT_ITEMS and isinstance(value, list):
+        value = [_yaml_float(x) for x in value]
     return value
+
+
+def _yaml_float(x):
+    """A list item YAML 1.1 left a string ("1e-1") as the number it spells; anything else as it is."""
+    if isinstance(x, str):
+        try:
+            return float(x)
+        except ValueError:
+            pass
+    return x
 
 
 def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
@@ -194,59 +320,27 @@ def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
     tt = flat.get("data.test_texture")
     if isinstance(tt, str) and tt != "all":
         raise ConfigError(f"config key 'data.test_texture' ({source}) must be 0..9 or 'all', got {tt!r}")
-    if isinstance(tt, int) and not 0 <= tt <= 99:
-        raise ConfigError(f"config key 'data.test_texture' ({source}) must be a texture number, got {tt}")
-    vf = flat.get("data.val_fraction")
-    if vf is not None and not 0.0 <= vf < 1.0:
-        raise ConfigError(f"config key 'data.val_fraction' ({source}) must be in [0, 1), got {vf}")
-    for key in ("augment.scale_range", "augment.blur_sigma_px"):
+    name = flat.get("name")
+    if name is not None and not _run_name_ok(name):
+        raise ConfigError(f"config key 'name' ({source}): must be a single folder name (not empty, '.' or '..', "
+                          f"no '/' or '\\') so that the run stays inside train.out_dir, got {name!r}")
+    for key, allowed in RANGES.items():
         v = flat.get(key)
-        if v is not None and (len(v) != 2 or not all(isinstance(x, _NUM) for x in v) or v[0] > v[1] or v[0] <= 0):
-            raise ConfigError(f"config key {key!r} ({source}) must be [low, high] with 0 < low <= high, got {v!r}")
-    crop = flat.get("augment.crop_px")
-    if crop is not None and (len(crop) != 2 or not all(isinstance(x, int) and x >= 16 for x in crop)):
-        raise ConfigError(f"config key 'augment.crop_px' ({source}) must be null or [height, width] ints >= 16, "
-                          f"got {crop!r}")
-    for key in ("augment.blur_p", "augment.background_p"):
-        v = flat.get(key)
-        if v is not None and not 0.0 <= v <= 1.0:
-            raise ConfigError(f"config key {key!r} ({source}) must be a probability in [0, 1], got {v}")
-    w = flat.get("model.width")
-    if w is not None and not 0.125 <= w <= 1.0:
-        raise ConfigError(f"config key 'model.width' ({source}) must be in [0.125, 1], got {w}")
-    wf = flat.get("train.warmup_fraction")
-    if wf is not None and not 0.0 <= wf < 1.0:
-        raise ConfigError(f"config key 'train.warmup_fraction' ({source}) must be in [0, 1), got {wf}")
+        if v is None or (key == "data.test_texture" and isinstance(v, str)):
+            continue
+        if key in _PAIRS:
+            ok = len(v) == 2 and all(x in allowed and (isinstance(x, int) or key not in _INT_ITEMS) for x in v)
+            if not ok or (key not in _INT_ITEMS and v[0] > v[1]):
+                raise ConfigError(f"config key {key!r} ({source}): must be {_PAIRS[key]} in {allowed}, got {v!r}")
+        else:
+            check_range(key, v, f"config key {key!r} ({source})")
     if flat.get("train.lr_schedule") == "onecycle" and flat.get("train.max_steps", 1) is None:
         raise ConfigError(f"config key 'train.lr_schedule' ({source}): onecycle needs train.max_steps (the "
                           f"schedule's length in optimiser steps)")
-    for key in ("train.epochs", "train.batch_size", "train.val_every", "train.checkpoint_every", "train.log_every",
-                "train.max_steps", "train.threads", "data.max_train_samples", "data.max_val_samples",
-                "data.max_test_samples", "synth.workers"):
-        v = flat.get(key)
-        if v is not None and v < 1:
-            raise ConfigError(f"config key {key!r} ({source}) must be >= 1, got {v}")
-    for key, low in (("data.num_workers", 0), ("eval.overlays", 0), ("model.num_keypoints", 4), ("synth.poses", 0),
-                     ("synth.frames", 0), ("synth.test_poses", 0), ("synth.test_frames", 0)):
-        v = flat.get(key)
-        if v is not None and v < low:
-            raise ConfigError(f"config key {key!r} ({source}) must be >= {low}, got {v}")
     nk, kps = flat.get("model.num_keypoints"), flat.get("data.keypoints")
     if kps == "fps9" and nk is not None and nk != 9:
         raise ConfigError(f"config key 'model.num_keypoints' ({source}) must be 9 with data.keypoints=fps9 "
                           f"(8 FPS keypoints + the centre), got {nk}")
-    for key in ("train.lr", "data.image_scale", "synth.scale"):  # > 0 and finite
-        v = flat.get(key)
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise ConfigError(f"config key {key!r} ({source}) must be a finite number > 0, got {v}")
-    for key in ("train.weight_decay", "train.lr_gamma", "train.grad_clip", "train.max_minutes", "augment.brightness",
-                "augment.contrast", "augment.saturation", "augment.hue", "augment.rotation_deg"):  # >= 0, finite
-        v = flat.get(key)
-        if v is not None and not (math.isfinite(v) and v >= 0):
-            raise ConfigError(f"config key {key!r} ({source}) must be a finite number >= 0, got {v}")
-    gc = flat.get("train.grad_clip")
-    if gc is not None and gc <= 0:
-        raise ConfigError(f"config key 'train.grad_clip' ({source}) must be null or > 0, got {gc}")
     ms = flat.get("train.lr_milestones")
     if ms is not None and not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in ms):
         raise ConfigError(f"config key 'train.lr_milestones' ({source}) must be a list of epoch numbers (ints >= 0), "
@@ -294,6 +388,10 @@ def parse_override(text: str) -> tuple[str, Any]:
         raise ConfigError(f"override {text!r} must look like key=value; valid keys: {_valid_keys_text()}")
     key, raw = text.split("=", 1)
     key = key.strip()
+    try:
+        raw.encode("utf-8")
+    except UnicodeEncodeError:  # a path of non-UTF-8 bytes (surrogate-escaped in argv): YAML cannot hold it
+        return key, raw.strip()
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError as exc:

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 import warnings
@@ -39,8 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--poses", type=int, default=4, help="pose sequences per texture (default 4)")
     p.add_argument("--frames", type=int, default=80, help="frames per sequence (default 80)")
     p.add_argument("--scale", type=float, default=0.25,
-                   help="image scale of TOD's 1280x720 rig (default 0.25 -> 320x180)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+                   help="image scale of TOD's 1280x720 rig, in [0.05, 4] (default 0.25 -> 320x180)")
+    p.add_argument("--seed", type=int, default=0, help="random seed, in [0, 4294967295] (default 0)")
     p.add_argument("--depth", action="store_true", help="also write NNNNNN_Dt.exr / NNNNNN_Do.exr depth")
     p.add_argument("--antialias", type=int, default=2, help="n x n samples per object pixel (1 = off; default 2)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
@@ -53,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run("mvpvnet-synth", lambda: _main(args), args.debug, {"name": "--name", "model": "--model"})
+    return run("mvpvnet-synth", lambda: _main(args), args.debug, {"name": "--name", "model": "--model", "scale": "--scale",
+                                                                 "seed": "--seed"})
 
 
 def _main(args) -> int:
@@ -63,8 +63,6 @@ def _main(args) -> int:
         raise ValueError(f"--workers: expected >= 1, got {args.workers}")
     if args.antialias < 1:
         raise ValueError(f"--antialias: expected >= 1, got {args.antialias}")
-    if not (math.isfinite(args.scale) and args.scale > 0):
-        raise ValueError(f"--scale: expected a finite number > 0, got {args.scale}")
     if args.model is None and (args.name is not None or args.symmetry != "none" or args.units != "m"):
         raise ValueError("--name, --symmetry and --units apply to --model only")
     with warnings.catch_warnings():  # unit and repair warnings as one line each

@@ -3,7 +3,7 @@ system, the augmentations, the CSV logs. Names load on first use."""
 from ..lazy import lazy_getattr
 
 _LAZY = {
-    "train": ".trainer", "Trainer": ".trainer", "TrainResult": ".trainer", "run_dir_for": ".trainer",
+    "train": ".trainer", "Trainer": ".trainer", "TrainResult": ".trainer", "run_dir_for": ".runs",
     "ViewSampleSet": ".items", "view_layout": ".items", "resize_views": ".items", "sample_views": ".items",
     "Augmenter": ".augment", "TrainLogger": ".logs",
 }

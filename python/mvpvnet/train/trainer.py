@@ -10,13 +10,13 @@ Files in the run folder (``<train.out_dir>/<name>/``, or ``.../<name>/T<k>/`` fo
 ``train_log.csv`` (loss per logged step), ``val_log.csv`` (metrics per validation), ``tb/``
 (TensorBoard, when the ``tensorboard`` package is installed). Checkpoints (:mod:`mvpvnet.checkpoint`)
 are written atomically and hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs plus the optimiser,
-scheduler, RNG states, epoch and step, so ``resume=True`` continues a killed run exactly. The training
-items are :class:`mvpvnet.train.items.ViewSampleSet`.
+scheduler, RNG states, epoch and step, so ``resume=True`` continues a killed run exactly (and does
+nothing for a finished one). Every start removes the temporary checkpoints a killed writer left
+(:func:`remove_stale_temp_files`). The training items are :class:`mvpvnet.train.items.ViewSampleSet`.
 """
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,15 +34,11 @@ from .items import ViewSampleSet
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger
+from .runs import check_out_dir, remove_stale_temp_files, run_dir_for
 
-__all__ = ["TrainResult", "Trainer", "train", "run_dir_for", "check_out_dir", "check_device_config"]
+__all__ = ["TrainResult", "Trainer", "train", "check_device_config", "MIN_IMAGE_PX"]
 
-
-
-
-def run_dir_for(cfg: dict, test_texture: int) -> Path:
-    base = Path(cfg["train"]["out_dir"]) / cfg["name"]
-    return base / f"T{test_texture}" if cfg["data"]["test_texture"] == "all" else base
+MIN_IMAGE_PX = 32  # the shorter side of a network image: two cells of the feature map at output stride 16
 
 
 # -------------------------------------------------------------------------------------------- trainer
@@ -177,8 +173,16 @@ class Trainer:
         run = self._start()
         if self.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
+            remove_stale_temp_files(self.run_dir)
         if resume:
             self._restore(run)
+            done = self._finished(run)
+            if done:
+                if self.is_main:
+                    print(f"[mvpvnet-train] {self.last_path} is already finished ({done}): nothing to do")
+                run.t0 = time.time()
+                run.epochs_done = run.start_epoch
+                return self._result(run)
         if self.is_main:
             (self.run_dir / "config.yaml").write_text(dump_config(self.cfg))
         logger = TrainLogger(self.run_dir, enabled=self.is_main, tensorboard=t["tensorboard"], append=resume and run.step > 0,
@@ -194,8 +198,20 @@ class Trainer:
             logger.close()
         if not self.best_path.exists() and self.is_main:
             raise RuntimeError(f"training of {self.run_dir} ended before any checkpoint was written")
+        return self._result(run)
+
+    def _result(self, run: "_Run") -> TrainResult:
         return TrainResult(self.run_dir, self.test_texture, self.best_path, self.last_path, run.best_score,
                            run.best_epoch, run.epochs_done, run.step, run.seconds(), run.history)
+
+    def _finished(self, run: "_Run") -> str | None:
+        """Why a restored run has nothing left to do (max_steps taken, or every epoch done), or None."""
+        t = self.cfg["train"]
+        if t["max_steps"] is not None and run.step >= t["max_steps"]:
+            return f"step {run.step}, train.max_steps={t['max_steps']}"
+        if run.start_epoch >= t["epochs"]:
+            return f"epoch {run.start_epoch}, train.epochs={t['epochs']}"
+        return None
 
     def _start(self) -> "_Run":
         """A fresh run: the seeded network, optimiser, scheduler, loss scaler and training items."""
@@ -207,7 +223,11 @@ class Trainer:
                 net, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         train_set = ViewSampleSet(self.dataset, self.train_idx, cfg["system"], augment_cfg=cfg["augment"],
                                   image_scale=cfg["data"]["image_scale"], seed=cfg["seed"], cache=cfg["data"]["cache"])
-        _, _, _, K0, baseline0 = train_set.load_views(0)
+        images, _, _, K0, baseline0 = train_set.load_views(0)
+        h, w = images.shape[1:3]
+        if min(h, w) < MIN_IMAGE_PX:
+            raise ConfigError(f"config key 'data.image_scale': {cfg['data']['image_scale']} makes the network's "
+                              f"images {w}x{h} px; it needs at least {MIN_IMAGE_PX} px a side (raise data.image_scale)")
         # fp16 needs loss scaling; bf16 and fp32 do not (the scaler is then a no-op)
         scaler = torch.amp.GradScaler(self.device.type, enabled=self.autocast_dtype == torch.float16)
         return _Run(net, model, opt, sched, scaler, train_set, K0, baseline0)
@@ -218,8 +238,12 @@ class Trainer:
             if self.is_main:
                 print(f"[mvpvnet-train] no {self.last_path} to resume from: starting fresh")
             return
-        ck = ckpt.load(self.last_path, require=ckpt.TRAINING_KEYS)
-        point = ckpt.restore_training(ck, run.net, run.opt, run.sched, run.scaler)
+        ck = ckpt.load(self.last_path, require=ckpt.TRAINING_KEYS)  # checks the counters' kinds and ranges
+        check_resume_schedule(ck, self.last_path, self.cfg["train"])
+        try:
+            point = ckpt.restore_training(ck, run.net, run.opt, run.sched, run.scaler)
+        except ValueError as exc:  # a state that does not fit (weights, optimiser, RNG): say which file
+            raise ValueError(f"{self.last_path}: {exc}") from None
         run.start_epoch, run.skip_batches, run.step = point.epoch, point.batch_in_epoch, point.step
         run.best_score, run.best_epoch, run.history = point.best_score, point.best_epoch, point.history
         run.min_mask = point.min_mask
@@ -256,9 +280,10 @@ class Trainer:
                 torch.nn.utils.clip_grad_norm_(run.net.parameters(), t["grad_clip"])
             run.scaler.step(run.opt)
             run.scaler.update()
-            if t["lr_schedule"] == "onecycle":
-                run.sched.step()
             run.step += 1
+            # the one-cycle schedule has max_steps values, one for each step: none to move on to after the last
+            if t["lr_schedule"] == "onecycle" and run.step < t["max_steps"]:
+                run.sched.step()
             batch_in_epoch += 1
             lt, ls, lv = (float(x.detach()) for x in loss)
             if self.is_main and (run.step % t["log_every"] == 0 or run.step == 1):
@@ -364,19 +389,19 @@ def _n_batches(train_set, t, world) -> int:
 
 
 
-def check_out_dir(out_dir) -> None:
-    """Refuse (ConfigError naming ``train.out_dir``) an output folder that is a file or cannot be
-    written, before any work starts; creates it when it is new."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"config key 'train.out_dir': {out} is a file; expected a folder (new or existing)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-test.{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise ConfigError(f"config key 'train.out_dir': cannot write in {out} ({exc.strerror or exc})") from None
+def check_resume_schedule(ck: dict, path, t: dict) -> None:
+    """Refuse (ConfigError naming the key) a resume whose ``train.lr_schedule`` or one-cycle length
+    differs from the checkpoint's: a schedule cannot be changed halfway."""
+    state = ck["scheduler_state"]
+    if not isinstance(state, dict):
+        return  # restore_training names it
+    stored = "onecycle" if "total_steps" in state else "step"
+    if stored != t["lr_schedule"]:
+        raise ConfigError(f"config key 'train.lr_schedule': {path} was trained with the {stored} schedule, and a "
+                          f"resumed run keeps it (got {t['lr_schedule']})")
+    if stored == "onecycle" and state["total_steps"] != t["max_steps"]:
+        raise ConfigError(f"config key 'train.max_steps': the one-cycle schedule of {path} is "
+                          f"{state['total_steps']} steps long, and a resumed run keeps it (got {t['max_steps']})")
 
 
 def check_device_config(cfg: dict) -> None:

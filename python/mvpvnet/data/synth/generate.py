@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from ...config import check_range
 from ...geometry import stereo_right_transform, transform
 from ..tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params, format_key_targets
 from .io import atomic_write_bytes, encode_exr_depth, encode_png
@@ -68,9 +69,8 @@ def rig_json(rig: str, cam: Camera) -> str:
 
 def rig_camera(scale: float = 0.25) -> Camera:
     """TOD's camera with intrinsics and image size scaled by ``scale`` (0.25 -> 320 x 180)."""
+    check_range("synth.scale", scale, "scale")
     s = float(scale)
-    if not (0 < s <= 4):
-        raise ValueError(f"scale: expected 0 < scale <= 4, got {scale}")
     c = TOD_CAMERA
     return Camera(c.fx * s, c.fy * s, c.cx * s, c.cy * s, c.baseline, float(round(c.resx * s)),
                   float(round(c.resy * s)))
@@ -280,6 +280,7 @@ def generate(out, objects=None, textures=tuple(range(10)), poses=4, frames=80, s
         raise ValueError(f"antialias: expected >= 1, got {antialias}")
     if int(workers) < 1:
         raise ValueError(f"workers: expected >= 1, got {workers}")
+    check_range("seed", seed, "seed")
     cam = rig_camera(scale)
     out = Path(out)
     (out / "objects").mkdir(parents=True, exist_ok=True)

@@ -4,6 +4,8 @@ TOD's vertex-only ``.obj`` text written for either.
 """
 from __future__ import annotations
 
+import io
+import os
 import re
 import warnings
 import zlib
@@ -181,6 +183,15 @@ def _repair(mesh: trimesh.Trimesh, what: str, material: str) -> trimesh.Trimesh:
     return mesh
 
 
+def _obj_text(data: bytes) -> str:
+    """An OBJ file's text: UTF-8, else Latin-1 (every byte is a Latin-1 character). OBJ's own syntax is
+    ASCII; other bytes appear in comments and names only."""
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")
+
+
 @lru_cache(maxsize=8)
 def load_object(model, units: str = "m", symmetry: str = "none", material: str = "glass",
                 name: str | None = None) -> SynthObject:
@@ -218,7 +229,17 @@ def load_object(model, units: str = "m", symmetry: str = "none", material: str =
     if not path.is_file():
         raise ValueError(f"model: {path}: file not found")
     try:
-        loaded = trimesh.load(str(path), force="mesh")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"model: cannot read {path} ({exc.strerror or exc})") from None
+    file_type = path.suffix.lower().lstrip(".")
+    if file_type == "obj":
+        data = _obj_text(data).encode("utf-8")
+    # from the bytes, not the path, and with the folder (for files the mesh refers to) as the resolver's
+    # root: trimesh encodes the file's name as UTF-8, which a non-UTF-8 name is not
+    resolver = trimesh.resolvers.FilePathResolver(os.path.join(os.fspath(path.parent), ""))
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=file_type, force="mesh", resolver=resolver)
     except Exception as exc:  # trimesh raises many kinds for unreadable files
         raise ValueError(f"model: cannot read {path} as a mesh ({type(exc).__name__}: {exc})") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:

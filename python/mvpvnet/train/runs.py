@@ -1,0 +1,66 @@
+"""The run folder ``<train.out_dir>/<name>/`` (``.../<name>/T<k>/`` for ``data.test_texture: all``):
+where a run writes, whether it can, and the temporary checkpoints a killed run left there."""
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from ..config import ConfigError
+
+__all__ = ["run_dir_for", "check_out_dir", "remove_stale_temp_files"]
+
+
+def run_dir_for(cfg: dict, test_texture: int) -> Path:
+    """The folder of split ``test_texture`` of the run of ``cfg``."""
+    base = Path(cfg["train"]["out_dir"]) / cfg["name"]
+    return base / f"T{test_texture}" if cfg["data"]["test_texture"] == "all" else base
+
+
+_TEMP_CHECKPOINT_RE = re.compile(r"\..+\.pt\.tmp(\d+)")  # checkpoint.save's temporary name: .<name>.tmp<pid>
+
+
+def remove_stale_temp_files(run_dir) -> list[Path]:
+    """Remove the temporary checkpoints in ``run_dir`` whose writer (the pid in the name) is no longer
+    running: what a kill in the middle of a write leaves. Returns the removed paths."""
+    removed = []
+    try:
+        entries = list(Path(run_dir).iterdir())
+    except OSError:
+        return removed
+    for p in entries:
+        m = _TEMP_CHECKPOINT_RE.fullmatch(p.name)
+        if m and not _running(int(m.group(1))):
+            try:
+                p.unlink()
+                removed.append(p)
+            except OSError:
+                pass
+    return removed
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    except (OverflowError, ValueError, OSError):  # no process can have this pid
+        return False
+    return True
+
+
+def check_out_dir(out_dir) -> None:
+    """Refuse (ConfigError naming ``train.out_dir``) an output folder that is a file or cannot be
+    written, before any work starts; creates it when it is new."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"config key 'train.out_dir': {out} is a file; expected a folder (new or existing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test.{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ConfigError(f"config key 'train.out_dir': cannot write in {out} ({exc.strerror or exc})") from None
