@@ -82,13 +82,15 @@ struct ViewData {
   const double* T_cam_ref = nullptr;  // (4, 4)
 };
 
+inline constexpr int kMaxIterations = 1000000;  // the most Levenberg-Marquardt steps a solve may be given
+
 struct Options {
   Weighting weighting = Weighting::kMahalanobis;
   Init init = Init::kAuto;
   double reject_ratio = 3.0;   // worst view score > ratio * best -> worst view dropped; inf = never
   Loss loss = Loss::kNone;
   double loss_scale = 2.0;     // robust loss scale, in units of the (weighted) residual
-  int max_iterations = 50;     // at most this many LM steps
+  int max_iterations = 50;     // at most this many LM steps, 1 .. kMaxIterations
   bool has_initial_pose = false;
   Eigen::Matrix3d initial_R = Eigen::Matrix3d::Identity();
   Eigen::Vector3d initial_t = Eigen::Vector3d::Zero();
@@ -104,7 +106,9 @@ struct Result {
   // Levenberg-Marquardt steps tried (ceres::TinySolver), accepted or rejected.
   int iterations = 0;
   // The minimiser stopped on a convergence test (gradient, relative step, cost or cost change too
-  // small, not HIT_MAX_ITERATIONS) and every used point lies in front of its camera.
+  // small, not HIT_MAX_ITERATIONS), every used point lies in front of its camera, and the pose is not
+  // at infinity: in some used view the keypoints project at least detail::kMinSpreadPx (0.1 px, RMS
+  // distance from their mean) apart.
   bool converged = false;
   std::vector<std::uint8_t> views_used;  // (V,) 1 where the view entered the solve
   // (V,) the view's score for choosing the best view and rejecting the worst (px^2, lower = more
@@ -122,7 +126,8 @@ struct Result {
   Eigen::Matrix<double, 6, 6> cov = Eigen::Matrix<double, 6, 6>::Constant(std::numeric_limits<double>::quiet_NaN());
 };
 
-// Solves the N-view problem. object_points: (n, 3) m. Throws InputError on bad input.
+// Solves the N-view problem. object_points: (n, 3) m. Throws InputError on bad input, including
+// keypoints that coincide (spread below 0.1 px) or lie on one line in every view used.
 Result Solve(const double* object_points, int n, const std::vector<ViewData>& views,
              const Options& options);
 

@@ -5,6 +5,7 @@
 
 #include <Eigen/Dense>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <string>
@@ -65,6 +66,13 @@ std::vector<View> SelectViews(const double* X, int n, const std::vector<ViewData
   if (n_obs < 4)
     Fail(AllPointsName(o.naming), std::to_string(n_obs) +
                                       " usable keypoint observations (valid, in views not rejected), at least 4 needed");
+  // Keypoints that coincide or lie on one line in every view show the object as a point or a line: like
+  // coincident or collinear object points, they leave the pose undetermined.
+  bool determined = false;
+  for (const View& view : views) determined = determined || (!view.rejected && !Degenerate(view));
+  if (!determined)
+    Fail(AllPointsName(o.naming), "the keypoints coincide (spread below " + Num(kMinSpreadPx) +
+                                      " px) or lie on one line in every view; the pose is not determined");
   return views;
 }
 
@@ -179,6 +187,7 @@ Result Finish(const double* X, const std::vector<View>& views, bool has_cov, con
   res.cost = m.cost;
   res.iterations = m.iterations;
   bool in_front = true;
+  double spread = 0.0;  // the widest spread of the keypoints projected by the result, over the used views
   res.rms_px.assign(V, kNaN);
   res.views_used.assign(V, 0);
   res.view_scores.assign(V, kNaN);
@@ -186,16 +195,24 @@ Result Finish(const double* X, const std::vector<View>& views, bool has_cov, con
     const View& view = views[v];
     res.views_used[v] = !view.rejected && !view.valid_idx.empty();
     if (has_cov) res.view_scores[v] = view.score;
-    double se = 0.0;
+    double se = 0.0, sum_sq = 0.0;
+    Vector2d first = Vector2d::Zero(), sum = Vector2d::Zero();
     for (int i : view.valid_idx) {
       const Vector3d q = view.R * (res.R * Vector3d(X[3 * i], X[3 * i + 1], X[3 * i + 2]) + res.t) + view.t;
       if (!(q(2) > kMinDepth) && res.views_used[v]) in_front = false;
-      const Vector3d h = view.K * (q / q(2));
-      se += (h.head<2>() - Vector2d(view.points[2 * i], view.points[2 * i + 1])).squaredNorm();
+      const Vector2d h = (view.K * (q / q(2))).head<2>();
+      se += (h - Vector2d(view.points[2 * i], view.points[2 * i + 1])).squaredNorm();
+      if (i == view.valid_idx[0]) first = h;
+      sum += h - first;
+      sum_sq += (h - first).squaredNorm();
     }
     if (!view.valid_idx.empty()) res.rms_px[v] = std::sqrt(se / view.valid_idx.size());
+    if (res.views_used[v]) spread = std::max(spread, Spread(static_cast<int>(view.valid_idx.size()), sum, sum_sq));
   }
-  res.converged = m.converged && in_front && res.R.allFinite() && res.t.allFinite() && std::isfinite(res.cost);
+  // A pose so far away that the keypoints project onto one point is where the minimiser stalls (its
+  // gradient vanishes), not a fit: never converged.
+  res.converged = m.converged && in_front && spread >= kMinSpreadPx && res.R.allFinite() && res.t.allFinite() &&
+                  std::isfinite(res.cost);
   if (has_cov && o.loss == Loss::kNone && res.converged)
     PoseCovariance(X, views, res.R, res.t, o.weighting == Weighting::kMahalanobis, &res.cov);
   return res;

@@ -1,6 +1,7 @@
 #include "pnp/validate.h"
 
 #include <Eigen/Dense>
+#include <algorithm>
 #include <cmath>
 #include <sstream>
 #include <utility>
@@ -59,7 +60,8 @@ void CheckOptions(const Options& o) {
   if (!(o.reject_ratio >= 1.0)) Fail("reject_ratio", "must be >= 1 (inf disables), got " + Num(o.reject_ratio));
   if (!(o.loss_scale > 0.0) || !std::isfinite(o.loss_scale))
     Fail("loss_scale_px", "must be finite and > 0, got " + Num(o.loss_scale));
-  if (o.max_iterations < 1) Fail("max_iterations", "must be >= 1, got " + std::to_string(o.max_iterations));
+  if (o.max_iterations < 1 || o.max_iterations > kMaxIterations)
+    Fail("max_iterations", "must be 1.." + std::to_string(kMaxIterations) + ", got " + std::to_string(o.max_iterations));
   if (o.has_initial_pose) {
     if (!IsRotation(o.initial_R)) Fail("initial_pose", "rotation must be finite and orthonormal with det +1");
     if (!o.initial_t.allFinite()) Fail("initial_pose", "translation must be finite");
@@ -152,6 +154,34 @@ View MakeView(const ViewData& d, int v, int n, bool has_cov, const Options& o) {
     view.score = (lo[0] + (k > 1 ? lo[1] : 0.0) + (k > 2 ? lo[2] : 0.0) + (k > 3 ? lo[3] : 0.0)) * 4.0 / k;
   }
   return view;
+}
+
+double Spread(int n, const Vector2d& sum, double sum_sq) {
+  return n > 0 ? std::sqrt(std::max(sum_sq / n - (sum / n).squaredNorm(), 0.0)) : 0.0;
+}
+
+bool Degenerate(const View& view) {
+  const int n = static_cast<int>(view.valid_idx.size());
+  if (n < 3) return true;
+  const int i0 = view.valid_idx[0];
+  const Vector2d p0(view.points[2 * i0], view.points[2 * i0 + 1]);
+  Vector2d sum = Vector2d::Zero();
+  double sum_sq = 0.0;
+  for (int i : view.valid_idx) {
+    const Vector2d d = Vector2d(view.points[2 * i], view.points[2 * i + 1]) - p0;
+    sum += d;
+    sum_sq += d.squaredNorm();
+  }
+  if (Spread(n, sum, sum_sq) < kMinSpreadPx) return true;
+  // on one line: the smaller principal variance vanishes next to the larger (1e-12: a line's rounding)
+  const Vector2d m = sum / n;
+  Eigen::Matrix2d S = Eigen::Matrix2d::Zero();
+  for (int i : view.valid_idx) {
+    const Vector2d d = Vector2d(view.points[2 * i], view.points[2 * i + 1]) - p0 - m;
+    S += d * d.transpose();
+  }
+  const Vector2d ev = Eigen::SelfAdjointEigenSolver<Eigen::Matrix2d>(S, Eigen::EigenvaluesOnly).eigenvalues();
+  return !(ev(0) > 1e-12 * ev(1));
 }
 
 void CheckObjectPoints(const double* X, int n) {

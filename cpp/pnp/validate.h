@@ -22,6 +22,10 @@ using RowMat4 = Eigen::Matrix<double, 4, 4, Eigen::RowMajor>;
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kMinDepth = 1e-9;  // m; points closer than this to a camera plane are unusable
+// px; keypoints of a view spread less than this (RMS distance from their mean) show the object as a
+// point: no pose follows from them, and a solution whose keypoints project so close together lies at
+// "infinity" (the minimiser stops there because nothing changes, not because it fits).
+constexpr double kMinSpreadPx = 0.1;
 
 // The name of every view's points at once in error messages ("points", "left_points/right_points").
 std::string AllPointsName(Naming naming);
@@ -51,6 +55,11 @@ void CheckOptions(const Options& o);
 void CheckObjectPoints(const double* X, int n);
 // Validates view v (n keypoints) and computes its weights and score.
 View MakeView(const ViewData& d, int v, int n, bool has_cov, const Options& o);
+// The usable keypoints of a view fix no pose: fewer than 3, spread below kMinSpreadPx, or on one line.
+bool Degenerate(const View& view);
+// RMS distance of 2D points from their mean, from their sums (shifted by a point of theirs, which keeps
+// the difference of sums exact enough): n points, sum and sum of squares of (p - shift).
+double Spread(int n, const Vector2d& sum, double sum_sq);
 
 // Model point, observation and residual weight of usable keypoint j of a view.
 template <class Obs>

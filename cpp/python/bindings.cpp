@@ -1,13 +1,15 @@
 // pybind11 face of the multi-view PnP library. Every solve takes its arrays by position or name and
 // its settings as one keyword-only PnPOptions: mvpnp::Options, built from option names (the tables in
 // pnp/mvpnp.h, exported as WEIGHTINGS / INITS / LOSSES). Results come back as the named classes
-// Result and BatchResult. Every array is checked (shape, dtype conversion) before the solver runs,
-// and mvpnp::InputError becomes ValueError.
+// Result and BatchResult. Every array is checked (shape, kind of number: a cast never changes a value
+// silently) and every scalar is a real number or an integer before the solver runs, and
+// mvpnp::InputError becomes ValueError.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 #include <pybind11/stl.h>
 
 #include <Eigen/Core>
+#include <climits>
 #include <initializer_list>
 #include <string>
 #include <vector>
@@ -22,9 +24,12 @@ using namespace pybind11::literals;
 namespace {
 
 using mvpnp_py::AsArray;
+using mvpnp_py::AsMask;
 using mvpnp_py::BArr;
 using mvpnp_py::DArr;
 using mvpnp_py::Fail;
+using mvpnp_py::Integer;
+using mvpnp_py::Real;
 
 template <class E, size_t N>
 py::tuple Names(const mvpnp::EnumName<E> (&table)[N]) {
@@ -52,15 +57,15 @@ const char* NameOf(const mvpnp::EnumName<E> (&table)[N], E value) {
 // PnPOptions(*, weighting, init, reject_ratio, loss, loss_scale_px, initial_pose, max_iterations): the
 // names and the pose's form are checked here, the value ranges by mvpnp::Solve before it starts. Each
 // solve sets o.naming, the spelling of its own arguments in error messages.
-mvpnp::Options MakeOptions(py::handle weighting, py::handle init, double reject_ratio, py::handle loss,
-                           double loss_scale_px, py::handle initial_pose, int max_iterations) {
+mvpnp::Options MakeOptions(py::handle weighting, py::handle init, py::handle reject_ratio, py::handle loss,
+                           py::handle loss_scale_px, py::handle initial_pose, py::handle max_iterations) {
   mvpnp::Options o;
   o.weighting = ParseOption(weighting, mvpnp::kWeightingNames, &mvpnp::ParseWeighting, "weighting");
   o.init = init.is_none() ? mvpnp::Init::kAuto : ParseOption(init, mvpnp::kInitNames, &mvpnp::ParseInit, "init");
-  o.reject_ratio = reject_ratio;
+  o.reject_ratio = Real(reject_ratio, "reject_ratio");
   o.loss = ParseOption(loss, mvpnp::kLossNames, &mvpnp::ParseLoss, "loss");
-  o.loss_scale = loss_scale_px;
-  o.max_iterations = max_iterations;
+  o.loss_scale = Real(loss_scale_px, "loss_scale_px");
+  o.max_iterations = static_cast<int>(Integer(max_iterations, "max_iterations", INT_MIN, INT_MAX));
   if (!initial_pose.is_none()) {
     DArr T = AsArray<DArr>(initial_pose, "initial_pose", {4, 4}, "44");
     const double* p = T.data();
@@ -181,7 +186,7 @@ py::object SolveViews(const DArr& X, const py::list& points, const py::list& K, 
       keep.push_back(c);
     }
     if (!valid.is_none() && !valids[v].is_none()) {
-      BArr m = AsArray<BArr>(valids[v], name(mvpnp::ViewArg::kValid, v), {n}, "N");
+      BArr m = AsMask<BArr>(valids[v], name(mvpnp::ViewArg::kValid, v), {n}, "N");
       views[v].valid = reinterpret_cast<const std::uint8_t*>(m.data());
       keep.push_back(m);
     }
@@ -206,13 +211,15 @@ void CheckBaseline(double b) {
   if (!std::isfinite(b) || !(b > 0.0)) Fail("baseline", "must be finite and > 0 m, got " + std::to_string(b));
 }
 
+constexpr int kMaxThreads = 4096;  // n_threads of a batch: 0 (every core) .. this
 constexpr double kIdentity4[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
 
 // solve_stereo: the two views of a rectified pair, left = reference, T_right = [I | (-baseline, 0, 0)].
 py::object SolveStereo(py::handle object_points, py::handle left_points, py::handle right_points, py::handle K,
-                       double baseline, const py::object& left_cov, const py::object& right_cov,
+                       py::handle baseline_m, const py::object& left_cov, const py::object& right_cov,
                        const py::object& left_valid, const py::object& right_valid, mvpnp::Options options) {
   options.naming = mvpnp::Naming::kStereo;
+  const double baseline = Real(baseline_m, "baseline");
   CheckBaseline(baseline);
   DArr X = AsArray<DArr>(object_points, "object_points", {-1, 3}, "N3");
   if (left_cov.is_none() != right_cov.is_none())
@@ -230,12 +237,13 @@ py::object SolveStereo(py::handle object_points, py::handle left_points, py::han
 py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py::handle right_points,
                             py::handle K, py::handle baseline, const py::object& left_cov, const py::object& right_cov,
                             const py::object& left_valid, const py::object& right_valid,
-                            const py::object& initial_pose, mvpnp::Options o, int n_threads) {
+                            const py::object& initial_pose, mvpnp::Options o, py::handle threads) {
+  const int n_threads = static_cast<int>(Integer(threads, "n_threads", 0, kMaxThreads));
   o.naming = mvpnp::Naming::kStereo;
   DArr pl = AsArray<DArr>(left_points, "left_points", {-1, -1, 2}, "BN2");
   const py::ssize_t B = pl.shape(0), n = pl.shape(1);
   DArr pr = AsArray<DArr>(right_points, "right_points", {B, n, 2}, "BN2");
-  DArr Xa = DArr::ensure(object_points);
+  const py::array Xa = py::array::ensure(object_points);  // its number of dimensions, before any conversion
   if (!Xa) {
     PyErr_Clear();
     Fail("object_points", "cannot be read as a numeric array");
@@ -243,7 +251,7 @@ py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py
   const bool shared_X = Xa.ndim() == 2;
   DArr X = shared_X ? AsArray<DArr>(Xa, "object_points", {n, 3}, "N3")
                     : AsArray<DArr>(Xa, "object_points", {B, n, 3}, "BN3");
-  DArr Ka = DArr::ensure(K);
+  const py::array Ka = py::array::ensure(K);
   if (!Ka) {
     PyErr_Clear();
     Fail("K", "cannot be read as a numeric array");
@@ -259,12 +267,12 @@ py::object SolveStereoBatch(py::handle object_points, py::handle left_points, py
     cl = AsArray<DArr>(left_cov, "left_cov", {B, n, 2, 2}, "BN22");
     cr = AsArray<DArr>(right_cov, "right_cov", {B, n, 2, 2}, "BN22");
   }
-  if (!left_valid.is_none()) ml = AsArray<BArr>(left_valid, "left_valid", {B, n}, "BN");
-  if (!right_valid.is_none()) mr = AsArray<BArr>(right_valid, "right_valid", {B, n}, "BN");
+  if (!left_valid.is_none()) ml = AsMask<BArr>(left_valid, "left_valid", {B, n}, "BN");
+  if (!right_valid.is_none()) mr = AsMask<BArr>(right_valid, "right_valid", {B, n}, "BN");
   DArr init_pose;
   bool shared_pose = false;
   if (!initial_pose.is_none()) {
-    DArr a = DArr::ensure(initial_pose);
+    const py::array a = py::array::ensure(initial_pose);
     if (!a) {
       PyErr_Clear();
       Fail("initial_pose", "cannot be read as a numeric array");

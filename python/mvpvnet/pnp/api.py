@@ -77,15 +77,16 @@ class PnPResult(NamedTuple):
     plain pixel RMS reprojection error of each view over its valid keypoints, rejected views
     included (NaN for a view without valid keypoints). iterations: Levenberg-Marquardt steps
     tried, accepted or rejected. converged: the minimiser stopped on a convergence test
-    (gradient, step, cost or cost change too small, not the iteration limit) and every used
-    keypoint lies in front of its camera. views_used: (V,) bool, False
-    for a view rejected by the variance test or without valid keypoints. init: the initialisation
-    that ran ("lowest_variance", "triangulate", "epnp" or "given"; "epnp" also when the 4-point
-    lowest-variance set was degenerate). view_scores: (V,) float, px^2, the score by which the
-    solver picks the best view and rejects the worst (lower = more certain): the sum of the
-    covariance traces of the view's 4 lowest-variance valid keypoints (with k < 4 valid keypoints,
-    that sum times 4 / k); inf for a view without valid keypoints; NaN for every view when no
-    covariances were given (there is no score then).
+    (gradient, step, cost or cost change too small, not the iteration limit), every used
+    keypoint lies in front of its camera, and the pose is not at infinity: in some used view its
+    keypoints project 0.1 px or more apart (RMS spread; a start far away stalls there).
+    views_used: (V,) bool, False for a view rejected by the variance test or without valid
+    keypoints. init: the initialisation that ran ("lowest_variance", "triangulate", "epnp" or
+    "given"; "epnp" also when the 4-point lowest-variance set was degenerate). view_scores: (V,)
+    float, px^2, the score by which the solver picks the best view and rejects the worst (lower =
+    more certain): the sum of the covariance traces of the view's 4 lowest-variance valid
+    keypoints (with k < 4 valid keypoints, that sum times 4 / k); inf for a view without valid
+    keypoints; NaN for every view when no covariances were given (there is no score then).
     cov: (6, 6) float, the Gauss-Newton covariance of the pose error
     ``e = (rotvec(R @ R_true.T), t - t_true)``: first the rotation error in rad, a perturbation on the
     left in the reference (left camera) frame, then the translation error in m, both in the reference
@@ -183,8 +184,8 @@ def solve_multiview_pnp(
         T_cam_ref: list of V (4, 4) extrinsics, camera_v <- reference (use I for the reference).
         cov: None, or a list of V arrays (N, 2, 2) of keypoint covariances, px^2 (symmetric,
             positive definite where valid).
-        valid: None (all usable) or a list of V (N,) bool (entries may be None); False marks a
-            keypoint unusable in that view, its point / covariance may then hold anything, even NaN.
+        valid: None (all usable) or a list of V (N,) bool, or numbers 0 / 1 (entries may be None); False
+            marks a keypoint unusable in that view, its point / covariance may then hold anything, even NaN.
         weighting: "mahalanobis" (default), "none" or "inverse_cov" (see the module docstring).
         init: None picks "given" when initial_pose is set, else "lowest_variance" with covariances,
             else "epnp". "lowest_variance": P3P on every triple of the 4 lowest-variance keypoints of
@@ -208,9 +209,10 @@ def solve_multiview_pnp(
     Raises:
         ValueError naming the argument: non-finite values, complex / bool / object arrays, fewer
         than 4 usable keypoints, a non-symmetric or non-positive-definite covariance, mismatched
-        shapes, bad options (a bool baseline, max_iterations outside [1, 10^6], an integer that does
-        not fit), a non-rigid initial_pose or T_cam_ref, a degenerate keypoint configuration, no
-        usable view.
+        shapes, bad options (a bool or string baseline, max_iterations outside [1, 10^6], an integer
+        that does not fit), a mask holding anything but bools or 0 / 1, a non-rigid initial_pose or
+        T_cam_ref, object points on one line, image keypoints that coincide (spread < 0.1 px) or lie
+        on one line in every view, no usable view.
     """
     _check_pose_init(init, initial_pose)
     if not isinstance(points, (list, tuple)):
@@ -366,7 +368,7 @@ def solve_stereo_pnp_batch(
         K: (3, 3) shared or (B, 3, 3).
         baseline: scalar or (B,), m.
         left_cov, right_cov: None or (B, N, 2, 2), px^2.
-        left_valid, right_valid: None or (B, N) bool.
+        left_valid, right_valid: None or (B, N) bool (or numbers 0 / 1).
         initial_pose: None, (4, 4) shared or (B, 4, 4); with init=None it means init="given".
         n_threads: worker threads; None = every core.
         Other options as in ``solve_stereo_pnp``, shared by all problems.
@@ -376,7 +378,8 @@ def solve_stereo_pnp_batch(
         solved), and row b equals what ``solve_stereo_pnp`` returns for problem b.
 
     Raises:
-        ValueError for arguments that concern the whole batch (array shapes, options).
+        ValueError for arguments that concern the whole batch (array shapes, kinds of number, masks
+        that are not bools or 0 / 1, options).
     """
     _check_pose_init(init, initial_pose)
     for x, nm in ((object_points, "object_points"), (left_points, "left_points"), (right_points, "right_points"),

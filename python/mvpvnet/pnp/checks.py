@@ -3,6 +3,8 @@ for the solver's options, real-valued arrays, rigid-motion poses and non-colline
 refused with a ValueError naming the argument before the C++ solver sees it."""
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 
 from ..geometry import pose_to_matrix
@@ -15,8 +17,9 @@ _INT_LIMIT = 2 ** 31 - 1  # what the C++ side's int holds
 
 
 def as_number(x, name: str, kind=float):
-    """A Python float / int from ``x``; ValueError naming ``name`` for a bool, a complex, a non-number
-    or (for ints) a value that is not integral or does not fit the solver's 32-bit int."""
+    """A Python float / int from ``x``; ValueError naming ``name`` for a bool, a complex, a string or bytes
+    (``float("0.12")`` would parse it), any other non-number, or (for ints) a value that is not integral
+    or does not fit the solver's 32-bit int."""
     if type(x) is kind:  # the common case, without the checks below (bool is not int here)
         if kind is int and not -_INT_LIMIT <= x <= _INT_LIMIT:
             raise ValueError(f"{name}: {x} does not fit a 32-bit integer")
@@ -24,7 +27,7 @@ def as_number(x, name: str, kind=float):
     if isinstance(x, (bool, np.bool_)) or np.iscomplexobj(x):
         raise ValueError(f"{name}: expected a real {kind.__name__}, got {x!r} ({type(x).__name__})")
     try:
-        if np.ndim(x) != 0:
+        if np.ndim(x) != 0 or not (isinstance(x, numbers.Real) or np.asarray(x).dtype.kind in "iuf"):
             raise TypeError
         if kind is int:
             if int(x) != x:

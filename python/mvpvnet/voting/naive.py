@@ -33,7 +33,12 @@ def ransac_voting_naive(
     """
     mask_t = torch.as_tensor(mask)
     vf_t = torch.as_tensor(vector_field)
-    _check_inputs(mask_t, vf_t, n_hypotheses, inlier_cos, max_rounds, confidence, round_hypotheses, min_pixels)
+    o = _check_inputs(mask_t, vf_t, n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, max_rounds=max_rounds,
+                      confidence=confidence, round_hypotheses=round_hypotheses, topk=topk, min_pixels=min_pixels,
+                      seed=seed)
+    n_hypotheses, inlier_cos, max_rounds, confidence, round_hypotheses, topk, min_pixels, seed = (
+        o["n_hypotheses"], o["inlier_cos"], o["max_rounds"], o["confidence"], o["round_hypotheses"], o["topk"],
+        o["min_pixels"], o["seed"])
     m = mask_t.detach().cpu().numpy().astype(bool)
     vf = vf_t.detach().cpu().double().numpy()
     B, K = vf.shape[:2]

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from .options import check_options, integer, real
 from .ransac import _generator, check_mask_and_field
 from .stages import count_inliers, draw_hypotheses, inlier_mask, sample_pixels
 
@@ -21,16 +22,14 @@ def enforce_detection(seg_logits: torch.Tensor, min_pixels: int, step: float = 0
     image's mask is completely empty, every pixel's p is raised by ``step`` repeatedly until at least
     ``min_pixels`` pixels pass (done in closed form: the smallest number of steps that lifts the
     ``min_pixels``-th most likely pixel over 0.5). Non-empty masks are returned unchanged, however small.
-    Returns (B, H, W) bool.
+    min_pixels: 1 .. 2^31 - 1; step: in (0, 1]. Returns (B, H, W) bool.
     """
     if not isinstance(seg_logits, torch.Tensor) or seg_logits.ndim != 4 or seg_logits.shape[1] != 2:
         raise ValueError(
             f"seg_logits: expected a (B, 2, H, W) tensor, got {getattr(seg_logits, 'shape', type(seg_logits).__name__)}"
         )
-    if int(min_pixels) < 1:
-        raise ValueError(f"min_pixels: expected >= 1, got {min_pixels}")
-    if not float(step) > 0:
-        raise ValueError(f"step: expected > 0, got {step}")
+    min_pixels = integer(min_pixels, "min_pixels", 1, 2 ** 31 - 1)
+    step = real(step, "step", 0.0, 1.0, open_lo=True)
     B, _, H, W = seg_logits.shape
     logits = seg_logits.detach().float()
     prob = torch.sigmoid(logits[:, 1] - logits[:, 0]).reshape(B, H * W)  # = softmax(...)[:, 1]
@@ -39,14 +38,14 @@ def enforce_detection(seg_logits: torch.Tensor, min_pixels: int, step: float = 0
     if bool(empty.any()):
         rows = empty.nonzero()[:, 0]  # only the empty images are lifted
         p = prob[rows]
-        n = min(int(min_pixels), H * W)
+        n = min(min_pixels, H * W)
         q = torch.topk(p, n, dim=1, sorted=False).values.amin(1, keepdim=True)  # the n-th largest probability
-        steps = torch.floor((0.5 - q) / float(step)) + 1
-        lifted = p + steps * float(step) > 0.5
+        steps = torch.floor((0.5 - q) / step) + 1
+        lifted = p + steps * step > 0.5
         # rounding can leave the n-th pixel exactly at the threshold: one more step then
         short = lifted.sum(1, keepdim=True) < n
         if bool(short.any()):
-            lifted = torch.where(short, p + (steps + 1) * float(step) > 0.5, lifted)
+            lifted = torch.where(short, p + (steps + 1) * step > 0.5, lifted)
         mask[rows] = lifted
     return mask.reshape(B, H, W)
 
@@ -83,33 +82,33 @@ def unimodal_mask(
     5. then the pixels closer to the noisy centre than to the top hypothesis are removed.
 
     ``backend``: the voting stages' backend (``mvpvnet.voting.stages.BACKENDS``; "cpp" for CPU tensors).
+    Ranges: ``bin_px`` 1 .. 10^4, ``ratio`` in [0, 1), 0 < ``top_cos`` <= ``inlier_cos``, ``centre_index`` in
+    -K .. K - 1; n_hypotheses, inlier_cos, max_pixels and seed as for ``ransac_voting``
+    (:mod:`mvpvnet.voting.options`).
 
     Returns the (B, H, W) bool mask (unchanged where no noisy centre was found).
     """
     check_mask_and_field(mask, vector_field)
     B, H, W = mask.shape
     K = vector_field.shape[1]
-    if not -K <= int(centre_index) < K:
-        raise ValueError(f"centre_index: {centre_index} out of range for K={K}")
-    if not float(bin_px) > 0:
-        raise ValueError(f"bin_px: expected > 0, got {bin_px}")
-    if not 0 <= float(ratio) < 1:
-        raise ValueError(f"ratio: expected in [0, 1), got {ratio}")
-    if int(n_hypotheses) < 1:
-        raise ValueError(f"n_hypotheses: expected >= 1, got {n_hypotheses}")
-    if not 0 < float(top_cos) <= float(inlier_cos) < 1:
-        raise ValueError(f"top_cos, inlier_cos: expected 0 < top_cos <= inlier_cos < 1, got {top_cos}, {inlier_cos}")
+    if K == 0:
+        raise ValueError("vector_field: no keypoint to take the object centre from (K = 0)")
+    centre_index = integer(centre_index, "centre_index", -K, K - 1)
+    bin_px = real(bin_px, "bin_px", 1.0, 1e4)  # the histogram has (3 W / bin_px) x (3 H / bin_px) bins
+    ratio = real(ratio, "ratio", 0.0, 1.0, open_hi=True)
+    o = check_options(n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, max_pixels=max_pixels, seed=seed)
+    inlier_cos = o["inlier_cos"]
+    top_cos = real(top_cos, "top_cos", 0.0, inlier_cos, open_lo=True)
     dev = vector_field.device
     mask = mask.to(device=dev, dtype=torch.bool)
-    gen = _generator(dev, seed)
-    cf = vector_field[:, int(centre_index)][:, None]  # (B,1,2,H,W)
+    gen = _generator(dev, o["seed"])
+    cf = vector_field[:, centre_index][:, None]  # (B,1,2,H,W)
     with torch.no_grad():
-        px = sample_pixels(mask, cf, int(max_pixels), gen, backend)
-        h, ok = draw_hypotheses(px, int(n_hypotheses), gen, backend)  # centred px
-        w = count_inliers(px, h, float(inlier_cos), ok, backend=backend)[:, 0].float()  # (B,N)
+        px = sample_pixels(mask, cf, o["max_pixels"], gen, backend)
+        h, ok = draw_hypotheses(px, o["n_hypotheses"], gen, backend)  # centred px
+        w = count_inliers(px, h, inlier_cos, ok, backend=backend)[:, 0].float()  # (B,N)
         h = h[:, 0]
         hi = h + px.centre[:, None]  # image px
-        bin_px = float(bin_px)
         nbx, nby = int(-(-3 * W // bin_px)), int(-(-3 * H // bin_px))
         bx = torch.floor((hi[..., 0] + W) / bin_px).long()
         by = torch.floor((hi[..., 1] + H) / bin_px).long()
@@ -129,11 +128,11 @@ def unimodal_mask(
             return torch.gather(h, 1, i[:, None, None].expand(B, 1, 2))[:, 0]
 
         c_top, c_noisy = best_in(top), best_in(second)
-        in_top = inlier_mask(px, c_top[:, None, None], float(top_cos))[:, 0, 0]  # (B,P)
-        in_noisy = inlier_mask(px, c_noisy[:, None, None], float(inlier_cos))[:, 0, 0]
+        in_top = inlier_mask(px, c_top[:, None, None], top_cos)[:, 0, 0]  # (B,P)
+        in_noisy = inlier_mask(px, c_noisy[:, None, None], inlier_cos)[:, 0, 0]
         exclusive = (in_noisy & ~in_top).sum(-1)
-        top_support = count_inliers(px, c_top[:, None, None], float(inlier_cos))[:, 0, 0]
-        noisy = (top_v > 0) & (second_v > 0) & (exclusive > float(ratio) * top_support)
+        top_support = count_inliers(px, c_top[:, None, None], inlier_cos)[:, 0, 0]
+        noisy = (top_v > 0) & (second_v > 0) & (exclusive > ratio * top_support)
 
         if not bool(noisy.any()):
             return mask.clone()

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from . import kernels
+from .options import check_options
 from .stages import (
     FAR_PX,
     GN_ITERS,
@@ -82,22 +83,12 @@ def check_mask_and_field(mask, vector_field) -> None:
         raise ValueError(f"vector_field: shape {tuple(vector_field.shape)} does not match mask {tuple(mask.shape)}")
 
 
-def _check_inputs(mask, vector_field, n_hypotheses, inlier_cos, max_rounds, confidence, round_hypotheses, min_pixels):
+def _check_inputs(mask, vector_field, **options) -> dict:
+    """The voting options checked (:func:`mvpvnet.voting.options.check_options`), after the arrays."""
     check_mask_and_field(mask, vector_field)
     if not vector_field.is_floating_point():
         raise ValueError(f"vector_field: expected floating point values, got {vector_field.dtype}")
-    if int(n_hypotheses) < 1:
-        raise ValueError(f"n_hypotheses: expected >= 1, got {n_hypotheses}")
-    if not 0.0 < float(inlier_cos) < 1.0:
-        raise ValueError(f"inlier_cos: expected in (0, 1), got {inlier_cos}")
-    if int(max_rounds) < 1:
-        raise ValueError(f"max_rounds: expected >= 1, got {max_rounds}")
-    if not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"confidence: expected in (0, 1), got {confidence}")
-    if int(round_hypotheses) < 1:
-        raise ValueError(f"round_hypotheses: expected >= 1, got {round_hypotheses}")
-    if int(min_pixels) < 2:
-        raise ValueError(f"min_pixels: expected >= 2, got {min_pixels}")
+    return check_options(**options)
 
 
 def _empty_result(B: int, K: int, device) -> VotingResult:
@@ -108,12 +99,13 @@ def _empty_result(B: int, K: int, device) -> VotingResult:
 
 
 def _generator(device, seed):
-    """The random source of one vote: a generator on ``device`` seeded with ``seed`` (None: a fresh seed)."""
+    """The random source of one vote: a generator on ``device`` seeded with ``seed`` (None: a fresh seed;
+    else an int checked by ``check_options``)."""
     gen = torch.Generator(device=device)
     if seed is None:
         gen.seed()
     else:
-        gen.manual_seed(int(seed))
+        gen.manual_seed(seed)
     return gen
 
 
@@ -137,40 +129,42 @@ def ransac_voting(
     Args:
         mask: (B, H, W) bool object mask.
         vector_field: (B, K, 2, H, W) per-pixel (dx, dy) towards each keypoint (any length; normalised here).
-        n_hypotheses: hypotheses per keypoint for the Eq. 2.2-2.4 distribution.
-        inlier_cos: cosine threshold theta of Eq. 2.2.
-        max_rounds: most rounds of ``round_hypotheses`` in all (the distribution's rounds included).
-        confidence: RANSAC early-stop confidence.
-        round_hypotheses: hypotheses per RANSAC round.
-        topk: the distribution uses the ``topk`` best-supported of the ``n_hypotheses`` (None: all).
-        max_pixels: object pixels kept per image (a random subset when there are more).
-        min_pixels: fewer object pixels than this gives ``valid=False``.
-        seed: seeds the random draws (same seed, device and input -> same result); None draws fresh.
+        n_hypotheses: hypotheses per keypoint for the Eq. 2.2-2.4 distribution, 1 .. 10^6.
+        inlier_cos: cosine threshold theta of Eq. 2.2, in (0, 1).
+        max_rounds: most rounds of ``round_hypotheses`` in all (the distribution's rounds included),
+            1 .. 10^4.
+        confidence: RANSAC early-stop confidence, in (0, 1).
+        round_hypotheses: hypotheses per RANSAC round, 1 .. 10^6.
+        topk: the distribution uses the ``topk`` best-supported of the ``n_hypotheses`` (None: all),
+            1 .. 2^31 - 1.
+        max_pixels: object pixels kept per image (a random subset when there are more), 2 .. 2^31 - 1.
+        min_pixels: fewer object pixels than this gives ``valid=False``, 2 .. 2^31 - 1.
+        seed: seeds the random draws (same seed, device and input -> same result), 0 .. 2^64 - 1; None
+            draws fresh.
         backend: "torch" (plain PyTorch, any device) or "cpp" (CPU tensors: every stage in the
             extension's kernels, glued in numpy; the same pixels and hypotheses for the same seed,
             counts equal but for pixels within float32 rounding of a cone's edge).
 
-    Returns ``VotingResult`` float32 tensors on ``vector_field``'s device.
+    Returns ``VotingResult`` float32 tensors on ``vector_field``'s device. Raises ValueError naming the
+    option for an option out of its range, a bool, a string, NaN or a non-integer where an integer is needed.
     """
-    _check_inputs(mask, vector_field, n_hypotheses, inlier_cos, max_rounds, confidence, round_hypotheses, min_pixels)
-    if int(max_pixels) < 2:
-        raise ValueError(f"max_pixels: expected >= 2, got {max_pixels}")
-    if topk is not None and int(topk) < 1:
-        raise ValueError(f"topk: expected >= 1 or None, got {topk}")
+    o = _check_inputs(mask, vector_field, n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, max_rounds=max_rounds,
+                      confidence=confidence, round_hypotheses=round_hypotheses, topk=topk, max_pixels=max_pixels,
+                      min_pixels=min_pixels, seed=seed)
     B, K = vector_field.shape[:2]
     dev = vector_field.device
     use_cpp = check_backend(backend, dev) == "cpp"
     if B == 0 or mask.shape[1] == 0 or mask.shape[2] == 0:  # nothing to vote on: empty or invalid results
         return _empty_result(B, K, dev)
-    gen = _generator(dev, seed)
+    gen = _generator(dev, o["seed"])
     with torch.no_grad():
         if use_cpp:
-            ops = _KernelOps(mask, vector_field, gen, int(max_pixels), float(inlier_cos))
+            ops = _KernelOps(mask, vector_field, gen, o["max_pixels"], o["inlier_cos"])
         else:
-            ops = _TorchOps(mask, vector_field, gen, int(max_pixels), float(inlier_cos),
-                            max(int(n_hypotheses), int(round_hypotheses)))
-        return _ransac(ops, int(n_hypotheses), int(max_rounds), float(confidence), int(round_hypotheses), topk,
-                       int(min_pixels))
+            ops = _TorchOps(mask, vector_field, gen, o["max_pixels"], o["inlier_cos"],
+                            max(o["n_hypotheses"], o["round_hypotheses"]))
+        return _ransac(ops, o["n_hypotheses"], o["max_rounds"], o["confidence"], o["round_hypotheses"], o["topk"],
+                       o["min_pixels"])
 
 
 class _VotingOps(Protocol):
