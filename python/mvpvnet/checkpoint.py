@@ -12,8 +12,9 @@ A checkpoint is a dict saved with ``torch.save`` (unpickled on load: load only c
   ``train_seconds``.
 
 :func:`training_checkpoint` writes these keys, :func:`save` writes the file atomically, :func:`load`
-reads and checks it, :func:`build_net` rebuilds the network and :func:`restore_training` puts a run
-back where it stopped. The rules that tie a checkpoint to images live here too:
+reads it and checks its fields (:func:`check_fields`: kinds and ranges, e.g. ``baseline`` 0..10 m, ``K``
+a camera matrix with positive focal lengths), :func:`build_net` rebuilds the network and
+:func:`restore_training` puts a run back where it stopped. The rules that tie a checkpoint to images live here too:
 :class:`ImageRescale` (stored image -> network image under ``image_scale``, and back) and
 :func:`min_mask_pixels`.
 """
@@ -32,9 +33,10 @@ import torch
 
 from .data.splits import leave_one_texture_out
 from .geometry import scale_intrinsics
+from .io.calibration import MAX_BASELINE_M, check_intrinsics
 
-__all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "save", "load", "build_net",
-           "min_mask_pixels", "predictor_kwargs", "image_scale",
+__all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "save", "load", "check_fields",
+           "build_net", "min_mask_pixels", "predictor_kwargs", "image_scale",
            "training_split", "ImageRescale", "load_state", "training_checkpoint", "restore_training", "ResumePoint", "rng_state", "set_rng_state"]
 
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
@@ -116,7 +118,101 @@ def load(path, *, require: Sequence[str] = EVALUATION_KEYS, map_location="cpu") 
         bare = ck and all(isinstance(v, torch.Tensor) for v in ck.values())
         what = "a bare state_dict (network weights only)" if bare else _describe(ck)
         raise ValueError(f"{path}: checkpoint lacks {', '.join(map(repr, missing))} (it holds {what}); {expected}")
+    check_fields(ck, str(path) if isinstance(path, Path) else "checkpoint", require)
     return ck
+
+
+# ------------------------------------------------------------------------------------------ fields
+def _real(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _count(v) -> bool:
+    return _int(v) and v >= 0
+
+
+def _finite(lo: float, hi: float = float("inf"), lo_open: bool = False):
+    return lambda v: _real(v) and np.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi
+
+
+def _points(v) -> bool:
+    try:
+        a = np.asarray(v)
+    except (TypeError, ValueError, RuntimeError):
+        return False
+    return (a.dtype.kind in "iuf" and a.ndim == 2 and a.shape[0] >= 1 and a.shape[1] == 3
+            and bool(np.all(np.isfinite(a))))
+
+
+def _is(*types):
+    return lambda v: isinstance(v, types)
+
+
+# field -> (test, what it must be); None stands for "not recorded" except in the fields a reader requires
+_FIELD_RULES = {
+    "model_config": (_is(dict), "a dict of PVNet keyword arguments"),
+    "keypoints_3d": (_points, "finite (K, 3) model keypoints in metres"),
+    "baseline": (_finite(0.0, MAX_BASELINE_M), f"a number 0..{MAX_BASELINE_M:g} (metres)"),
+    "min_mask_pixels": (_count, "an integer >= 0"),
+    "image_scale": (_finite(0.0, lo_open=True), "a finite number > 0"),
+    "keypoint_cov_scale": (_finite(0.0, lo_open=True), "a finite number > 0"),
+    "object_name": (_is(str), "a string"),
+    "system": (_is(str), "a string"),
+    "test_texture": (_count, "an integer >= 0"),
+    "symmetric": (_is(bool, np.bool_), "true or false"),
+    "diameter_m": (_finite(0.0, lo_open=True), "a finite number > 0 (metres)"),
+    "epoch": (_count, "an integer >= 0"),
+    "batch_in_epoch": (_count, "an integer >= 0"),
+    "global_step": (_count, "an integer >= 0"),
+    "best_epoch": (lambda v: _int(v) and v >= -1, "an integer >= -1 (-1: none yet)"),
+    "best_score": (lambda v: _real(v) and not np.isnan(v), "a number"),
+    "history": (_is(list, tuple), "a list"),
+    "train_seconds": (_finite(0.0), "a finite number >= 0"),
+    "rng_state": (_is(dict), "a dict of generator states"),
+    "config": (_is(dict), "the run's config (a dict)"),
+}
+_CONFIG_RULES = {  # the config entries evaluation and split drawing read
+    "data": (_is(dict), "a mapping"),
+    "data.root": (_is(str, os.PathLike), "a path"),
+    "data.object": (_is(str), "a string"),
+    "data.model_path": (_is(str, os.PathLike), "a path"),
+    "data.val_fraction": (_finite(0.0, 1.0), "a number 0..1"),
+    "seed": (_int, "an integer"),
+}
+
+
+def _refuse(source: str, field: str, what: str, value) -> ValueError:
+    big = isinstance(value, (dict, list, tuple, np.ndarray, torch.Tensor))
+    text = _describe(value) if big else f"{type(value).__name__} {value!r}"
+    return ValueError(f"{source}: {field}: expected {what}, got {text[:80]}")
+
+
+def check_fields(ck: dict, source: str = "checkpoint", require: Sequence[str] = ()) -> None:
+    """ValueError ``"<source>: <field>: expected ..."`` for a field of ``ck`` of the wrong kind or out of
+    range (a string baseline, a K with a zero focal length, a config that is not a mapping, negative
+    counters). A field that is absent or None passes unless it is in ``require``."""
+    for field, value in ck.items():
+        if value is None:
+            if field in require:
+                raise ValueError(f"{source}: {field}: is None; expected a value")
+            continue
+        if field == "K":
+            check_intrinsics(value.numpy() if isinstance(value, torch.Tensor) else value, f"{source}: K")
+            continue
+        rule = _FIELD_RULES.get(field)
+        if rule is not None and not rule[0](value):
+            raise _refuse(source, field, rule[1], value)
+    cfg = ck.get("config") or {}
+    for key, (test, what) in _CONFIG_RULES.items():
+        node = cfg
+        for part in key.split("."):
+            node = node.get(part) if isinstance(node, dict) else None
+        if node is not None and not test(node):
+            raise _refuse(source, f"config.{key}", what, node)
 
 
 def load_state(module, state, what: str, source="checkpoint") -> None:
@@ -185,9 +281,10 @@ def training_split(ck: dict, dataset, test_texture: int | None = None):
     held-out texture (``test_texture`` overrides it), its ``data.val_fraction`` (0.15 when absent) and
     its ``seed`` -- so a script can find the run's seen validation frames again."""
     cfg = ck.get("config") or {}
-    tex = ck.get("test_texture", 0) if test_texture is None else test_texture
-    return leave_one_texture_out(dataset, int(tex), val_fraction=float((cfg.get("data") or {}).get("val_fraction", 0.15)),
-                                 seed=int(cfg.get("seed", 0)))
+    data = cfg.get("data") or {}
+    tex = ck.get("test_texture") if test_texture is None else test_texture
+    return leave_one_texture_out(dataset, int(tex or 0), val_fraction=float(data.get("val_fraction") or 0.15),
+                                 seed=int(cfg.get("seed") or 0))
 
 
 @dataclass(frozen=True)
@@ -331,7 +428,11 @@ def restore_training(ck: dict, net, optimizer, scheduler, scaler) -> ResumePoint
     load_state(scheduler, ck["scheduler_state"], "scheduler_state", "resume checkpoint")
     if ck.get("scaler_state"):
         load_state(scaler, ck["scaler_state"], "scaler_state", "resume checkpoint")
-    set_rng_state(ck["rng_state"])
+    try:
+        set_rng_state(ck["rng_state"])
+    except (TypeError, ValueError, LookupError, AttributeError, RuntimeError) as exc:  # states a generator refuses
+        raise ValueError(f"resume checkpoint: rng_state: damaged ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:120]})") from None
     return ResumePoint(ck["epoch"], ck["batch_in_epoch"], ck["global_step"], ck["best_score"], ck["best_epoch"],
                        ck["history"], min_mask_pixels(ck), ck.get("train_seconds", 0.0))
 

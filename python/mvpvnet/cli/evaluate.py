@@ -51,8 +51,11 @@ def _main(args) -> int:
             from ..eval.run import load_checkpoint
             from ..data.tod import TODDataset
             ck = load_checkpoint(args.checkpoint)
-            root = args.data or ck.get("config", {}).get("data", {}).get("root")
-            obj = args.object or ck.get("object_name")
+            data_cfg = (ck.get("config") or {}).get("data") or {}
+            root = args.data or data_cfg.get("root")
+            obj = args.object or ck.get("object_name") or data_cfg.get("object")
+            if root is None or obj is None:
+                raise ValueError("--data and --object: not given and not recorded in the checkpoint")
             textures = TODDataset(root, obj, model_path=args.model_path).textures
         else:
             try:

@@ -206,14 +206,19 @@ class TODDataset:
             if want is not None and tex not in want:
                 continue
             params = None
-            if (folder / "data_params.pbtxt").is_file():
+            params_path = folder / "data_params.pbtxt"
+            try:
+                has_params = params_path.is_file()
+            except OSError as exc:  # a folder without search permission: its files cannot even be looked at
+                self._skip(folder, f"cannot read the folder ({exc.strerror or exc})")
+                continue
+            if has_params:
                 try:
-                    params = parse_data_params(folder / "data_params.pbtxt")
+                    params = parse_data_params(params_path)
                 except LabelError as exc:
-                    self._skip(folder / "data_params.pbtxt", f"{exc.args[0].split(': ', 1)[-1]} (using per-frame labels)")
+                    self._skip(params_path, f"{exc.args[0].split(': ', 1)[-1]} (using per-frame labels)")
                 except OSError as exc:
-                    self._skip(folder / "data_params.pbtxt", f"cannot read the file ({exc.strerror or exc}; "
-                                                             f"using per-frame labels)")
+                    self._skip(params_path, f"cannot read the file ({exc.strerror or exc}; using per-frame labels)")
             files: dict[int, set] = {}
             try:
                 for f in folder.iterdir():

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..geometry import check_rigid_transform, project
+from ..io.calibration import check_image_side, check_intrinsics
 from .tod_labels import SampleError, project_mask, read_mask, read_rgb
 
 __all__ = ["RigCamera", "CameraView", "read_rig_json", "load_camera_views", "PAIR_NAMES"]
@@ -47,17 +48,34 @@ class CameraView(NamedTuple):
 
 
 def _matrix(value, shape, where: str) -> np.ndarray:
-    try:
-        m = np.asarray(value, np.float64)
-    except (TypeError, ValueError):
-        m = np.zeros(0)
-    if m.shape != shape or not np.all(np.isfinite(m)):
-        raise ValueError(f"{where}: expected a finite {shape[0]}x{shape[1]} matrix, got {value!r:.80}")
+    """A JSON matrix: rows of numbers (true / false, strings and nulls refused: numpy would read true as 1)."""
+    rows = value if isinstance(value, list) and all(isinstance(r, list) for r in value) else None
+    if rows is None or [len(r) for r in rows] != [shape[1]] * shape[0]:
+        raise ValueError(f"{where}: expected a finite {shape[0]}x{shape[1]} matrix (a list of rows), got {value!r:.80}")
+    for v in (v for r in rows for v in r):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{where}: expected finite numbers, got {v!r:.40} ({type(v).__name__})")
+    m = np.asarray(rows, np.float64)
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{where}: expected finite numbers, got {m.tolist()}")
     return m
 
 
+def _image_size(data: dict, path: Path):
+    """``image_size`` [W, H] of rig.json, or None when absent."""
+    size = data.get("image_size")
+    if size is None:
+        return None
+    if not isinstance(size, list) or len(size) != 2:
+        raise ValueError(f"{path}: image_size: expected [width, height], got {size!r:.60}")
+    return tuple(check_image_side(v, f"{path}: image_size") for v in size)
+
+
 def read_rig_json(path) -> tuple[RigCamera, ...]:
-    """The cameras of ``path`` (a ``rig.json``) other than L and R. ValueError names the file and field."""
+    """The cameras of ``path`` (a ``rig.json``) other than L and R. ValueError names the file, the camera and
+    the field: K a camera matrix (positive focal lengths, last row [0, 0, 1]; against ``image_size`` when
+    given, as :func:`mvpvnet.io.calibration.check_intrinsics` checks a calibration's), T_cam_left a rigid
+    transform."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -66,6 +84,7 @@ def read_rig_json(path) -> tuple[RigCamera, ...]:
     views = data.get("views") if isinstance(data, dict) else None
     if not isinstance(views, dict):
         raise ValueError(f"{path}: field 'views' missing or not an object")
+    size = _image_size(data, path)
     out = []
     for name, v in views.items():
         if name in PAIR_NAMES:
@@ -76,8 +95,8 @@ def read_rig_json(path) -> tuple[RigCamera, ...]:
         mask = v.get("mask")
         if mask is not None and (not isinstance(mask, str) or "NNNNNN" not in mask):
             raise ValueError(f"{where}.mask: expected a file pattern with NNNNNN or null")
-        K = _matrix(v.get("K"), (3, 3), f"{where}.K")
-        T = check_rigid_transform(v.get("T_cam_left"), f"{where}.T_cam_left")
+        K = check_intrinsics(_matrix(v.get("K"), (3, 3), f"{where}.K"), f"{where}.K", size)
+        T = check_rigid_transform(_matrix(v.get("T_cam_left"), (4, 4), f"{where}.T_cam_left"), f"{where}.T_cam_left")
         out.append(RigCamera(str(name), v["image"], mask, K, T))
     return tuple(out)
 

@@ -5,6 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Sequence
 
@@ -20,10 +23,53 @@ __all__ = ["write_outputs", "bop_object_id", "write_bop"]
 def write_outputs(report, out_dir: Path, *, dataset, ck: dict, object_name: str,
                   overlay_indices: Sequence[int], skipped: int = 0) -> None:
     """Write summary.json, per_sample.csv, bop/*.csv, tables, overlays and the accuracy curve of an
-    :class:`~mvpvnet.eval.run.EvaluationReport`; sets its ``out_dir`` and ``files``."""
-    from .. import viz
-    out_dir.mkdir(parents=True, exist_ok=True)
+    :class:`~mvpvnet.eval.run.EvaluationReport`; sets its ``out_dir`` and ``files``.
+
+    The files are written into a temporary folder inside ``out_dir`` and moved to their names at the end: a
+    write that fails (a full disk) leaves ``out_dir`` as it was (a folder it had to create is removed) and
+    raises OSError naming ``out_dir``. Files of ``out_dir`` that an evaluation does not write are kept."""
+    out_dir = Path(out_dir)
+    created = None  # the outermost folder this call creates
+    if not out_dir.exists():
+        created = out_dir
+        while not created.parent.exists():
+            created = created.parent
+    tmp = None
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".eval-partial-", dir=out_dir))
+        files = _write_all(report, tmp, dataset=dataset, ck=ck, object_name=object_name,
+                           overlay_indices=overlay_indices, skipped=skipped)
+        for src in sorted(tmp.rglob("*")):  # a folder before what it holds
+            dest = out_dir / src.relative_to(tmp)
+            if src.is_dir():
+                dest.mkdir(exist_ok=True)
+            else:
+                os.replace(src, dest)
+    except BaseException as exc:
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
+        if isinstance(exc, OSError):
+            from ..checkpoint import _free_space
+            why = exc.strerror or " ".join(str(exc).split())
+            free = _free_space(out_dir if created is None else created.parent)
+            raise OSError(exc.errno, f"cannot write the evaluation: {why} ({free})", str(out_dir)) from exc
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)  # its folders, emptied by the moves
+
+    def moved(path):
+        return out_dir / Path(path).relative_to(tmp)
+
     report.out_dir = out_dir
+    report.files = {k: [moved(p) for p in v] if isinstance(v, list) else moved(v) for k, v in files.items()}
+
+
+def _write_all(report, out_dir: Path, *, dataset, ck: dict, object_name: str, overlay_indices: Sequence[int],
+               skipped: int) -> dict:
+    """Every file of an evaluation into ``out_dir``; returns name -> path (or list of paths)."""
+    from .. import viz
     files = {}
     mean_ms = {m: float(np.mean([s.time_ms for s in ss])) if ss else None for m, ss in report.samples.items()}
     summary = {
@@ -56,7 +102,7 @@ def write_outputs(report, out_dir: Path, *, dataset, ck: dict, object_name: str,
         {report.labels.get(m, m): [s.record.add_s_m for s in ss if not is_failed(s.record)]
          for m, ss in report.samples.items()},
         title=f"{object_name}: ADD(-S) accuracy vs threshold")
-    report.files = files
+    return files
 
 
 def _fmt(x):

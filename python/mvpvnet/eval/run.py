@@ -303,9 +303,9 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     if voting_backend not in BACKENDS:
         raise ValueError(f"voting_backend: expected one of {BACKENDS}, got {voting_backend!r}")
     ck = load_checkpoint(checkpoint)
-    cfg = ck.get("config", {})
-    object_name = object_name or ck.get("object_name") or cfg.get("data", {}).get("object")
-    data_root = data_root or cfg.get("data", {}).get("root")
+    data_cfg = (ck.get("config") or {}).get("data") or {}
+    object_name = object_name or ck.get("object_name") or data_cfg.get("object")
+    data_root = data_root or data_cfg.get("root")
     if object_name is None or data_root is None:
         raise ValueError("object_name and data_root: not given and not recorded in the checkpoint")
     views = int(ck["model_config"].get("views", 1))
@@ -319,7 +319,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     device = torch.device(device)
     if dataset is None:
         from ..data.tod import TODDataset
-        mp = model_path or cfg.get("data", {}).get("model_path")
+        mp = model_path or data_cfg.get("model_path")
         dataset = TODDataset(data_root, object_name, model_path=mp, keypoints=np.asarray(ck["keypoints_3d"]))
     if textures is None:
         tt = ck.get("test_texture")

@@ -29,7 +29,8 @@ class BOPResult(NamedTuple):
 
 
 def write_bop_results(path, results: Iterable[BOPResult]) -> Path:
-    """Write ``results`` to a BOP CSV at ``path`` (t converted to mm). Returns the path."""
+    """Write ``results`` to a BOP CSV at ``path`` (t converted to mm). Returns the path. Every result is
+    checked before the file is opened (ids integers >= 0, R and t finite): a bad one leaves no file."""
     path = Path(path)
     rows = []
     for k, r in enumerate(results):
@@ -39,6 +40,10 @@ def write_bop_results(path, results: Iterable[BOPResult]) -> Path:
             raise ValueError(f"results[{k}]: R must be (3,3) and t_m (3,), got {R.shape} and {t.shape}")
         if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
             raise ValueError(f"results[{k}]: R or t_m has NaN or inf")
+        for name in ("scene_id", "im_id", "obj_id"):  # BOP's ids are counts; int() would truncate 2.5 silently
+            v = getattr(r, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)) or v < 0:
+                raise ValueError(f"results[{k}].{name}: expected an integer >= 0, got {v!r}")
         rows.append([int(r.scene_id), int(r.im_id), int(r.obj_id), repr(float(r.score)),
                      " ".join(repr(float(x)) for x in R.reshape(9)),
                      " ".join(repr(float(x)) for x in t * 1000.0), repr(float(r.time_s))])

@@ -12,6 +12,10 @@
   projection matrix (metres).
 
 Bad calibrations raise :class:`CalibrationError` (a ValueError) with one line naming the file and key.
+Ranges: ``image_width`` and ``image_height`` 1 to ``MAX_IMAGE_SIDE`` (32768) px; fx and fy 0.1 to 100
+times the image's larger side (a pinhole camera of about 157 degrees down to 0.6 degrees of view); the
+principal point within the image widened by its size on each side; the baseline ``|T|`` up to
+``MAX_BASELINE_M`` (10 m).
 """
 from __future__ import annotations
 
@@ -20,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CalibrationError", "read_calibration", "check_camera", "check_rotation", "MAX_BASELINE_M"]
+__all__ = ["CalibrationError", "read_calibration", "check_camera", "check_intrinsics", "check_image_side",
+           "check_rotation", "MAX_BASELINE_M", "MAX_IMAGE_SIDE", "FOCAL_RANGE"]
 
 _ALIASES = {
     "K1": ("K1", "M1", "cameraMatrix1", "camera_matrix_1"),
@@ -32,6 +37,9 @@ _ALIASES = {
 }
 _UNITS = {"m": 1.0, "mm": 1e-3}
 MAX_BASELINE_M = 10.0  # a longer T is almost always a calibration in millimetres read as metres
+MAX_IMAGE_SIDE = 32768  # px; a larger image side is a typo, and its rectification maps would not fit in memory
+FOCAL_RANGE = (0.1, 100.0)  # fx, fy in multiples of the image's larger side; outside it the images would be
+# rectified to absurd sizes (a 1-px focal length asks for a network image hundreds of times the raw one)
 
 
 class CalibrationError(ValueError):
@@ -76,29 +84,53 @@ def _load_mapping(path: Path) -> dict:
     return data
 
 
+def _leaves(value):
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _leaves(v)
+    else:
+        yield value
+
+
+def _numbers(value, where: str) -> np.ndarray:
+    """Nested lists of numbers -> float64 array. Strings (OpenCV writes NaN as ``.Nan``, which YAML reads
+    as a string), bools and nulls are refused naming ``where``."""
+    for v in _leaves(value):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise CalibrationError(f"{where}: expected finite numbers, got {v!r:.60}")
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except ValueError:  # ragged rows
+        raise CalibrationError(f"{where}: expected a matrix of numbers (rows of equal length)") from None
+
+
+def _count(value, where: str) -> int:
+    """A matrix node's ``rows`` / ``cols`` / ``sizes`` entry: a positive integer."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise CalibrationError(f"{where}: expected a positive integer, got {value!r:.60}")
+    return value
+
+
 def _matrix_value(value, path: Path, key: str) -> np.ndarray:
     """A FileStorage matrix node, nested or flat list, or number -> float64 array (shape kept)."""
-    if isinstance(value, dict):
-        if "data" not in value:
-            raise CalibrationError(f"{path}: {key}: a matrix needs 'data' (and 'rows', 'cols')")
-        data = np.asarray(value["data"], dtype=np.float64).reshape(-1)
-        rows, cols = value.get("rows"), value.get("cols")
-        sizes = value.get("sizes")
-        if sizes is not None and rows is None:
-            sizes = [int(v) for v in np.asarray(sizes).reshape(-1)]
-            if int(np.prod(sizes)) != data.size:
-                raise CalibrationError(f"{path}: {key}: sizes {sizes} but {data.size} numbers")
-            return data.reshape(sizes)
-        if rows is not None and cols is not None:
-            if int(rows) * int(cols) != data.size:
-                raise CalibrationError(f"{path}: {key}: rows x cols = {rows} x {cols} but {data.size} numbers")
-            data = data.reshape(int(rows), int(cols))
-        return data
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise CalibrationError(f"{path}: {key}: expected numbers, got {value!r:.60}") from None
-    return arr
+    if not isinstance(value, dict):
+        return _numbers(value, f"{path}: {key}")
+    if "data" not in value:
+        raise CalibrationError(f"{path}: {key}: a matrix needs 'data' (and 'rows', 'cols')")
+    data = _numbers(value["data"], f"{path}: {key}: data").reshape(-1)
+    rows, cols = value.get("rows"), value.get("cols")
+    sizes = value.get("sizes")
+    if sizes is not None and rows is None:
+        sizes = [_count(v, f"{path}: {key}: sizes") for v in (sizes if isinstance(sizes, list) else [sizes])]
+        if int(np.prod(sizes)) != data.size:
+            raise CalibrationError(f"{path}: {key}: sizes {sizes} but {data.size} numbers")
+        return data.reshape(sizes)
+    if rows is not None or cols is not None:
+        rows, cols = _count(rows, f"{path}: {key}: rows"), _count(cols, f"{path}: {key}: cols")
+        if rows * cols != data.size:
+            raise CalibrationError(f"{path}: {key}: rows x cols = {rows} x {cols} but {data.size} numbers")
+        data = data.reshape(rows, cols)
+    return data
 
 
 def _get(data: dict, path: Path, key: str, required: bool = True):
@@ -126,16 +158,16 @@ def _image_size(data: dict, path: Path) -> tuple[int, int]:
             raise CalibrationError(f"{path}: {key}: expected [width, height], got {size.size} numbers")
         w, h = size
         names = (key, key)
-    out = []
-    for name, v in zip(names, (w, h)):
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            raise CalibrationError(f"{path}: {name}: expected a positive integer, got {v!r}") from None
-        if not (f > 0 and f == int(f)):
-            raise CalibrationError(f"{path}: {name}: expected a positive integer, got {v!r}")
-        out.append(int(f))
-    return out[0], out[1]
+    return check_image_side(w, f"{path}: {names[0]}"), check_image_side(h, f"{path}: {names[1]}")
+
+
+def check_image_side(value, where: str) -> int:
+    """An image width or height: an integer 1..MAX_IMAGE_SIDE (an integral float passes), else
+    CalibrationError naming ``where``."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    if not (ok and np.isfinite(value) and value == int(value) and 1 <= value <= MAX_IMAGE_SIDE):
+        raise CalibrationError(f"{where}: expected an integer 1..{MAX_IMAGE_SIDE} (pixels), got {value!r:.60}")
+    return int(value)
 
 
 def _read_opencv(path: Path, units: str) -> dict:
@@ -208,16 +240,44 @@ def check_rotation(R: np.ndarray, where: str) -> np.ndarray:
     return U @ Vt
 
 
-def check_camera(K: np.ndarray, D: np.ndarray, whereK: str, whereD: str) -> tuple[np.ndarray, np.ndarray]:
+def check_intrinsics(K, where: str, image_size=None) -> np.ndarray:
+    """``K`` as a (3, 3) float64 camera matrix ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` of finite real
+    numbers with positive focal lengths (9 numbers in any shape pass); with ``image_size`` (w, h) also fx,
+    fy within ``FOCAL_RANGE`` times the larger side and the principal point within the image widened by its
+    size on each side. CalibrationError naming ``where`` otherwise."""
+    K = np.asarray(K)
+    if K.dtype.kind not in "iuf":
+        what = {"b": "bool", "c": "complex", "U": "string", "S": "bytes", "O": "object"}.get(K.dtype.kind, K.dtype)
+        raise CalibrationError(f"{where}: expected a 3x3 camera matrix of real numbers, got a {what} array")
+    K = K.astype(np.float64)
     if K.size != 9 or not np.all(np.isfinite(K)):
-        raise CalibrationError(f"{whereK}: expected a finite 3x3 camera matrix, got {K.size} numbers")
+        raise CalibrationError(f"{where}: expected a finite 3x3 camera matrix, got {K.size} numbers"
+                               + (" (not all finite)" if K.size == 9 else ""))
     K = K.reshape(3, 3)
     if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise CalibrationError(f"{whereK}: focal length must be positive, got fx={K[0, 0]:g}, fy={K[1, 1]:g}")
+        raise CalibrationError(f"{where}: focal length must be positive, got fx={K[0, 0]:g}, fy={K[1, 1]:g}")
     if not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
-        raise CalibrationError(f"{whereK}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got last rows "
+        raise CalibrationError(f"{where}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got last rows "
                                f"{K[1].tolist()}, {K[2].tolist()}")
-    D = D.reshape(-1)
+    if image_size is not None:
+        w, h = image_size
+        lo, hi = FOCAL_RANGE
+        side = max(w, h)
+        if not (lo * side <= K[0, 0] <= hi * side and lo * side <= K[1, 1] <= hi * side):
+            raise CalibrationError(f"{where}: focal length fx={K[0, 0]:g}, fy={K[1, 1]:g} px is implausible for "
+                                   f"{w}x{h} images (expected {lo:g} to {hi:g} times {side} px)")
+        if not (-w <= K[0, 2] <= 2 * w and -h <= K[1, 2] <= 2 * h):
+            raise CalibrationError(f"{where}: principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies far outside the "
+                                   f"{w}x{h} image")
+    return K
+
+
+def check_camera(K: np.ndarray, D: np.ndarray, whereK: str, whereD: str,
+                 image_size=None) -> tuple[np.ndarray, np.ndarray]:
+    """(K, D) checked: K by :func:`check_intrinsics` (against ``image_size`` (w, h) when given), D 0, 4, 5,
+    8, 12 or 14 finite numbers."""
+    K = check_intrinsics(K, whereK, image_size)
+    D = np.asarray(D, np.float64).reshape(-1)
     if D.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(D)):
         raise CalibrationError(f"{whereD}: expected 4, 5, 8, 12 or 14 finite distortion coefficients, got {D.size}")
     return K, D
@@ -239,8 +299,9 @@ def read_calibration(path, right=None, units: str = "m") -> dict:
             raise CalibrationError(f"{path}: a ROS camera_info file describes one camera; pass the left and the "
                                    "right camera's file")
         raw = _read_opencv(path, units)
-    K1, D1 = check_camera(raw["K1"][0], raw["D1"][0], raw["K1"][1], raw["D1"][1])
-    K2, D2 = check_camera(raw["K2"][0], raw["D2"][0], raw["K2"][1], raw["D2"][1])
+    size = tuple(raw["image_size"])
+    K1, D1 = check_camera(raw["K1"][0], raw["D1"][0], raw["K1"][1], raw["D1"][1], size)
+    K2, D2 = check_camera(raw["K2"][0], raw["D2"][0], raw["K2"][1], raw["D2"][1], size)
     R, whereR = raw["R"]
     if R.size == 3:
         import cv2
@@ -255,4 +316,4 @@ def read_calibration(path, right=None, units: str = "m") -> dict:
         raise CalibrationError(f"{whereT}: the baseline is zero")
     if norm > MAX_BASELINE_M:
         raise CalibrationError(f"{whereT}: baseline {norm:g} m; is T in millimetres? (units='mm')")
-    return {"K1": K1, "D1": D1, "K2": K2, "D2": D2, "R": R, "T": T, "image_size": tuple(raw["image_size"])}
+    return {"K1": K1, "D1": D1, "K2": K2, "D2": D2, "R": R, "T": T, "image_size": size}

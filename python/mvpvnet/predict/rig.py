@@ -17,9 +17,23 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.calibration import CalibrationError, check_camera, check_rotation, read_calibration
+from ..io.calibration import (MAX_IMAGE_SIDE, CalibrationError, check_camera, check_image_side, check_rotation,
+                              read_calibration)
 
 __all__ = ["StereoRig"]
+
+
+def _rescale(image_size, scale: float, name: str):
+    """The ImageRescale of raw images of ``image_size`` (w, h) to ``scale``; ValueError naming ``name`` when
+    the rectified images would be larger than MAX_IMAGE_SIDE a side (their maps would not fit in memory)."""
+    from ..checkpoint import ImageRescale
+    w, h = image_size
+    rescale = ImageRescale(h, w, scale)
+    rh, rw = rescale.size
+    if max(rw, rh) > MAX_IMAGE_SIDE:
+        raise ValueError(f"{name}: gives rectified images of {rw}x{rh} px from {w}x{h} (scale {scale:g}; at most "
+                         f"{MAX_IMAGE_SIDE} px a side)")
+    return rescale
 
 
 class StereoRig:
@@ -45,17 +59,17 @@ class StereoRig:
         import cv2
 
         self.source = source or "calibration"
-        K1, D1 = check_camera(np.asarray(K1, np.float64), np.asarray(D1, np.float64), "K1", "D1")
-        K2, D2 = check_camera(np.asarray(K2, np.float64), np.asarray(D2, np.float64), "K2", "D2")
+        if len(image_size) != 2:
+            raise CalibrationError(f"image_size: expected (width, height), got {image_size!r:.60}")
+        w, h = (check_image_side(v, "image_size") for v in image_size)
+        K1, D1 = check_camera(K1, D1, "K1", "D1", (w, h))
+        K2, D2 = check_camera(K2, D2, "K2", "D2", (w, h))
         R = check_rotation(np.asarray(R, np.float64).reshape(3, 3), "R")
         T = np.asarray(T, np.float64).reshape(3)
         if not np.all(np.isfinite(T)) or not np.linalg.norm(T) > 0:
             raise CalibrationError(f"T: expected a finite non-zero translation, got {T.tolist()}")
-        w, h = (int(v) for v in image_size)
-        if w <= 0 or h <= 0:
-            raise CalibrationError(f"image_size: expected positive (width, height), got {image_size}")
-        if not float(scale) > 0:
-            raise ValueError(f"scale: expected > 0, got {scale}")
+        if not (float(scale) > 0 and math.isfinite(scale)):
+            raise ValueError(f"scale: expected a finite number > 0, got {scale}")
         self.K1, self.D1, self.K2, self.D2, self.R, self.T = K1, D1, K2, D2, R, T
         self.image_size = (w, h)
         self.alpha = float(alpha)
@@ -65,8 +79,7 @@ class StereoRig:
         if not (np.all(np.isfinite(P1)) and P1[0, 0] > 0):
             raise CalibrationError(f"{self.source}: cv2.stereoRectify failed (check K1, K2, R, T)")
         self.R1, self.R2, self.P1, self.P2, self.Q = R1, R2, P1, P2, Q
-        from ..checkpoint import ImageRescale
-        self._rescale = ImageRescale(h, w, self.scale)
+        self._rescale = _rescale((w, h), self.scale, "scale")
         self.K = self._rescale.intrinsics(P1[:3, :3])
         rh, rw = self._rescale.size
         self.rectified_size = (rw, rh)
@@ -101,9 +114,11 @@ class StereoRig:
         rectified focal length becomes ``K_net``'s fx (the image keeps the rig's aspect ratio; the
         network is fully convolutional, so no crop is needed)."""
         f_net = float(np.asarray(K_net, np.float64)[0, 0])
-        if not f_net > 0:
-            raise ValueError(f"K_net: focal length must be positive, got {f_net}")
-        return self.scaled(f_net / float(self.P1[0, 0]))
+        if not (f_net > 0 and math.isfinite(f_net)):
+            raise ValueError(f"K_net: focal length must be a finite number > 0, got {f_net}")
+        scale = f_net / float(self.P1[0, 0])
+        _rescale(self.image_size, scale, f"K_net (fx = {f_net:g} px)")
+        return self.scaled(scale)
 
     def save(self, path) -> Path:
         """Write the calibration as an OpenCV FileStorage file (.yaml / .yml / .json), T in metres."""
