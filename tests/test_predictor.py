@@ -148,6 +148,13 @@ def test_wrong_inputs_raise():
         Predictor(IdealNet(1), KP3, K, BASELINE, priors={"detection", "bogus"})
     with pytest.raises(ValueError, match="voting_kwargs: backend: expected one of"):
         Predictor(IdealNet(1), KP3, K, BASELINE, voting_kwargs={"backend": "fast"})
+    # the voting options are checked when the predictor is made, not at its first prediction
+    for bad in ({"n_hypotheses": float("inf")}, {"seed": -1}, {"inlier_cos": "0.99"}):
+        with pytest.raises(ValueError, match=f"voting_kwargs: {next(iter(bad))}: expected"):
+            Predictor(IdealNet(1), KP3, K, BASELINE, voting_kwargs=bad)
+    for bad in (float("inf"), 0, "50", 2.5):
+        with pytest.raises(ValueError, match="min_mask_pixels: expected an integer"):
+            Predictor(IdealNet(1), KP3, K, BASELINE, min_mask_pixels=bad)
 
 
 def test_from_checkpoint_round_trip(tmp_path):

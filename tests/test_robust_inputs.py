@@ -3,6 +3,7 @@ sequence folders are refused with one line naming the file and the key (or skipp
 dataset reader does with damaged sequences), and an evaluation that fails to write leaves nothing behind."""
 import errno
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -337,3 +338,38 @@ def test_bop_ids_are_checked_before_the_file_is_written(tmp_path, field, value):
     with pytest.raises(ValueError, match=rf"results\[1\]\.{field}: expected an integer >= 0"):
         write_bop_results(tmp_path / "r.csv", [good, good._replace(**{field: value})])
     assert not (tmp_path / "r.csv").exists()
+
+
+# images of another size than the checkpoint's K, transforms of no real numbers, writes through bytes ----------
+def test_images_of_another_size_than_the_checkpoints_are_refused(small_ckpt, tmp_path):
+    from mvpvnet.predict.predictor import Predictor
+    path = _saved(small_ckpt, tmp_path, image_size=[64, 48])
+    pred = Predictor.from_checkpoint(path, mode="mono")
+    pred.predict(np.zeros((48, 64, 3), np.uint8))  # the training size
+    # 1.3x the size: its principal point still lies in the central part of the image, the stored size tells
+    with pytest.raises(ValueError, match=r"left: images of 83x62 px, but the intrinsics of the checkpoint .* 64x48"):
+        pred.predict(np.zeros((62, 83, 3), np.uint8))
+    # the K of one's own images lifts the check
+    K = np.array([[78.0, 0, 41.0], [0, 78.0, 30.5], [0, 0, 1]])
+    Predictor.from_checkpoint(path, mode="mono", K=K).predict(np.zeros((62, 83, 3), np.uint8))
+    with pytest.raises(ValueError, match="image_size"):
+        ckpt.load(_saved(small_ckpt, tmp_path, image_size=[64, 0]))
+
+
+@pytest.mark.parametrize("T", [np.eye(4) + 0j, np.eye(4, dtype=bool), [["1"] * 4] * 4])
+def test_a_rig_transform_of_no_real_numbers_is_refused(small_ckpt, tmp_path, T):
+    from mvpvnet.predict.predictor import Predictor
+    right = np.eye(4)
+    right[0, 3] = -0.1
+    with pytest.raises(ValueError, match=r"T_cam_ref\[0\]: expected a finite \(4, 4\) matrix of real numbers"):
+        Predictor.from_checkpoint(_saved(small_ckpt, tmp_path), mode="parallel", T_cam_ref=[T, right])
+
+
+def test_a_calibration_is_saved_atomically_under_a_non_utf8_name(tmp_path):
+    rig = StereoRig(K_GOOD, np.zeros(5), K_GOOD, np.zeros(5), np.eye(3), np.array([-0.12, 0.0, 0.0]), (W, H))
+    for name in (b"calib-\xff.yaml", b"calib-\xff.json"):
+        path = Path(os.fsdecode(bytes(tmp_path) + b"/" + name))
+        rig.save(path)
+        back = StereoRig.from_file(path)
+        np.testing.assert_allclose(back.K1, K_GOOD)
+        assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

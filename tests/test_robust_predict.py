@@ -138,7 +138,7 @@ def test_export_onto_a_full_disk_is_one_line_and_leaves_nothing(ckpt, tmp_path):
 
 
 def test_export_enospc_is_one_line_and_leaves_nothing(ckpt, tmp_path, monkeypatch, capsys):
-    import mvpvnet.data.synth.io as sio
+    import mvpvnet.io.files as sio
     real_fdopen = os.fdopen
 
     class Full:

@@ -240,7 +240,7 @@ def test_checkpoint_save_on_a_full_disk_leaves_no_temp_file(tmp_path, monkeypatc
 
 
 def test_synth_write_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
-    import mvpvnet.data.synth.io as sio
+    import mvpvnet.io.files as sio
     from mvpvnet.cli.synth import main
 
     real_fdopen = os.fdopen

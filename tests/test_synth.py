@@ -12,7 +12,7 @@ import trimesh
 
 from mvpvnet.data.synth import frame_files, generate, make_object, render_stereo_frame, rig_camera
 from mvpvnet.data.tod_objects import KEYPOINTS_M, OBJECT_NAMES, REAL_DIAMETER_M
-from mvpvnet.data.synth.io import atomic_write_bytes
+from mvpvnet.io.files import atomic_write_bytes
 from mvpvnet.data.synth.optics import fresnel_dielectric, refract
 from mvpvnet.data.tod_proto import parse_data_params, parse_key_targets
 from mvpvnet.geometry import kabsch, stereo_right_transform

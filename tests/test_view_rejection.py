@@ -101,3 +101,39 @@ def test_with_trained_weights_garbage_is_never_valid(trained_run):
         pred = Predictor.from_checkpoint(checkpoint, mode=mode)
         ps = pred.predict(batch) if mode == "mono" else pred.predict(batch, batch[::-1].copy())
         assert not any(p.valid for p in ps), mode
+
+
+def test_with_trained_weights_the_table_without_the_object_is_never_valid(trained_run):
+    from mvpvnet.data.synth.generate import render_stereo_frame
+    checkpoint, _ = trained_run
+    # the scenes of the tiny run's data (conftest), re-rendered with the object taken away
+    frames = [render_stereo_frame("bottle_0", texture, pose, 0, scale=0.25, seed=1, texture_per_pose=True,
+                                  with_object=False) for texture in (0, 1) for pose in range(4)]
+    for mode in ("mono", "parallel"):
+        for seed in range(3):
+            pred = Predictor.from_checkpoint(checkpoint, mode=mode, voting_kwargs={"seed": seed})
+            for i, f in enumerate(frames):
+                p = pred.predict(f.left) if mode == "mono" else pred.predict(f.left, f.right)
+                assert not p.valid, (mode, seed, i, p.view_errors)
+
+
+def test_with_trained_weights_a_right_image_of_another_scene_never_gives_that_scenes_pose(trained_run):
+    from mvpvnet.data.tod import TODDataset
+    checkpoint, root = trained_run
+    mono = Predictor.from_checkpoint(checkpoint, mode="mono")
+    parallel = Predictor.from_checkpoint(checkpoint, mode="parallel")
+    ds = TODDataset(root, "bottle_0")
+    n, checked = len(ds), 0
+    for i in range(n):
+        for j in range(n):
+            left, other = ds[i], ds[j]
+            # another scene whose object lies on other rows (on the same rows, a right image of another scene
+            # is a stereo view of an object at another depth: only the apparent sizes tell, within noise)
+            if i == j or abs(left.keypoints_left[:, 1].mean() - other.keypoints_right[:, 1].mean()) < 8:
+                continue
+            m, p = mono.predict(left.left), parallel.predict(left.left, other.right)
+            if p.valid:  # the left view's pose (what Mono gives), never the other scene's
+                assert m.valid and np.linalg.norm(p.t - m.t) < 0.01, (i, j, p.views_used, p.view_errors)
+            checked += 1
+            break
+    assert checked >= 6

@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import os
 import random
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple, Sequence
@@ -34,6 +33,7 @@ import torch
 from .data.splits import leave_one_texture_out
 from .geometry import scale_intrinsics
 from .io.calibration import MAX_BASELINE_M, check_intrinsics
+from .io.files import free_space
 
 __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "save", "load", "check_fields",
            "build_net", "min_mask_pixels", "predictor_kwargs", "image_scale",
@@ -41,7 +41,7 @@ __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "
 
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
 # what a prediction needs beside the network: a checkpoint's, or an exported network's JSON metadata
-META_KEYS = ("keypoints_3d", "K", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
+META_KEYS = ("keypoints_3d", "K", "image_size", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
              "keypoint_cov_scale")
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
 TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state", "epoch", "batch_in_epoch",
@@ -49,13 +49,6 @@ TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state
 
 
 # ------------------------------------------------------------------------------------------- files
-def _free_space(folder: Path) -> str:
-    try:
-        return f"{shutil.disk_usage(folder).free / 2 ** 20:.1f} MiB free"
-    except OSError:
-        return "free space unknown"
-
-
 def save(state: dict, path: str | Path) -> None:
     """torch.save to a temporary file in the same folder, fsync, then os.replace: a kill mid-write
     leaves the previous checkpoint intact. A write that fails (disk full, permissions) removes the
@@ -76,7 +69,7 @@ def save(state: dict, path: str | Path) -> None:
         if isinstance(exc, OSError) or (isinstance(exc, RuntimeError) and "write" in str(exc).lower()):
             err = getattr(exc, "strerror", None) or " ".join(str(exc).split())
             raise OSError(getattr(exc, "errno", None) or 0,
-                          f"cannot write checkpoint {path}: {err} ({_free_space(path.parent)})") from exc
+                          f"cannot write checkpoint {path}: {err} ({free_space(path.parent)})") from exc
         raise
 
 
@@ -156,6 +149,8 @@ def _is(*types):
 _FIELD_RULES = {
     "model_config": (_is(dict), "a dict of PVNet keyword arguments"),
     "keypoints_3d": (_points, "finite (K, 3) model keypoints in metres"),
+    "image_size": (lambda v: isinstance(v, (list, tuple)) and len(v) == 2 and all(_int(x) and 1 <= x <= 32768 for x in v),
+                   "[width, height] of the training images, integers 1..32768"),
     "baseline": (_finite(0.0, MAX_BASELINE_M), f"a number 0..{MAX_BASELINE_M:g} (metres)"),
     "min_mask_pixels": (_count, "an integer >= 0"),
     "image_scale": (_finite(0.0, lo_open=True), "a finite number > 0"),
@@ -376,7 +371,7 @@ def set_rng_state(st: dict) -> None:
         torch.cuda.set_rng_state_all(st["cuda"])
 
 
-def training_checkpoint(*, net, keypoints_3d, K, baseline: float, min_mask: int | None, image_scale: float,
+def training_checkpoint(*, net, keypoints_3d, K, image_size, baseline: float, min_mask: int | None, image_scale: float,
                         system: str, object_name: str, test_texture: int, symmetric: bool, diameter_m: float,
                         optimizer, scheduler, scaler, epoch: int, batch_in_epoch: int, step: int, config: dict,
                         best_score: float, best_epoch: int, history: Sequence, seconds: float) -> dict:
@@ -386,6 +381,7 @@ def training_checkpoint(*, net, keypoints_3d, K, baseline: float, min_mask: int 
         "model_state": {k: v.detach().cpu().contiguous().clone() for k, v in net.state_dict().items()},
         "keypoints_3d": np.asarray(keypoints_3d, np.float64),
         "K": np.asarray(K, np.float64),
+        "image_size": [int(image_size[0]), int(image_size[1])],  # (W, H) of the images K belongs to
         "baseline": float(baseline),
         "min_mask_pixels": int(min_mask) if min_mask is not None else 0,
         "image_scale": float(image_scale),

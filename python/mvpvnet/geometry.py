@@ -53,9 +53,12 @@ def check_rigid_transform(T, where: str, tol: float = 1e-6) -> np.ndarray:
     """``T`` as a float64 (4, 4) rigid transform (rotation orthonormal to ``tol`` with determinant +1, last
     row [0, 0, 0, 1]), else ValueError naming ``where``."""
     try:
-        M = np.asarray(T, np.float64)
+        raw = np.asarray(T)
     except (TypeError, ValueError):
-        M = np.zeros(0)
+        raw = np.zeros(0, object)
+    if raw.dtype.kind not in "iuf":  # bools read as 0 / 1 and complex numbers lose their imaginary part
+        raise ValueError(f"{where}: expected a finite (4, 4) matrix of real numbers, got {raw.dtype} entries")
+    M = raw.astype(np.float64)
     if M.shape != (4, 4) or not np.all(np.isfinite(M)):
         raise ValueError(f"{where}: expected a finite (4, 4) matrix, got shape {M.shape}")
     R = M[:3, :3]

@@ -52,7 +52,7 @@ def as_flags(text: str, flags: dict[str, str]) -> str:
 
 
 def report(prog: str, exc: BaseException, flags: dict[str, str] | None = None) -> int:
-    print(f"{prog}: {as_flags(one_line(exc), flags or {})}", file=sys.stderr)
+    print(f"{prog}: {printable(as_flags(one_line(exc), flags or {}))}", file=sys.stderr)
     return 2
 
 

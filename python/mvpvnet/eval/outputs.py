@@ -52,9 +52,9 @@ def write_outputs(report, out_dir: Path, *, dataset, ck: dict, object_name: str,
         if created is not None:
             shutil.rmtree(created, ignore_errors=True)
         if isinstance(exc, OSError):
-            from ..checkpoint import _free_space
+            from ..io.files import free_space
             why = exc.strerror or " ".join(str(exc).split())
-            free = _free_space(out_dir if created is None else created.parent)
+            free = free_space(out_dir if created is None else created.parent)
             raise OSError(exc.errno, f"cannot write the evaluation: {why} ({free})", str(out_dir)) from exc
         raise
     shutil.rmtree(tmp, ignore_errors=True)  # its folders, emptied by the moves

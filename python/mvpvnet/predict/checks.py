@@ -39,7 +39,7 @@ def check_keypoints_3d(keypoints_3d, num_keypoints: int) -> np.ndarray:
 def check_rig(T_cam_ref, mode: str) -> list:
     """``T_cam_ref`` checked: a list of (4, 4) rigid transforms, as many as ``mode`` can use."""
     try:
-        mats = [np.asarray(T, np.float64) for T in T_cam_ref]
+        mats = [np.asarray(T) for T in T_cam_ref]  # the kind of number is check_rigid_transform's to check
     except (TypeError, ValueError):
         raise ValueError("T_cam_ref: expected a sequence of (4, 4) camera <- reference transforms") from None
     if mode == "mono":

@@ -97,7 +97,7 @@ def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None
     The file is made in memory and written through a temporary file in the same folder, then renamed:
     a failed write (a full disk, a read-only folder) raises OSError and leaves no partial file; any path
     the operating system takes works (torch's and ONNX's writers take a UTF-8 name)."""
-    from ..data.synth.io import atomic_write_bytes
+    from ..io.files import atomic_write_bytes
     if fmt not in FORMATS:
         raise ValueError(f"fmt: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     path = Path(path)
@@ -201,6 +201,8 @@ def load_exported(path, device=None) -> tuple[ExportedNetwork, dict]:
         meta = json.loads(extra[META_NAME])
         net = ExportedNetwork(module, meta["views"], meta["num_keypoints"], meta.get("backbone", "exported"),
                               meta=meta)
+    from ..checkpoint import check_fields
+    check_fields(meta, f"{path}: metadata")
     for k in ("keypoints_3d", "K"):
         if meta.get(k) is not None:
             meta[k] = np.asarray(meta[k], np.float64)

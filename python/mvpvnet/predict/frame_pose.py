@@ -121,7 +121,8 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
     else:  # no subset of views gives a supported pose: the solve of them all, kept for inspection
         pred = first if first is not None else solve_views(setup, usable, mean, cov, kvalid, masks, ratios, scores)
     if pred.valid:
-        for w, why in disagreeing_views(setup, pred, supported, mean, cov, kvalid, masks, ratios, scores):
+        pred, disagree = settle_disagreement(setup, pred, supported, mean, cov, kvalid, masks, ratios, scores)
+        for w, why in disagree:
             view_errors[w] = f"view {names[w]}: left out: it {why}"
     pred.view_errors = left_out_reasons(setup, pred, view_errors, mean, cov, kvalid)
     return pred
@@ -139,17 +140,19 @@ def lateral_distance(t: np.ndarray, t_ref: np.ndarray) -> float:
     return float(np.linalg.norm(t - (t @ ray) * ray))
 
 
-def disagreeing_views(setup: FrameSetup, pred: PosePrediction, supported, mean, cov, kvalid, masks, ratios,
-                             scores) -> list:
-    """The views ``pred`` left out that support, alone, another pose: (view, why) pairs. Two sets of views that
-    each support a pose of their own (a right image of another scene, a false detection that votes
-    consistently) leave nothing to say which one is right: the pose of the set that holds the reference
-    camera is kept (what Mono gives), and without it ``pred`` is marked invalid. The poses are compared
-    across the line of sight (:func:`lateral_distance`), where one view places an object well, not in depth,
-    where it does not; closer than ``views_agree_fraction`` of the object's diameter (the keypoints' extent),
-    they count as one."""
+def settle_disagreement(setup: FrameSetup, pred: PosePrediction, supported, mean, cov, kvalid, masks, ratios,
+                        scores) -> tuple[PosePrediction, list]:
+    """(the frame's pose, [(view, why)] for the views that support, alone, another pose than it).
+
+    Two sets of views that each support a pose of their own (a right image of another scene, a false
+    detection that votes consistently) leave nothing to say which one is right: the pose of the set that
+    holds the reference camera is kept -- what Mono gives -- also when the solver's own variance test had
+    dropped the reference camera from ``pred``; without the reference camera among them, the frame is
+    invalid. The poses are compared across the line of sight (:func:`lateral_distance`), where one view
+    places an object well, not in depth, where it does not; closer than ``views_agree_fraction`` of the
+    object's diameter (the keypoints' extent), they count as one."""
     tol = setup.rule.views_agree_fraction * object_diameter(setup.keypoints_3d)
-    used = ", ".join(setup.view_names[v] for v in np.flatnonzero(pred.views_used))
+    names = setup.view_names
     found = []
     for w in supported:
         if pred.views_used[w]:
@@ -157,12 +160,26 @@ def disagreeing_views(setup: FrameSetup, pred: PosePrediction, supported, mean, 
         alone = solve_views(setup, [w], mean, cov, kvalid, masks, ratios, scores)
         dist = lateral_distance(alone.t, pred.t) if alone.valid else 0.0
         if dist > tol:
-            found.append((w, f"supports alone a pose {dist * 1e3:.0f} mm across the line of sight from "
-                             f"that of view(s) {used}"))
-    if found and not pred.views_used[0]:
-        pred.valid = False
-        pred.error = f"the views disagree: view {setup.view_names[found[0][0]]} {found[0][1]}"
-    return found
+            found.append((w, alone, dist))
+    if not found:
+        return pred, []
+    if pred.views_used[0]:
+        used = ", ".join(names[v] for v in np.flatnonzero(pred.views_used))
+        return pred, [(w, f"supports alone a pose {d * 1e3:.0f} mm across the line of sight from that of "
+                          f"view(s) {used}") for w, _, d in found]
+    reference = next((alone for w, alone, _ in found if w == 0), None)
+    if reference is not None:
+        dist = next(d for w, _, d in found if w == 0)
+        return reference, [(v, f"supports a pose {dist * 1e3:.0f} mm across the line of sight from that of the "
+                               f"reference camera {names[0]}") for v in np.flatnonzero(pred.views_used)]
+    w, _, dist = found[0]
+    used = ", ".join(names[v] for v in np.flatnonzero(pred.views_used))
+    pred.valid = False
+    pred.error = (f"the views disagree: view {names[w]} supports alone a pose {dist * 1e3:.0f} mm across the line "
+                  f"of sight from that of view(s) {used}")
+    return pred, [(w, f"supports alone a pose {dist * 1e3:.0f} mm across the line of sight from that of "
+                      f"view(s) {used}")]
+
 
 def left_out_reasons(setup: FrameSetup, pred, view_errors, mean, cov, kvalid) -> list:
     """Why each view the pose does not use was left out (None for the views it uses)."""
@@ -215,7 +232,7 @@ def solve_views(setup: FrameSetup, views, mean, cov, kvalid, masks, ratios, scor
     finite = bool(np.all(np.isfinite(R)) and np.all(np.isfinite(t)))
     ok = finite and bool(res.converged)
     error = None if ok else ("PnP returned a non-finite pose" if not finite else
-                             "PnP did not converge (iteration limit, or a keypoint behind a camera)")
+                             "PnP did not converge (iteration limit, a keypoint behind a camera, or a pose at infinity)")
     if ok:
         error = evidence_error(R, t, keypoints_3d=setup.keypoints_3d, K=setup.K, T_cam_ref=setup.T_cam_ref,
                                keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks,

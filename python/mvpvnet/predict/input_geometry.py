@@ -50,9 +50,13 @@ class InputGeometry:
         return d
 
 
-def _implied_size(K) -> tuple[float, float]:
-    """(w, h) of the images a K belongs to, guessed from its principal point (about the centre)."""
-    return 2.0 * (K[0, 2] + 0.5), 2.0 * (K[1, 2] + 0.5)
+def _implied_size(K, meta: dict) -> tuple[float, float, float]:
+    """(w, h) of the images a K belongs to -- the checkpoint's ``image_size``, or (older checkpoints) guessed
+    from its principal point, about the centre -- and the tolerance in px of the guess."""
+    if meta.get("image_size") is not None:
+        return float(meta["image_size"][0]), float(meta["image_size"][1]), 1.0
+    w, h = 2.0 * (K[0, 2] + 0.5), 2.0 * (K[1, 2] + 0.5)
+    return w, h, 0.1 * max(w, h) + 8
 
 
 def input_geometry(meta: dict, shape, *, rig=None, camera=None) -> InputGeometry:
@@ -74,12 +78,12 @@ def input_geometry(meta: dict, shape, *, rig=None, camera=None) -> InputGeometry
             raise ValueError(f"{where}: camera is {size[0]}x{size[1]} but the images are {w}x{h}")
         scale = f_net / float(K_img[0, 0])
     else:
-        iw, ih = _implied_size(K_ck)
+        iw, ih, tol = _implied_size(K_ck, meta)
         s_ck = float(meta.get("image_scale") or 1.0)
-        if abs(w - iw) <= 0.1 * iw + 8 and abs(h - ih) <= 0.1 * ih + 8:
+        if abs(w - iw) <= tol and abs(h - ih) <= tol:
             scale = 1.0
             K_img = K_ck
-        elif s_ck != 1.0 and abs(w * s_ck - iw) <= 0.1 * iw + 8 and abs(h * s_ck - ih) <= 0.1 * ih + 8:
+        elif s_ck != 1.0 and abs(w * s_ck - iw) <= tol and abs(h * s_ck - ih) <= tol:
             scale = s_ck
             K_img = scale_intrinsics(K_ck, 1.0 / s_ck, 1.0 / s_ck)
         else:

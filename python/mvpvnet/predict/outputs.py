@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..io.files import process_running
 from .sources import Frame
 
 if TYPE_CHECKING:
@@ -218,11 +219,5 @@ def _remove_stale_staging(out_dir: Path) -> None:
     """Remove the staging folders in ``out_dir`` of runs whose process is gone (killed mid-run)."""
     for p in out_dir.glob(STAGING_PREFIX + "*"):
         pid = p.name[len(STAGING_PREFIX):].split("-")[0]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
+        if pid.isdigit() and int(pid) != os.getpid() and not process_running(int(pid)):
             shutil.rmtree(p, ignore_errors=True)
-        except OSError:  # alive, someone else's
-            pass

@@ -18,6 +18,7 @@ from .. import checkpoint as ckpt
 from ..devices import check_device
 from ..geometry import stereo_right_transform
 from ..nets.pvnet import PVNet
+from ..voting.options import OPTIONS as VOTING_OPTIONS, check_options, integer
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
 from .checks import as_image_batch, check_keypoints_3d, check_priors, check_rig
@@ -138,8 +139,7 @@ class Predictor:
         else:
             self.T_cam_ref = [np.eye(4)]
         self.priors = check_priors(priors)
-        if int(min_mask_pixels) < 1:
-            raise ValueError(f"min_mask_pixels: expected >= 1, got {min_mask_pixels}")
+        min_mask_pixels = integer(min_mask_pixels, "min_mask_pixels", 1, 2 ** 31 - 1)
         if not float(cov_floor_px2) > 0:
             raise ValueError(f"cov_floor_px2: expected > 0, got {cov_floor_px2}")
         if not (math.isfinite(float(keypoint_cov_scale)) and float(keypoint_cov_scale) > 0):
@@ -158,6 +158,10 @@ class Predictor:
         self.K = Ks
         self.baseline = None if baseline is None else float(baseline)
         self.voting_kwargs = {"seed": 0, **(voting_kwargs or {})}
+        try:  # a bad option fails here, not at the first prediction
+            check_options(**{k: v for k, v in self.voting_kwargs.items() if k in VOTING_OPTIONS})
+        except ValueError as e:
+            raise ValueError(f"voting_kwargs: {e}") from None
         if "backend" in self.voting_kwargs:
             from ..voting.stages import check_backend
             try:
@@ -209,7 +213,7 @@ class Predictor:
         except FileNotFoundError as e:
             raise ValueError(f"path: no such checkpoint {path!r}") from e
         except ValueError as e:
-            raise ValueError(f"path: {e} (a Predictor needs 'model_config' and 'model_state')") from None
+            raise ValueError(f"path: {e}") from None
         net = ckpt.build_net(ck, source=f"path: {path}")
         keypoints_3d = ck.get("keypoints_3d") if keypoints_3d is None else keypoints_3d
         k_from_checkpoint = K is None
@@ -223,12 +227,19 @@ class Predictor:
         kwargs = {**ckpt.predictor_kwargs(ck), **kwargs}
         pred = cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
         pred._k_source = f"the checkpoint {path}" if k_from_checkpoint else "K"
+        size = ck.get("image_size") if k_from_checkpoint else None
+        pred._k_image_size = None if size is None else (int(size[0]), int(size[1]))
         return pred
 
     # -- input handling -------------------------------------------------------------------------
     def _check_image_size(self, H: int, W: int) -> None:
         """ValueError when an H x W image cannot be the image K belongs to (its principal point
         outside the central part of the image: another resolution, a crop)."""
+        size = getattr(self, "_k_image_size", None)
+        if size is not None and (W, H) != size:
+            raise ValueError(f"left: images of {W}x{H} px, but the intrinsics of {self._k_source} are those of "
+                             f"{size[0]}x{size[1]} images (resize the images to that size, or pass the K of yours; "
+                             "mvpvnet-predict rescales for you)")
         lo, hi = PRINCIPAL_POINT_RANGE
         for v in range(self.views):
             fu = (self.K[v, 0, 2] + 0.5) / max(W, 1)

@@ -123,16 +123,19 @@ class StereoRig:
     def save(self, path) -> Path:
         """Write the calibration as an OpenCV FileStorage file (.yaml / .yml / .json), T in metres."""
         import cv2
+
+        from ..io.files import atomic_write_bytes
         path = Path(path)
-        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-        if not fs.isOpened():
-            raise ValueError(f"path: cannot write {path}")
+        # written in memory, then atomically through bytes: a kill leaves no partial file, and
+        # FileStorage cannot open a non-UTF-8 name
+        fs = cv2.FileStorage(".json" if path.suffix.lower() == ".json" else ".yaml",
+                             cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
         fs.write("image_width", self.image_size[0])
         fs.write("image_height", self.image_size[1])
         for key in ("K1", "D1", "K2", "D2", "R"):
             fs.write(key, np.asarray(getattr(self, key), np.float64).reshape((3, 3) if key[0] in "KR" else (1, -1)))
         fs.write("T", self.T.reshape(3, 1))
-        fs.release()
+        atomic_write_bytes(path, fs.releaseAndGetString().encode())
         return path
 
     # -- images and points ----------------------------------------------------------------------

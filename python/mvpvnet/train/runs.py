@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 from ..config import ConfigError
+from ..io.files import process_running
 
 __all__ = ["run_dir_for", "check_out_dir", "remove_stale_temp_files"]
 
@@ -30,25 +31,13 @@ def remove_stale_temp_files(run_dir) -> list[Path]:
         return removed
     for p in entries:
         m = _TEMP_CHECKPOINT_RE.fullmatch(p.name)
-        if m and not _running(int(m.group(1))):
+        if m and not process_running(int(m.group(1))):
             try:
                 p.unlink()
                 removed.append(p)
             except OSError:
                 pass
     return removed
-
-
-def _running(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        return True
-    except (OverflowError, ValueError, OSError):  # no process can have this pid
-        return False
-    return True
 
 
 def check_out_dir(out_dir) -> None:

@@ -230,7 +230,7 @@ class Trainer:
                               f"images {w}x{h} px; it needs at least {MIN_IMAGE_PX} px a side (raise data.image_scale)")
         # fp16 needs loss scaling; bf16 and fp32 do not (the scaler is then a no-op)
         scaler = torch.amp.GradScaler(self.device.type, enabled=self.autocast_dtype == torch.float16)
-        return _Run(net, model, opt, sched, scaler, train_set, K0, baseline0)
+        return _Run(net, model, opt, sched, scaler, train_set, K0, baseline0, (images.shape[2], images.shape[1]))
 
     def _restore(self, run: "_Run") -> None:
         """Continue from last.pt when there is one: weights, optimiser, scheduler, scaler, RNG, counters."""
@@ -346,7 +346,8 @@ class Trainer:
     def _checkpoint(self, run: "_Run", min_mask, epoch: int, batch_in_epoch: int) -> dict:
         cfg = self.cfg
         return ckpt.training_checkpoint(
-            net=run.net, keypoints_3d=self.dataset.keypoints_3d, K=run.K0, baseline=run.baseline0, min_mask=min_mask,
+            net=run.net, keypoints_3d=self.dataset.keypoints_3d, K=run.K0, image_size=run.image_size,
+            baseline=run.baseline0, min_mask=min_mask,
             image_scale=cfg["data"]["image_scale"], system=cfg["system"], object_name=cfg["data"]["object"],
             test_texture=self.test_texture, symmetric=getattr(self.dataset, "symmetric", False),
             diameter_m=getattr(self.dataset, "diameter_m", float("nan")), optimizer=run.opt, scheduler=run.sched,
@@ -366,6 +367,7 @@ class _Run:
     train_set: ViewSampleSet
     K0: Any
     baseline0: float
+    image_size: tuple  # (W, H) of the training images (after data.image_scale), the images K0 belongs to
     start_epoch: int = 0
     skip_batches: int = 0
     step: int = 0

@@ -28,7 +28,8 @@ from tqdm import tqdm
 from ...config import check_range
 from ...geometry import stereo_right_transform, transform
 from ..tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params, format_key_targets
-from .io import atomic_write_bytes, encode_exr_depth, encode_png
+from ...io.files import atomic_write_bytes
+from .io import encode_exr_depth, encode_png
 from ..tod_objects import OBJECT_NAMES
 from .objects import ObjectSource, load_object, object_for, sidecar_json, tod_obj_text
 from .camera import add_sensor_noise
@@ -137,13 +138,15 @@ def _target(obj, cam: Camera, T_cam_world: np.ndarray, T_world_model: np.ndarray
 
 
 def render_stereo_frame(obj_name, texture: int, pose: int, frame: int, scale: float = 0.25, seed: int = 0,
-                        antialias: int = 2, texture_per_pose: bool = False, rig: str = "stereo") -> StereoFrame:
+                        antialias: int = 2, texture_per_pose: bool = False, rig: str = "stereo",
+                        with_object: bool = True) -> StereoFrame:
     """Render frame ``frame`` of sequence (object, texture, pose) (deterministic for the arguments).
 
     obj_name: a TOD object name, or an :class:`ObjectSource` (a mesh of one's own, or another material).
     texture_per_pose: each pose sequence gets its own instance of the texture family (see :func:`texture_seed`).
     rig: "stereo", or "trinocular" (also renders the camera above the left one into ``extra``; the
-    pair's images and labels are the same as with "stereo").
+    pair's images and labels are the same as with "stereo"). with_object: False renders the same frame with
+    the object taken away (empty masks; the labels still say where it would be): background-only images.
     """
     if isinstance(obj_name, str) and obj_name not in OBJECT_NAMES:
         raise ValueError(f"obj_name: unknown object {obj_name!r}; expected one of {', '.join(OBJECT_NAMES)}")
@@ -160,7 +163,7 @@ def render_stereo_frame(obj_name, texture: int, pose: int, frame: int, scale: fl
     T_left = camera_for_frame(seq, obj, int(frame), cam.baseline, rng)
     T_right = stereo_right_transform(cam.baseline) @ T_left
     W, H = int(cam.resx), int(cam.resy)
-    views = [render_view(scene, cam.K, T, W, H, antialias) for T in (T_left, T_right)]
+    views = [render_view(scene, cam.K, T, W, H, antialias, with_object) for T in (T_left, T_right)]
     gain = float(rng.uniform(0.85, 1.15))
     sigma = float(rng.uniform(0.006, 0.016))
     imgs = [add_sensor_noise(v.image, rng, gain, sigma) for v in views]
@@ -171,7 +174,7 @@ def render_stereo_frame(obj_name, texture: int, pose: int, frame: int, scale: fl
         if name in ("L", "R"):
             continue
         T_view = T_cl @ T_left
-        vr = render_view(scene, cam.K, T_view, W, H, antialias)
+        vr = render_view(scene, cam.K, T_view, W, H, antialias, with_object)
         # its noise is drawn after the pair's, so the pair is the same as without this view
         extra.append(ExtraView(name, add_sensor_noise(vr.image, rng, gain, sigma), vr.mask,
                                _target(obj, cam, T_view, seq.world_from_model), T_cl.copy()))

@@ -1,46 +1,14 @@
-"""Atomic file writes: a temporary file in the same folder, then ``os.replace``."""
+"""The generator's image encoders and atomic PNG writes (:func:`mvpvnet.io.files.atomic_write_bytes`)."""
 from __future__ import annotations
 
 import os
-import shutil
-import tempfile
 
 import cv2
 import numpy as np
 
-__all__ = ["atomic_write_bytes", "atomic_write_png", "encode_png", "encode_exr_depth"]
+from ...io.files import atomic_write_bytes
 
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a reader (or a kill) never sees a partial file."""
-    path = os.fspath(path)
-    folder = os.path.dirname(path) or "."
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError):
-            raise OSError(exc.errno, f"cannot write {path}: {exc.strerror or exc} ({free_space(folder)})") from exc
-        raise
-
-
-def free_space(folder) -> str:
-    """"N MiB free" on the file system of ``folder`` (for the message of a failed write)."""
-    try:
-        return f"{shutil.disk_usage(folder).free / 2 ** 20:.1f} MiB free"
-    except OSError:
-        return "free space unknown"
+__all__ = ["atomic_write_png", "encode_png", "encode_exr_depth"]
 
 
 def encode_png(image: np.ndarray) -> bytes:

@@ -114,7 +114,7 @@ def tod_obj_text(obj: SynthObject, count: int = 2000, seed: int = 0, cube_side_m
 
 def write_tod_obj(path, obj: SynthObject, count: int = 2000, seed: int = 0) -> None:
     """Write :func:`tod_obj_text` to ``path`` (atomically)."""
-    from .io import atomic_write_bytes
+    from ...io.files import atomic_write_bytes
 
     atomic_write_bytes(path, tod_obj_text(obj, count, seed).encode())
 

@@ -272,11 +272,12 @@ class ViewRender:
 
 
 def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int,
-                antialias: int = 2) -> ViewRender:
+                antialias: int = 2, with_object: bool = True) -> ViewRender:
     """Render one pinhole view (pixel centres at integer u, v) of ``scene``.
 
     K: 3x3 intrinsics (px). T_cam_world: 4x4 camera <- world. antialias: n x n samples per pixel
-    near the object (1 = none); the mask is always the centre sample's.
+    near the object (1 = none); the mask is always the centre sample's. with_object: False renders the
+    scene with the object taken away (the mask empty): what the camera sees of the table alone.
     """
     K = np.asarray(K, np.float64)
     if K.shape != (3, 3):
@@ -297,12 +298,12 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
         uvp = Xc[:, :2] / Xc[:, 2:] * np.diag(K)[:2] + K[:2, 2]
         box = (max(int(np.floor(uvp[:, 0].min())) - 2, 0), max(int(np.floor(uvp[:, 1].min())) - 2, 0),
                min(int(np.ceil(uvp[:, 0].max())) + 2, W - 1), min(int(np.ceil(uvp[:, 1].max())) + 2, H - 1))
-    in_box = (u >= box[0]) & (u <= box[2]) & (v >= box[1]) & (v <= box[3])
+    in_box = (u >= box[0]) & (u <= box[2]) & (v >= box[1]) & (v <= box[3]) & bool(with_object)
     image = np.zeros((H * W, 3))
     mask = np.zeros(H * W, bool)
     depth_o = np.zeros(H * W)
     out = ~in_box
-    image[out] = scene.background(o[out], d[out], np.zeros(out.sum()), pixel_rad)
+    image[out] = scene.background(o[out], d[out], np.zeros(out.sum()), pixel_rad, shadows=bool(with_object))
     # table depth along every primary ray (what a depth sensor sees through glass)
     t_tab = np.where(d[:, 2] < -1e-6, -o[:, 2] / np.minimum(d[:, 2], -1e-6), 0.0)
     depth_t = t_tab * dz
