@@ -58,6 +58,12 @@ def test_each_test_refuses_what_it_should():
     huge = np.tile(np.eye(2) * 1e6, (2, 9, 1, 1))
     assert "median keypoint standard deviation 1414 px" in _error(keypoint_cov_px2=huge)
     assert _error(keypoint_cov_px2=huge, rule=ValidityRule(max_keypoint_std_fraction=10.0)) is None
+    # the training depths (0.4-0.5 m here), widened by the margin (x/÷ 1.1): the pose at 0.6 m is outside
+    assert "depth 0.60 m lies outside the depths the network was trained at (0.40-0.50 m" in \
+        _error(rule=ValidityRule(depth_range_m=(0.4, 0.5)))
+    assert _error(rule=ValidityRule(depth_range_m=(0.4, 0.5), depth_margin=1.21)) is None
+    assert _error(rule=ValidityRule(depth_range_m=(0.67, 0.9))) is not None  # 0.6 < 0.67 / 1.1
+    assert _error(rule=ValidityRule(depth_range_m=(0.65, 0.9))) is None
 
 
 def test_only_used_views_are_tested_and_thresholds_come_from_the_rule():

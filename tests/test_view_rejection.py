@@ -1,6 +1,7 @@
 """Evidence-driven view rejection: a view whose evidence fails is dropped and the pose solved again from the
 views that remain, down to one; a frame fails only when no set of views gives a supported pose."""
 import numpy as np
+import pytest
 
 from mvpvnet.predict.predictor import Predictor
 from test_predictor_rig import IMAGES, KP3, RIG, T_GT, K, RigNet, _ideal
@@ -137,3 +138,30 @@ def test_with_trained_weights_a_right_image_of_another_scene_never_gives_that_sc
             checked += 1
             break
     assert checked >= 6
+
+
+def test_with_trained_weights_a_focal_length_beyond_the_training_depths_is_never_valid(trained_run):
+    import torch
+    from mvpvnet.data.splits import leave_one_texture_out
+    from mvpvnet.data.tod import TODDataset
+    from mvpvnet.predict.validity import DEPTH_MARGIN
+    checkpoint, root = trained_run
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    ds = TODDataset(root, "bottle_0")
+    split = leave_one_texture_out(ds, 0, 0.1, 0)  # the demo recipe's split (conftest)
+    z = np.array([ds.label(i).t[2] for i in split.train])
+    near, far = ck["depth_range_m"]  # the training depths, scale augmentation 0.8-1.2 included
+    assert near == pytest.approx(z.min() / 1.2) and far == pytest.approx(z.max() / 0.8)
+    # a focal length f times too long puts every pose at about f times its depth: beyond the trained depths
+    # (and their margin) for every frame once f exceeds far * margin / (the nearest test depth)
+    z_test = np.array([ds.label(i).t[2] for i in split.test])
+    factor = 1.25 * far * DEPTH_MARGIN / z_test.min()  # 1.25: room for the error of the depth itself
+    for mode in ("mono", "parallel"):
+        K = np.array(ck["K"], np.float64)
+        K[0, 0] *= factor
+        K[1, 1] *= factor
+        pred = Predictor.from_checkpoint(checkpoint, mode=mode, K=K)
+        for i in split.test:
+            s = ds[i]
+            p = pred.predict(s.left) if mode == "mono" else pred.predict(s.left, s.right)
+            assert not p.valid, (mode, i, p.t)

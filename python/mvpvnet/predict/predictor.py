@@ -70,6 +70,9 @@ class Predictor:
             (``mvpvnet.eval.calibration``; stored in training checkpoints, read by ``from_checkpoint``).
             It weighs no view against another, so the pose is unchanged; the reprojection test and
             ``pose_cov`` use the calibrated covariances.
+        depth_range_m: (near, far) m, the depths of the object the network was trained at (scale augmentation
+            included; stored in training checkpoints, read by ``from_checkpoint``): a pose outside them by more
+            than ``DEPTH_MARGIN`` is not valid. None: not tested.
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
@@ -111,6 +114,7 @@ class Predictor:
         T_cam_ref=None,
         optimize: bool = True,
         keypoint_cov_scale: float = 1.0,
+        depth_range_m=None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -145,6 +149,15 @@ class Predictor:
         if not (math.isfinite(float(keypoint_cov_scale)) and float(keypoint_cov_scale) > 0):
             raise ValueError(f"keypoint_cov_scale: expected a finite number > 0, got {keypoint_cov_scale}")
         self.keypoint_cov_scale = float(keypoint_cov_scale)
+        if depth_range_m is not None:
+            try:
+                near, far = (float(z) for z in depth_range_m)
+            except (TypeError, ValueError):
+                raise ValueError(f"depth_range_m: expected (near, far) in metres, got {depth_range_m!r}") from None
+            if not (0 < near <= far and math.isfinite(far)):
+                raise ValueError(f"depth_range_m: expected 0 < near <= far, finite, got {depth_range_m!r}")
+            depth_range_m = (near, far)
+        self.depth_range_m = depth_range_m
         self.device = check_device(device) if device is not None else next(net.parameters()).device
         self.net = net.to(self.device).eval()
         self.optimized = bool(optimize) and isinstance(net, PVNet)
@@ -189,7 +202,8 @@ class Predictor:
     @property
     def validity_rule(self) -> ValidityRule:
         """The thresholds of the validity rule (:mod:`mvpvnet.predict.validity`) this predictor applies."""
-        return ValidityRule(self.min_mask_pixels, self.max_mask_fraction, self.min_inlier_ratio, self.chi2_quantile)
+        return ValidityRule(self.min_mask_pixels, self.max_mask_fraction, self.min_inlier_ratio, self.chi2_quantile,
+                            depth_range_m=self.depth_range_m)
 
     @property
     def view_names(self) -> tuple:

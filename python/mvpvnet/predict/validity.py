@@ -7,7 +7,9 @@ used, (1) the mask holds at least ``min_mask_pixels`` pixels (the detection prio
 standard deviation (the root of the covariance's trace) is at most ``max_keypoint_std_fraction`` of the
 image's larger side -- votes that agree on nothing place keypoints thousands of pixels away with
 covariances larger than the image, and such covariances would let the reprojection test pass anything --
-(3) no keypoint lies behind the camera, and (4) over all used observations the
+(3) no keypoint lies behind the camera, (4) where the network's training depths are known (the
+checkpoint's ``depth_range_m``), the pose lies within them widened by ``depth_margin``, and (5) over all
+used observations the
 whitened reprojection residuals of the pose, ``sum r^T Sigma^-1 r`` (Sigma the keypoint covariance),
 do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the number of keypoint observations used:
 what the residuals of the true pose stay below with that probability when the covariances are right.
@@ -21,7 +23,7 @@ import numpy as np
 
 __all__ = ["ValidityRule", "evidence_error", "view_support_error", "whitened_residuals", "chi2_quantile",
            "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "MAX_KEYPOINT_STD_FRACTION", "CHI2_QUANTILE",
-           "VIEWS_AGREE_FRACTION"]
+           "VIEWS_AGREE_FRACTION", "DEPTH_MARGIN"]
 
 # A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
 # 180); a trained network 0.4-1.
@@ -31,6 +33,9 @@ MAX_MASK_FRACTION = 0.5  # a mask over most of the image is no single object on 
 MAX_KEYPOINT_STD_FRACTION = 0.1
 CHI2_QUANTILE = 0.999  # the reprojection test: 99.9 % quantile of chi^2(2N)
 VIEWS_AGREE_FRACTION = 0.5  # two single-view poses farther apart than this times the object's size disagree
+# a pose nearer or farther than the depths the network was trained at, by more than this factor, is not what it
+# learnt to see: a focal length twice too long puts a true pose at twice its depth, a false detection anywhere
+DEPTH_MARGIN = 1.1
 
 
 class ValidityRule(NamedTuple):
@@ -41,6 +46,8 @@ class ValidityRule(NamedTuple):
     chi2_quantile: float | bool = CHI2_QUANTILE
     max_keypoint_std_fraction: float = MAX_KEYPOINT_STD_FRACTION
     views_agree_fraction: float = VIEWS_AGREE_FRACTION
+    depth_range_m: tuple | None = None  # (near, far) m the network was trained at; None: not tested
+    depth_margin: float = DEPTH_MARGIN
 
 
 def chi2_quantile(q: float, dof: int) -> float:
@@ -112,6 +119,11 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
     """
     V = len(T_cam_ref)
     names = view_names or ("left", "right", *(f"camera {v}" for v in range(2, V)))[:V]
+    if rule.depth_range_m is not None:
+        near, far = rule.depth_range_m[0] / rule.depth_margin, rule.depth_range_m[1] * rule.depth_margin
+        if not near <= float(t[2]) <= far:
+            return (f"the pose's depth {float(t[2]):.2f} m lies outside the depths the network was trained at "
+                    f"({rule.depth_range_m[0]:.2f}-{rule.depth_range_m[1]:.2f} m, x/÷ {rule.depth_margin:g})")
     stat, n_obs = 0.0, 0
     for v in np.flatnonzero(views_used):
         error = view_support_error(masks[v], keypoint_valid[v], rule,

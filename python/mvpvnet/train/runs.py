@@ -6,6 +6,8 @@ import os
 import re
 from pathlib import Path
 
+import numpy as np
+
 from ..config import ConfigError
 from ..io.files import process_running
 
@@ -53,3 +55,18 @@ def check_out_dir(out_dir) -> None:
         probe.unlink()
     except OSError as exc:
         raise ConfigError(f"config key 'train.out_dir': cannot write in {out} ({exc.strerror or exc})") from None
+
+
+def training_depth_range(dataset, indices, augment_cfg: dict) -> tuple[float, float] | None:
+    """(near, far) m: the depths of the object over the training frames ``indices``, widened by the scale
+    augmentation (an object scaled by s looks as it does at depth z / s) -- the depths the network has seen
+    the object at. None for a dataset without labels."""
+    label = getattr(dataset, "label", None)
+    if label is None or not len(indices):
+        return None
+    z = np.array([float(label(i).t[2]) for i in indices])
+    z = z[np.isfinite(z) & (z > 0)]
+    if not len(z):
+        return None
+    s_lo, s_hi = augment_cfg.get("scale_range", (1.0, 1.0)) if augment_cfg.get("enabled") else (1.0, 1.0)
+    return float(z.min() / max(s_hi, 1.0)), float(z.max() / min(s_lo, 1.0))

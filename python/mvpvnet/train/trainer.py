@@ -34,7 +34,7 @@ from .items import ViewSampleSet
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger
-from .runs import check_out_dir, remove_stale_temp_files, run_dir_for
+from .runs import check_out_dir, remove_stale_temp_files, run_dir_for, training_depth_range
 
 __all__ = ["TrainResult", "Trainer", "train", "check_device_config", "MIN_IMAGE_PX"]
 
@@ -91,6 +91,7 @@ class Trainer:
             self.train_idx = list(self.train_idx)[: d["max_train_samples"]]
         if d["max_val_samples"] is not None:
             self.val_idx = list(self.val_idx)[: d["max_val_samples"]]
+        self.depth_range_m = training_depth_range(dataset, self.train_idx, self.cfg["augment"])
         self.run_dir = run_dir_for(self.cfg, self.test_texture)
         self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
 
@@ -268,8 +269,10 @@ class Trainer:
                 image = image.contiguous(memory_format=torch.channels_last)
             mask = batch["mask"].to(self.device, non_blocking=True)
             kp = batch["keypoints"].to(self.device, non_blocking=True)
-            mm = int(batch["mask_pixels"].min())
-            run.min_mask = mm if run.min_mask is None else min(run.min_mask, mm)
+            seen = batch["mask_pixels"][batch["mask_pixels"] > 0]  # a frame without its object shows no object size
+            if len(seen):
+                mm = int(seen.min())
+                run.min_mask = mm if run.min_mask is None else min(run.min_mask, mm)
             with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.autocast_dtype is not None):
                 out = run.model(image)
             loss = pvnet_loss(out, mask, kp)
@@ -347,6 +350,7 @@ class Trainer:
         cfg = self.cfg
         return ckpt.training_checkpoint(
             net=run.net, keypoints_3d=self.dataset.keypoints_3d, K=run.K0, image_size=run.image_size,
+            depth_range_m=self.depth_range_m,
             baseline=run.baseline0, min_mask=min_mask,
             image_scale=cfg["data"]["image_scale"], system=cfg["system"], object_name=cfg["data"]["object"],
             test_texture=self.test_texture, symmetric=getattr(self.dataset, "symmetric", False),
