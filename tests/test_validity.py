@@ -83,3 +83,28 @@ def test_only_used_views_are_tested_and_thresholds_come_from_the_rule():
 def test_chi2_quantile_matches_scipy(dof, rel):
     for q in (0.5, 0.99, 0.999):
         assert chi2_quantile(q, dof) == pytest.approx(chi2.ppf(q, dof), rel=rel)
+
+
+def test_the_mask_must_match_the_models_outline_at_the_pose():
+    import cv2
+
+    from mvpvnet.keypoints import hull_points
+    from mvpvnet.predict.validity import silhouette_iou
+    f = _frame()
+    R, t, T = f["R"], f["t"], f["T_cam_ref"]
+    box = np.array(np.meshgrid(*[[-0.03, 0.03]] * 3)).reshape(3, -1).T
+    hull = hull_points(np.concatenate([box, np.random.default_rng(1).uniform(-0.03, 0.03, (200, 3))]))
+    assert len(hull) == 8 and np.allclose(np.sort(np.abs(hull), 0), 0.03)  # the inner points outline nothing
+    masks = np.zeros((2, 180, 320), bool)
+    for v in range(2):  # the box's silhouette, drawn independently of silhouette_iou: its 8 corners' hull
+        uv = project(box, K1, T[v][:3, :3] @ R, T[v][:3, :3] @ t + T[v][:3, 3])
+        m = np.zeros((180, 320), np.uint8)
+        cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+        masks[v] = m.astype(bool)
+        assert silhouette_iou(R, t, hull, K1, T[v], masks[v]) == pytest.approx(1.0)
+    assert _error(masks=masks, hull_points_3d=hull) is None
+    moved = np.roll(masks, 40, axis=2)  # 40 px right of where the pose puts the ~65-px box: IoU ~ 0.23
+    assert "the mask and the model's outline at the pose overlap by IoU 0.2" in _error(masks=moved, hull_points_3d=hull)
+    assert _error(masks=moved, hull_points_3d=hull, rule=ValidityRule(min_silhouette_iou=0.2)) is None
+    assert _error(masks=moved) is None  # no outline given: not tested
+    assert silhouette_iou(R, -t, hull, K1, T[0], masks[0]) == 0.0  # behind the camera

@@ -42,7 +42,7 @@ __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
 # what a prediction needs beside the network: a checkpoint's, or an exported network's JSON metadata
 META_KEYS = ("keypoints_3d", "K", "image_size", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
-             "keypoint_cov_scale", "depth_range_m")
+             "keypoint_cov_scale", "depth_range_m", "hull_points_3d")
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
 TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state", "epoch", "batch_in_epoch",
                  "global_step", "best_score", "best_epoch", "history", "min_mask_pixels")
@@ -149,6 +149,7 @@ def _is(*types):
 _FIELD_RULES = {
     "model_config": (_is(dict), "a dict of PVNet keyword arguments"),
     "keypoints_3d": (_points, "finite (K, 3) model keypoints in metres"),
+    "hull_points_3d": (_points, "finite (M, 3) model outline points in metres"),
     "depth_range_m": (lambda v: isinstance(v, (list, tuple)) and len(v) == 2 and all(_finite(0.0, lo_open=True)(x) for x in v)
                       and v[0] <= v[1], "[near, far] object depths in metres, 0 < near <= far"),
     "image_size": (lambda v: isinstance(v, (list, tuple)) and len(v) == 2 and all(_int(x) and 1 <= x <= 32768 for x in v),
@@ -257,7 +258,7 @@ def min_mask_pixels(ck: dict) -> int | None:
 def predictor_kwargs(ck: dict) -> dict:
     """The ``Predictor`` keyword arguments a checkpoint (or an exported network's metadata) sets: the
     detection prior's N_min (:func:`min_mask_pixels`), the keypoint covariance scale and the depths the
-    network was trained at, where recorded.
+    network was trained at and the model's outline points, where recorded.
     The one rule of every path from a checkpoint to a Predictor; arguments a caller gives win over it."""
     kwargs = {}
     n_min = min_mask_pixels(ck)
@@ -267,6 +268,8 @@ def predictor_kwargs(ck: dict) -> dict:
         kwargs["keypoint_cov_scale"] = float(ck["keypoint_cov_scale"])
     if ck.get("depth_range_m") is not None:
         kwargs["depth_range_m"] = (float(ck["depth_range_m"][0]), float(ck["depth_range_m"][1]))
+    if ck.get("hull_points_3d") is not None:
+        kwargs["hull_points_3d"] = np.asarray(ck["hull_points_3d"], np.float64)
     return kwargs
 
 
@@ -376,7 +379,8 @@ def set_rng_state(st: dict) -> None:
         torch.cuda.set_rng_state_all(st["cuda"])
 
 
-def training_checkpoint(*, net, keypoints_3d, K, image_size, depth_range_m, baseline: float, min_mask: int | None,
+def training_checkpoint(*, net, keypoints_3d, K, image_size, depth_range_m, hull_points_3d, baseline: float,
+                        min_mask: int | None,
                         image_scale: float,
                         system: str, object_name: str, test_texture: int, symmetric: bool, diameter_m: float,
                         optimizer, scheduler, scaler, epoch: int, batch_in_epoch: int, step: int, config: dict,
@@ -389,6 +393,7 @@ def training_checkpoint(*, net, keypoints_3d, K, image_size, depth_range_m, base
         "K": np.asarray(K, np.float64),
         "image_size": [int(image_size[0]), int(image_size[1])],  # (W, H) of the images K belongs to
         "depth_range_m": None if depth_range_m is None else [float(depth_range_m[0]), float(depth_range_m[1])],
+        "hull_points_3d": None if hull_points_3d is None else np.asarray(hull_points_3d, np.float64),
         "baseline": float(baseline),
         "min_mask_pixels": int(min_mask) if min_mask is not None else 0,
         "image_scale": float(image_scale),

@@ -9,7 +9,7 @@ import numpy as np
 
 from .geometry import as_points
 
-__all__ = ["bbox_center", "farthest_point_sampling", "fps_keypoints"]
+__all__ = ["bbox_center", "farthest_point_sampling", "fps_keypoints", "hull_points"]
 
 
 def bbox_center(vertices: np.ndarray) -> np.ndarray:
@@ -53,3 +53,18 @@ def fps_keypoints(vertices: np.ndarray, n_fps: int = 8) -> np.ndarray:
     v = as_points(vertices, 3, "vertices")
     idx = farthest_point_sampling(v, n_fps)
     return np.concatenate([v[idx], bbox_center(v)[None]], axis=0)
+
+
+def hull_points(vertices: np.ndarray, max_points: int = 200) -> np.ndarray:
+    """The model's outline points: the vertices of its convex hull (at most ``max_points``, by farthest point
+    sampling), (M, 3). Projected at a pose, their 2-D convex hull is that of the model's silhouette."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    v = as_points(vertices, 3, "vertices")
+    try:
+        v = v[ConvexHull(v).vertices]
+    except (QhullError, ValueError):  # flat or degenerate: every vertex outlines it
+        pass
+    if len(v) > int(max_points):
+        v = v[farthest_point_sampling(v, int(max_points))]
+    return np.ascontiguousarray(v, np.float64)

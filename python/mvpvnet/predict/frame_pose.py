@@ -16,13 +16,15 @@ __all__ = ["PosePrediction", "FrameSetup", "solve_frame", "solve_views", "view_s
 class FrameSetup(NamedTuple):
     """What the solve of a frame needs of its predictor: the model keypoints (K, 3) m, the intrinsics
     (V, 3, 3) and camera <- reference transforms (V of (4, 4)) of the views, the solver's keyword
-    arguments, the validity rule and the views' names in messages."""
+    arguments, the validity rule, the views' names in messages and the model's outline points (M, 3) (None:
+    the rule's outline test is skipped)."""
     keypoints_3d: np.ndarray
     K: np.ndarray
     T_cam_ref: Sequence
     pnp_kwargs: dict
     rule: ValidityRule
     view_names: Sequence[str]
+    hull_points_3d: np.ndarray | None = None
 
 
 @dataclass
@@ -237,7 +239,7 @@ def solve_views(setup: FrameSetup, views, mean, cov, kvalid, masks, ratios, scor
         error = evidence_error(R, t, keypoints_3d=setup.keypoints_3d, K=setup.K, T_cam_ref=setup.T_cam_ref,
                                keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks,
                                views_used=used, rule=setup.rule, inlier_ratio=ratios,
-                               view_names=setup.view_names)
+                               view_names=setup.view_names, hull_points_3d=setup.hull_points_3d)
         ok = error is None
     # a pose that did not converge or that the evidence does not support is kept for inspection
     return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,

@@ -73,6 +73,9 @@ class Predictor:
         depth_range_m: (near, far) m, the depths of the object the network was trained at (scale augmentation
             included; stored in training checkpoints, read by ``from_checkpoint``): a pose outside them by more
             than ``DEPTH_MARGIN`` is not valid. None: not tested.
+        hull_points_3d: (M, 3) m, the model's outline points (``mvpvnet.keypoints.hull_points``; stored in
+            training checkpoints): a view whose mask overlaps the model's outline at the pose by an IoU below
+            ``MIN_SILHOUETTE_IOU`` is not valid. None: not tested.
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
@@ -115,6 +118,7 @@ class Predictor:
         optimize: bool = True,
         keypoint_cov_scale: float = 1.0,
         depth_range_m=None,
+        hull_points_3d=None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -158,6 +162,13 @@ class Predictor:
                 raise ValueError(f"depth_range_m: expected 0 < near <= far, finite, got {depth_range_m!r}")
             depth_range_m = (near, far)
         self.depth_range_m = depth_range_m
+        if hull_points_3d is not None:
+            hull_points_3d = np.asarray(hull_points_3d, np.float64)
+            if hull_points_3d.ndim != 2 or hull_points_3d.shape[1] != 3 or len(hull_points_3d) < 3 \
+                    or not np.all(np.isfinite(hull_points_3d)):
+                raise ValueError(f"hull_points_3d: expected finite (M, 3) model points, M >= 3, got shape "
+                                 f"{hull_points_3d.shape}")
+        self.hull_points_3d = hull_points_3d
         self.device = check_device(device) if device is not None else next(net.parameters()).device
         self.net = net.to(self.device).eval()
         self.optimized = bool(optimize) and isinstance(net, PVNet)
@@ -366,7 +377,7 @@ class Predictor:
 
     def _solve(self, mean, cov, kvalid, masks, ratios=None) -> PosePrediction:
         setup = FrameSetup(self.keypoints_3d, self.K, self.T_cam_ref, self.pnp_kwargs, self.validity_rule,
-                           self.view_names)
+                           self.view_names, self.hull_points_3d)
         return solve_frame(setup, mean, cov, kvalid, masks, ratios)
 
     def __repr__(self) -> str:

@@ -8,8 +8,9 @@ standard deviation (the root of the covariance's trace) is at most ``max_keypoin
 image's larger side -- votes that agree on nothing place keypoints thousands of pixels away with
 covariances larger than the image, and such covariances would let the reprojection test pass anything --
 (3) no keypoint lies behind the camera, (4) where the network's training depths are known (the
-checkpoint's ``depth_range_m``), the pose lies within them widened by ``depth_margin``, and (5) over all
-used observations the
+checkpoint's ``depth_range_m``), the pose lies within them widened by ``depth_margin``, (5) where the
+model's outline is known (the checkpoint's ``hull_points_3d``), the mask overlaps the model's outline
+projected at the pose by an IoU of at least ``min_silhouette_iou``, and (6) over all used observations the
 whitened reprojection residuals of the pose, ``sum r^T Sigma^-1 r`` (Sigma the keypoint covariance),
 do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the number of keypoint observations used:
 what the residuals of the true pose stay below with that probability when the covariances are right.
@@ -23,7 +24,8 @@ import numpy as np
 
 __all__ = ["ValidityRule", "evidence_error", "view_support_error", "whitened_residuals", "chi2_quantile",
            "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "MAX_KEYPOINT_STD_FRACTION", "CHI2_QUANTILE",
-           "VIEWS_AGREE_FRACTION", "DEPTH_MARGIN"]
+           "VIEWS_AGREE_FRACTION", "DEPTH_MARGIN",
+           "MIN_SILHOUETTE_IOU", "silhouette_iou"]
 
 # A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
 # 180); a trained network 0.4-1.
@@ -36,6 +38,8 @@ VIEWS_AGREE_FRACTION = 0.5  # two single-view poses farther apart than this time
 # a pose nearer or farther than the depths the network was trained at, by more than this factor, is not what it
 # learnt to see: a focal length twice too long puts a true pose at twice its depth, a false detection anywhere
 DEPTH_MARGIN = 1.1
+# the mask against the model's outline at the pose (IoU of the mask and the projected model hull)
+MIN_SILHOUETTE_IOU = 0.45  # chosen on fresh scenes of a seed no table reports (31337): right poses 0.49-0.7
 
 
 class ValidityRule(NamedTuple):
@@ -48,6 +52,7 @@ class ValidityRule(NamedTuple):
     views_agree_fraction: float = VIEWS_AGREE_FRACTION
     depth_range_m: tuple | None = None  # (near, far) m the network was trained at; None: not tested
     depth_margin: float = DEPTH_MARGIN
+    min_silhouette_iou: float = MIN_SILHOUETTE_IOU
 
 
 def chi2_quantile(q: float, dof: int) -> float:
@@ -105,17 +110,39 @@ def whitened_residuals(R: np.ndarray, t: np.ndarray, keypoints_3d: np.ndarray, K
     return np.einsum("ni,nij,nj->n", r, np.linalg.inv(keypoint_cov_px2[kv]), r)
 
 
+def silhouette_iou(R: np.ndarray, t: np.ndarray, hull_points_3d: np.ndarray, K: np.ndarray, T_cam_ref: np.ndarray,
+                   mask: np.ndarray) -> float:
+    """IoU of ``mask`` (H, W) bool and the model's outline at the pose (R, t): the convex hull of its hull
+    points (M, 3), projected with K (3, 3) through T_cam_ref (4, 4). 0 when the model is behind the camera."""
+    import cv2
+
+    x = (T_cam_ref[:3, :3] @ (hull_points_3d @ R.T + t).T).T + T_cam_ref[:3, 3]
+    if np.any(x[:, 2] <= 1e-6):
+        return 0.0
+    uv = (x @ K.T)[:, :2] / (x @ K.T)[:, 2:]
+    H, W = mask.shape
+    if not np.all(np.abs(uv) < 4 * max(H, W)):  # far outside: no overlap to speak of, and int32-safe
+        return 0.0
+    outline = np.zeros((H, W), np.uint8)
+    cv2.fillConvexPoly(outline, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    outline = outline.astype(bool)
+    union = int((outline | mask).sum())
+    return float((outline & mask).sum()) / union if union else 0.0
+
+
 def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K: np.ndarray, T_cam_ref: Sequence,
                    keypoints_px: np.ndarray, keypoint_cov_px2: np.ndarray, keypoint_valid: np.ndarray,
                    masks: np.ndarray, views_used: np.ndarray, rule: ValidityRule,
-                   inlier_ratio: np.ndarray | None = None, view_names: Sequence[str] | None = None) -> str | None:
+                   inlier_ratio: np.ndarray | None = None, view_names: Sequence[str] | None = None,
+                   hull_points_3d: np.ndarray | None = None) -> str | None:
     """Why the evidence does not support the pose (R, t) under ``rule``, or None when it does.
 
     R: (3, 3), t: (3,) m, the object in the reference camera. keypoints_3d: (N, 3) m. K: (V, 3, 3).
     T_cam_ref: V (4, 4) camera <- reference transforms. keypoints_px: (V, N, 2); keypoint_cov_px2:
     (V, N, 2, 2); keypoint_valid: (V, N) bool; masks: (V, H, W) bool; views_used: (V,) bool, the views
     the solver kept (only they are tested); inlier_ratio: (V, N) RANSAC inlier ratios (None: test (2) is
-    skipped); view_names: how messages name the views (default "left", "right", "camera 2", ...).
+    skipped); view_names: how messages name the views (default "left", "right", "camera 2", ...);
+    hull_points_3d: (M, 3) the model's outline points (None: test (5) is skipped).
     """
     V = len(T_cam_ref)
     names = view_names or ("left", "right", *(f"camera {v}" for v in range(2, V)))[:V]
@@ -138,6 +165,11 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
             return f"view {names[v]}: a singular keypoint covariance"
         if np.isinf(d2).any():
             return f"view {names[v]}: a keypoint lies behind the camera"
+        if hull_points_3d is not None and rule.min_silhouette_iou:
+            iou = silhouette_iou(R, t, hull_points_3d, K[v], T_cam_ref[v], masks[v])
+            if iou < rule.min_silhouette_iou:
+                return (f"view {names[v]}: the mask and the model's outline at the pose overlap by IoU {iou:.2f} < "
+                        f"{rule.min_silhouette_iou:g} (the mask is not this object seen at this pose)")
         stat += float(d2.sum())
         n_obs += len(d2)
     if rule.chi2_quantile is not False and n_obs:

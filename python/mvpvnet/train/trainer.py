@@ -31,6 +31,7 @@ from ..config import ConfigError, dump_config, validate
 from ..devices import check_device, select_precision
 from ..data.splits import leave_one_texture_out
 from .items import ViewSampleSet
+from ..keypoints import hull_points
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger
@@ -92,6 +93,8 @@ class Trainer:
         if d["max_val_samples"] is not None:
             self.val_idx = list(self.val_idx)[: d["max_val_samples"]]
         self.depth_range_m = training_depth_range(dataset, self.train_idx, self.cfg["augment"])
+        model = getattr(dataset, "model", None)
+        self.hull_points_3d = None if model is None else hull_points(model.vertices)
         self.run_dir = run_dir_for(self.cfg, self.test_texture)
         self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
 
@@ -350,7 +353,7 @@ class Trainer:
         cfg = self.cfg
         return ckpt.training_checkpoint(
             net=run.net, keypoints_3d=self.dataset.keypoints_3d, K=run.K0, image_size=run.image_size,
-            depth_range_m=self.depth_range_m,
+            depth_range_m=self.depth_range_m, hull_points_3d=self.hull_points_3d,
             baseline=run.baseline0, min_mask=min_mask,
             image_scale=cfg["data"]["image_scale"], system=cfg["system"], object_name=cfg["data"]["object"],
             test_texture=self.test_texture, symmetric=getattr(self.dataset, "symmetric", False),
