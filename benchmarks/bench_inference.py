@@ -8,7 +8,9 @@ run on the ideal outputs of a synthetic object (a disc covering ~7% of the image
 outside the image) while the real network runs in front of them: every stage does its real work.
 Each system runs twice in the same run, back to back: "eager" (the network as trained, fp32) and
 "fused" (``Predictor(optimize=True)``, the default: batch norms folded into the convolutions,
-channels-last, fp32), on CPU once more with the C++ voting (``voting_kwargs={"backend": "cpp"}``), and on CPUs with AVX512-BF16 / AMX (and on CUDA) a third time with bf16 autocast.
+channels-last, fp32) with the PyTorch voting, on CPU once more with the C++ voting (what the default
+``backend="auto"`` runs on a CPU), and on CPUs with AVX512-BF16 / AMX (and on CUDA) a third time with bf16
+autocast.
 Each figure is the best of the repeats: on a shared machine the least disturbed run is the closest to
 the code's own cost. The goals column gives the per-pair targets (2 CPU cores, fp32).
 """
@@ -132,7 +134,7 @@ def run(device: str = "cpu", threads: int = 2, quick: bool = False):
             variants = [("eager fp32", _RealNetIdealOutputs(plain, outs), None, "torch"),
                         ("fused fp32", fused, None, "torch")]
             if dev.type == "cpu":
-                variants.append(("fused fp32, cpp voting", fused, None, "cpp"))
+                variants.append(("fused fp32, cpp voting (default)", fused, None, "cpp"))
             if bf16:
                 variants.append(("fused bf16", fused, torch.bfloat16, "cpp" if dev.type == "cpu" else "torch"))
             for vname, net, dtype, backend in variants:

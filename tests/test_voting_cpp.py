@@ -174,3 +174,13 @@ def test_cpp_backend_empty_and_tiny_masks_are_invalid_never_nan(inputs):
     for x in r:
         assert bool(torch.isfinite(x.float()).all())
     assert bool((r.mean[:2] == 0).all()) and bool((r.cov[:2] == 0).all()) and bool((r.inlier_ratio[:2] == 0).all())
+
+
+def test_the_default_backend_is_the_kernels_on_the_cpu(inputs):
+    masks, _, noisy = inputs
+    assert vs.check_backend("auto", "cpu") == "cpp" and vs.check_backend("auto", "meta") == "torch"
+    default, cpp, torch_ = (ransac_voting(masks, noisy, seed=3, **kw) for kw in ({}, {"backend": "cpp"},
+                                                                                  {"backend": "torch"}))
+    for name in ("mean", "cov", "inlier_ratio", "valid"):
+        assert torch.equal(getattr(default, name), getattr(cpp, name)), name
+    assert torch.allclose(default.mean, torch_.mean, atol=1e-2)

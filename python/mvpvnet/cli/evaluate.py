@@ -31,9 +31,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", choices=["pair", "all"], default="pair",
                    help="all: run parallel on every camera of the data's rig (rig.json, e.g. mvpvnet-synth --rig "
                         "trinocular); metrics stay on the left camera (default: pair)")
-    p.add_argument("--voting-backend", choices=["torch", "cpp"], default="torch",
+    p.add_argument("--voting-backend", choices=["auto", "torch", "cpp"], default="auto",
                    help="RANSAC voting in plain PyTorch (any device) or by the extension's CPU kernels (cpp: "
-                        "several times faster on a CPU; --device cpu only) (default: torch)")
+                        "several times faster on a CPU; CPU only); auto: cpp on the CPU, torch elsewhere "
+                        "(default: auto)")
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p
 

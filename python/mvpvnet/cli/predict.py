@@ -59,9 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--device", default=None, help="cpu | cuda | cuda:N (default: cuda when available)")
     run.add_argument("--batch", type=int, default=1, help="frames per network forward (default 1)")
     run.add_argument("--no-priors", action="store_true", help="switch off the single-object priors (thesis 3.4)")
-    run.add_argument("--voting-backend", choices=["torch", "cpp"], default="torch",
+    run.add_argument("--voting-backend", choices=["auto", "torch", "cpp"], default="auto",
                      help="RANSAC voting in plain PyTorch or by the extension's CPU kernels (cpp: several times "
-                          "faster on a CPU; --device cpu only) (default: torch)")
+                          "faster on a CPU; CPU only); auto: cpp on the CPU, torch elsewhere (default: auto)")
     run.add_argument("--quiet", action="store_true", help="no progress bar")
     run.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p

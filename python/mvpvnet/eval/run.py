@@ -107,7 +107,7 @@ CAMERAS = ("pair", "all")  # evaluate_*(cameras=...): the rectified pair, or eve
 
 
 def dataset_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device, T_cam_ref=None,
-                   voting_backend: str = "torch"):
+                   voting_backend: str = "auto"):
     """Predictor of ``net`` as system ``mode`` for images of intrinsics ``K_scaled`` ((3, 3), or one per
     camera) (the checkpoint's keypoints, baseline and detection-prior N_min); ``T_cam_ref``: a rig's
     camera <- left transforms ("parallel" on more than the pair); ``voting_backend``: ``ransac_voting``'s
@@ -121,7 +121,7 @@ def dataset_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bo
 def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
                      image_scale: float | None = None, device=None, progress: bool = True,
                      keep_predictions: Sequence[int] = (), desc: str | None = None,
-                     cameras: str = "pair", voting_backend: str = "torch") -> IndexEvaluation:
+                     cameras: str = "pair", voting_backend: str = "auto") -> IndexEvaluation:
     """Run ``net`` (weights of checkpoint dict ``ck``) as system ``mode`` over dataset frames ``indices``.
 
     Images are resized by ``image_scale`` (default: the checkpoint's) before the network; metrics use the
@@ -286,15 +286,15 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
                         textures: Sequence[int] | None = None, modes: Sequence[str] | None = None,
                         out_dir: str | Path | None = None, priors: bool = True, max_samples: int | None = None,
                         overlays: int = 4, device=None, model_path=None, progress: bool = True,
-                        dataset=None, cameras: str = "pair", voting_backend: str = "torch") -> EvaluationReport:
+                        dataset=None, cameras: str = "pair", voting_backend: str = "auto") -> EvaluationReport:
     """Evaluate ``checkpoint`` on ``textures`` (default: the checkpoint's held-out texture) of
     ``object_name`` (default: the checkpoint's) under ``data_root`` (default: the training root).
 
     modes: systems to run (default: all the network supports: mono+parallel for a mono net, stereo for
     a stereo net). max_samples: cap per texture (evenly spaced frames). cameras: "pair", or "all" to run
     "parallel" on every camera of the data's rig (``rig.json``; its label then says how many cameras).
-    voting_backend: ``ransac_voting``'s ``backend``: "torch" (plain PyTorch) or "cpp" (the extension's
-    CPU kernels, several times faster on a CPU). Returns the numbers and writes the files listed in the module docstring into ``out_dir`` (default
+    voting_backend: ``ransac_voting``'s ``backend``: "auto" (the default: "cpp" on the CPU, else "torch"),
+    "torch" (plain PyTorch) or "cpp" (the extension's CPU kernels, several times faster on a CPU). Returns the numbers and writes the files listed in the module docstring into ``out_dir`` (default
     ``<checkpoint dir>/eval``).
     """
     if cameras not in CAMERAS:

@@ -50,8 +50,8 @@ class Predictor:
             ``PRIORS`` ("detection", "unimodal").
         device: where the network and voting run (default: the net's device).
         voting_kwargs: extra keyword arguments of ``ransac_voting`` (``seed`` defaults to 0, so
-            predictions are reproducible; ``backend="cpp"`` runs the voting, and the unimodal prior's
-            voting, in the extension's CPU kernels).
+            predictions are reproducible; ``backend`` defaults to "auto": the voting, and the unimodal
+            prior's voting, run in the extension's CPU kernels on the CPU and in PyTorch elsewhere).
         pnp_kwargs: extra keyword arguments of ``mvpvnet.pnp.api.solve_multiview_pnp`` (defaults:
             weighting="mahalanobis", init="lowest_variance", reject_ratio=3.0).
         min_mask_pixels: N_min of the detection prior (the smallest training mask).

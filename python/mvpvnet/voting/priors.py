@@ -62,7 +62,7 @@ def unimodal_mask(
     top_cos: float = 0.95,
     max_pixels: int = 1024,
     seed: int | None = None,
-    backend: str = "torch",
+    backend: str = "auto",
 ) -> torch.Tensor:
     """Silence the mask pixels that belong to a second, noisy object centre (thesis §3.4).
 

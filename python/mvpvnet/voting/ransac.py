@@ -122,7 +122,7 @@ def ransac_voting(
     max_pixels: int = 1024,
     min_pixels: int = 5,
     seed: int | None = None,
-    backend: str = "torch",
+    backend: str = "auto",
 ) -> VotingResult:
     """Vote K keypoints with covariance from an object mask and a vector field (see module docstring).
 
@@ -141,9 +141,10 @@ def ransac_voting(
         min_pixels: fewer object pixels than this gives ``valid=False``, 2 .. 2^31 - 1.
         seed: seeds the random draws (same seed, device and input -> same result), 0 .. 2^64 - 1; None
             draws fresh.
-        backend: "torch" (plain PyTorch, any device) or "cpp" (CPU tensors: every stage in the
-            extension's kernels, glued in numpy; the same pixels and hypotheses for the same seed,
-            counts equal but for pixels within float32 rounding of a cone's edge).
+        backend: "auto" ("cpp" for CPU tensors, else "torch"), "torch" (plain PyTorch, any device) or "cpp"
+            (CPU tensors: every stage in the extension's kernels, glued in numpy; the same pixels and
+            hypotheses for the same seed, counts equal but for pixels within float32 rounding of a cone's
+            edge).
 
     Returns ``VotingResult`` float32 tensors on ``vector_field``'s device. Raises ValueError naming the
     option for an option out of its range, a bool, a string, NaN or a non-integer where an integer is needed.

@@ -46,15 +46,16 @@ GN_ITERS = 3
 # "torch": plain PyTorch on any device; "cpp": the CPU kernels of the extension (cpp/voting/voting.h), with
 # the random numbers still drawn by PyTorch, so the same seed keeps the same pixels and hypotheses. The
 # kernels evaluate the same float32 half-plane test; a pixel within rounding of a cone's edge may count
-# either way, and the refinement and distribution sum in float64 instead of float32.
-BACKENDS = ("torch", "cpp")
+# either way, and the refinement and distribution sum in float64 instead of float32. "auto" (the default
+# everywhere): "cpp" for CPU tensors, "torch" on other devices.
+BACKENDS = ("auto", "torch", "cpp")
 # pixel-hypothesis pairs per chunk and CPU thread of the inlier counting (2 floats each: 1 MiB)
 _CHUNK_PAIRS = 1 << 17
 
 
 def sample_pixels(
     mask: torch.Tensor, vector_field: torch.Tensor, max_pixels: int = 1024, generator: torch.Generator | None = None,
-    backend: str = "torch",
+    backend: str = "auto",
 ) -> VotePixels:
     """Object pixels of each image (a random subset of ``max_pixels`` where there are more) and their votes.
 
@@ -101,7 +102,7 @@ def sample_pixels(
     return VotePixels(uv.transpose(1, 2), direction.transpose(2, 3), usable, count, centre)
 
 
-def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | None = None, backend: str = "torch"):
+def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | None = None, backend: str = "auto"):
     """``n`` keypoint hypotheses per image and keypoint: intersections of the vote lines of random pixel pairs.
 
     Returns (points, ok): points (B, K, n, 2) in ``pixels``' centred coordinates (component-major like
@@ -130,7 +131,7 @@ def draw_hypotheses(pixels: VotePixels, n: int, generator: torch.Generator | Non
     return h.transpose(2, 3), ok
 
 
-def cone_planes(pixels: VotePixels, inlier_cos: float, backend: str = "torch") -> torch.Tensor:
+def cone_planes(pixels: VotePixels, inlier_cos: float, backend: str = "auto") -> torch.Tensor:
     """(B*K, 3, 2P): the two half-planes whose intersection is pixel p's inlier cone.
 
     cos(vote v, h - p) > c  <=>  |v x (h - p)| < t v . (h - p) with t = tan(arccos c)  <=>
@@ -165,9 +166,12 @@ def chunk_size(pixels: VotePixels, n: int) -> int:
 
 
 def check_backend(backend, device) -> str:
-    """``backend`` if it is one of ``BACKENDS`` usable on ``device``, else ValueError naming it."""
+    """The backend that runs on ``device``: ``backend`` if it is one of ``BACKENDS`` usable there ("auto":
+    "cpp" for the CPU, "torch" elsewhere), else ValueError naming it."""
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        return "cpp" if torch.device(device).type == "cpu" else "torch"
     if backend == "cpp" and torch.device(device).type != "cpu":
         raise ValueError(f"backend: 'cpp' runs on CPU tensors, got tensors on {device}; use backend='torch'")
     return backend
@@ -200,7 +204,7 @@ def count_with_planes(planes: torch.Tensor, points: torch.Tensor, chunk: int) ->
 
 def count_inliers(
     pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, ok: torch.Tensor | None = None,
-    backend: str = "torch",
+    backend: str = "auto",
 ) -> torch.Tensor:
     """Eq. 2.2 support of each point: the number of pixels whose vote has cosine > ``inlier_cos`` with
     the direction from the pixel to the point.
@@ -250,7 +254,7 @@ def _solve2(S: torch.Tensor, fallback: torch.Tensor) -> torch.Tensor:
 
 def refine_keypoints(
     pixels: VotePixels, points: torch.Tensor, inlier_cos: float = 0.99, iterations: int = GN_ITERS,
-    backend: str = "torch",
+    backend: str = "auto",
 ) -> torch.Tensor:
     """Least-squares refinement of one point per image and keypoint over its inlier votes.
 
