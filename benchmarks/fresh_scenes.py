@@ -33,7 +33,7 @@ def parse_args(argv=None):
     p.add_argument("--data", default=None, help="where the scenes are rendered (default data/fresh_<object>_s<seed>)")
     p.add_argument("--texture", type=int, default=None, help="texture (default: the checkpoint's held-out one)")
     p.add_argument("--mode", action="append", default=None, help="systems (default: all the network supports)")
-    p.add_argument("--voting-backend", default="torch", choices=["torch", "cpp"])
+    p.add_argument("--voting-backend", default="auto", choices=["auto", "torch", "cpp"])
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default=None, help="evaluation folder (default: <data>/eval_<checkpoint stem>)")
     return p.parse_args(argv)
@@ -43,12 +43,12 @@ def _fmt(x, scale=1.0, digits=1):
     return "-" if x is None else f"{scale * x:.{digits}f}"
 
 
-def fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=None, texture=None, modes=None,
-                 voting_backend="torch", workers=2, out=None, progress=True) -> tuple[list, dict]:
-    """Render the fresh scenes and evaluate; returns (rows, info): one dict per system."""
+def render_fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=None, texture=None, workers=2,
+                        progress=True) -> dict:
+    """Render (once, cached) the fresh held-out scenes of ``checkpoint``: dict of object, texture, scale, data
+    folder, synthesis seconds."""
     from mvpvnet.checkpoint import load
     from mvpvnet.data.synth import generate
-    from mvpvnet.eval.run import evaluate_checkpoint
     ck = load(checkpoint)
     cfg = ck.get("config") or {}
     if int(cfg.get("seed", 0)) == int(seed):
@@ -60,7 +60,16 @@ def fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=Non
     t0 = time.time()
     generate(data, objects=[obj], textures=[tex], poses=sequences, frames=frames, scale=scale, seed=seed,
              texture_per_pose=True, workers=workers, progress=progress)
-    synth_s = time.time() - t0
+    return dict(object=obj, texture=tex, scale=scale, data=data, synth_s=time.time() - t0)
+
+
+def fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=None, texture=None, modes=None,
+                 voting_backend="auto", workers=2, out=None, progress=True) -> tuple[list, dict]:
+    """Render the fresh scenes and evaluate; returns (rows, info): one dict per system."""
+    from mvpvnet.eval.run import evaluate_checkpoint
+    scenes = render_fresh_scenes(checkpoint, seed=seed, sequences=sequences, frames=frames, data=data,
+                                 texture=texture, workers=workers, progress=progress)
+    obj, tex, scale, data, synth_s = (scenes[k] for k in ("object", "texture", "scale", "data", "synth_s"))
     rep = evaluate_checkpoint(checkpoint, data, object_name=obj, textures=[tex], modes=modes, overlays=4,
                               out_dir=Path(out or data / f"eval_{Path(checkpoint).stem}"), progress=progress,
                               voting_backend=voting_backend)

@@ -106,5 +106,9 @@ def test_the_mask_must_match_the_models_outline_at_the_pose():
     moved = np.roll(masks, 40, axis=2)  # 40 px right of where the pose puts the ~65-px box: IoU ~ 0.23
     assert "the mask and the model's outline at the pose overlap by IoU 0.2" in _error(masks=moved, hull_points_3d=hull)
     assert _error(masks=moved, hull_points_3d=hull, rule=ValidityRule(min_silhouette_iou=0.2)) is None
+    one_moved = masks.copy()
+    one_moved[1] = moved[1]  # one view's mask off (partial, or another blob): the other view's fits
+    assert _error(masks=one_moved, hull_points_3d=hull) is None
+    assert "view right: the mask" in _error(masks=one_moved, hull_points_3d=hull, views_used=np.array([False, True]))
     assert _error(masks=moved) is None  # no outline given: not tested
     assert silhouette_iou(R, -t, hull, K1, T[0], masks[0]) == 0.0  # behind the camera

@@ -9,8 +9,9 @@ image's larger side -- votes that agree on nothing place keypoints thousands of 
 covariances larger than the image, and such covariances would let the reprojection test pass anything --
 (3) no keypoint lies behind the camera, (4) where the network's training depths are known (the
 checkpoint's ``depth_range_m``), the pose lies within them widened by ``depth_margin``, (5) where the
-model's outline is known (the checkpoint's ``hull_points_3d``), the mask overlaps the model's outline
-projected at the pose by an IoU of at least ``min_silhouette_iou``, and (6) over all used observations the
+model's outline is known (the checkpoint's ``hull_points_3d``), the mask of at least one used view
+overlaps the model's outline projected at the pose by an IoU of at least ``min_silhouette_iou`` (one: the
+mask of another view may be partial while its keypoints are right), and (6) over all used observations the
 whitened reprojection residuals of the pose, ``sum r^T Sigma^-1 r`` (Sigma the keypoint covariance),
 do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the number of keypoint observations used:
 what the residuals of the true pose stay below with that probability when the covariances are right.
@@ -152,6 +153,7 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
             return (f"the pose's depth {float(t[2]):.2f} m lies outside the depths the network was trained at "
                     f"({rule.depth_range_m[0]:.2f}-{rule.depth_range_m[1]:.2f} m, x/÷ {rule.depth_margin:g})")
     stat, n_obs = 0.0, 0
+    outline_iou = {}
     for v in np.flatnonzero(views_used):
         error = view_support_error(masks[v], keypoint_valid[v], rule,
                                    None if inlier_ratio is None else inlier_ratio[v], names[v], keypoints_px[v],
@@ -166,12 +168,14 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
         if np.isinf(d2).any():
             return f"view {names[v]}: a keypoint lies behind the camera"
         if hull_points_3d is not None and rule.min_silhouette_iou:
-            iou = silhouette_iou(R, t, hull_points_3d, K[v], T_cam_ref[v], masks[v])
-            if iou < rule.min_silhouette_iou:
-                return (f"view {names[v]}: the mask and the model's outline at the pose overlap by IoU {iou:.2f} < "
-                        f"{rule.min_silhouette_iou:g} (the mask is not this object seen at this pose)")
+            outline_iou[names[v]] = silhouette_iou(R, t, hull_points_3d, K[v], T_cam_ref[v], masks[v])
         stat += float(d2.sum())
         n_obs += len(d2)
+    # one view whose mask fits the outline is enough: the mask of another may be partial, its keypoints right
+    if outline_iou and max(outline_iou.values()) < rule.min_silhouette_iou:
+        best = max(outline_iou, key=outline_iou.get)
+        return (f"view {best}: the mask and the model's outline at the pose overlap by IoU {outline_iou[best]:.2f} < "
+                f"{rule.min_silhouette_iou:g}, and no used view's more (the masks are not this object at this pose)")
     if rule.chi2_quantile is not False and n_obs:
         bound = chi2_quantile(float(rule.chi2_quantile), 2 * n_obs)
         if not stat <= bound:
