@@ -9,7 +9,8 @@ checkpoint's held-out texture with a seed no training used, and prints per syste
 - on garbage made from the same scenes -- the table without its object (each frame re-rendered with the
   object taken away), the frames with a calibration whose focal length is twice the true one, and
   (Parallel) the left image paired with the right image of another frame -- the poses called valid
-  (for the pairs, those that are not the left view's own pose within 2 cm of the truth).
+  (for the pairs, those that are not the left view's own pose: farther than 2 cm from Mono's pose on the
+  same left image, or where Mono has none).
 
 The validity rule is the checkpoint's, as ``Predictor.from_checkpoint`` builds it. ``--rule`` adds rows
 with tests switched on or off for a checkpoint that does not record what they need: "depth" passes
@@ -88,12 +89,14 @@ def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dic
                                 scale=scenes["scale"], seed=seed, texture_per_pose=True, with_object=False)
         assert f.left.shape == s.left.shape and np.allclose(f.t, lab.t, atol=1e-3)  # the same scene
         table_only += run(pred, f.left, f.right).valid
-    if mode == "parallel":
+    if mode == "parallel":  # valid poses that are not the left view's own (Mono's on the same image)
         other_pair = 0
+        mono = Predictor.from_checkpoint(checkpoint, mode="mono", **kwargs)
         for i in range(n):
             s = dataset[i]
             q = pred.predict(s.left, dataset[(i + n // 2) % n].right)
-            other_pair += bool(q.valid and np.linalg.norm(q.t - s.t.reshape(3)) > 0.02)
+            m = mono.predict(s.left)
+            other_pair += bool(q.valid and not (m.valid and np.linalg.norm(q.t - m.t) < 0.02))
     err, refused = np.array(err), np.array(refused)
     return dict(n=n, valid=len(err), v2=int((err < 0.02).sum()), v5=int((err < 0.05).sum()),
                 v50=int((err > 0.05).sum()), v100=int((err > 0.10).sum()), r2=int((refused < 0.02).sum()),
@@ -112,7 +115,7 @@ def main(argv=None) -> int:
     print(f"# {scenes['object']}, held-out texture {scenes['texture']}: {args.sequences} fresh sequences x "
           f"{args.frames} frames, seed {args.seed}; {args.checkpoint}")
     print("| system | rule | valid | of them < 2 / < 5 cm | > 50 / > 100 mm | refused but < 2 / < 5 cm | "
-          "table only: valid | focal x2: valid | right of another frame: valid, not the left's pose |")
+          "table only: valid | focal x2: valid | right of another frame: valid, not Mono's pose |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for rule in args.rule or ["checkpoint"]:
         kwargs = rule_kwargs(rule, ck, ds.model.vertices, args.depth_range)

@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 import torch
 
+import mvpvnet
 from mvpvnet.cli.export import main as export_main
 from mvpvnet.cli.predict import main as predict_main
 from mvpvnet.nets.pvnet import PVNet
 
-PYTHON_DIR = Path(__file__).resolve().parents[1] / "python"
+PYTHON_DIR = Path(mvpvnet.__file__).resolve().parents[1]  # where this run imports the package from (installed or not)
 H, W = 48, 64
 K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])
 KP3 = np.random.default_rng(0).uniform(-0.03, 0.03, (9, 3))
