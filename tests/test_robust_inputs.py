@@ -15,17 +15,12 @@ from mvpvnet import checkpoint as ckpt
 from mvpvnet.io.calibration import CalibrationError, read_calibration
 from mvpvnet.predict.rig import StereoRig
 
+from cli_checks import assert_one_line_2
+
 K_GOOD = [[172.0, 0.0, 161.5], [0.0, 172.5, 91.0], [0.0, 0.0, 1.0]]
 W, H = 320, 180
 
 
-def _one_line_2(capsys, rc, *needles):
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert "\n" not in err and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 # mvpvnet.io.calibration: OpenCV FileStorage files -----------------------------------------------------------
@@ -252,7 +247,7 @@ def test_eval_on_a_checkpoint_whose_config_is_none(trained_run, tmp_path, capsys
     assert (out / "summary.json").is_file()
     # without --data the root is not recorded anywhere: one line
     rc = main(["--checkpoint", str(path), "--out", str(tmp_path / "ev2"), *EVAL_ARGS])
-    _one_line_2(capsys, rc, "data_root")
+    assert_one_line_2(capsys, rc, "data_root")
 
 
 @pytest.mark.parametrize("changes,needle", [({"config": {"data": 5}}, "config.data"),
@@ -264,7 +259,7 @@ def test_eval_cli_on_damaged_checkpoint_fields(trained_run, tmp_path, capsys, ch
     from mvpvnet.cli.evaluate import main
     path = _changed_real(trained_run, tmp_path, **changes)
     rc = main(["--checkpoint", str(path), "--out", str(tmp_path / "ev"), *textures, *EVAL_ARGS])
-    _one_line_2(capsys, rc, str(path), needle)
+    assert_one_line_2(capsys, rc, str(path), needle)
     assert not (tmp_path / "ev").exists()
 
 
@@ -284,13 +279,13 @@ def test_eval_on_a_full_disk_leaves_no_partial_output(trained_run, tmp_path, cap
 
     monkeypatch.setattr(viz, "accuracy_curve_png", full)
     rc = main(["--checkpoint", str(last), "--data", str(root), "--out", str(out), *EVAL_ARGS])
-    _one_line_2(capsys, rc, "No space left", str(out))
+    assert_one_line_2(capsys, rc, "No space left", str(out))
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*")}
     assert after == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ev"]
     # and into a folder that did not exist: nothing at all
     rc = main(["--checkpoint", str(last), "--data", str(root), "--out", str(tmp_path / "new" / "ev"), *EVAL_ARGS])
-    _one_line_2(capsys, rc, "No space left")
+    assert_one_line_2(capsys, rc, "No space left")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ev"]
 
 

@@ -20,6 +20,8 @@ from mvpvnet.cli.export import main as export_main
 from mvpvnet.cli.predict import main as predict_main
 from mvpvnet.nets.pvnet import PVNet
 
+from cli_checks import assert_one_line_2, fill_disk
+
 PYTHON_DIR = Path(mvpvnet.__file__).resolve().parents[1]  # where this run imports the package from (installed or not)
 H, W = 48, 64
 K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])
@@ -70,15 +72,6 @@ def _video(path: Path, frames):
     return path
 
 
-def _one_line_2(err: str, rc: int, *needles) -> str:
-    err = err.strip()
-    assert rc == 2, err
-    assert "\n" not in err and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
-
-
 def _predict_args(ckpt, out, *source):
     return ["--checkpoint", str(ckpt), "--mode", "parallel", "--quiet", "--device", "cpu", "--out", str(out),
             *source]
@@ -113,7 +106,7 @@ def test_damaged_video_is_one_line_without_ffmpeg_noise(ckpt, tmp_path, capfd):
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"garbage" * 100)
     rc = predict_main(_predict_args(ckpt, tmp_path / "out", "--video", str(bad), "--sbs"))
-    _one_line_2(capfd.readouterr().err, rc, "bad.mp4", "not a video")
+    assert_one_line_2(capfd.readouterr().err, rc, "bad.mp4", "not a video")
     assert not (tmp_path / "out").exists()
 
 
@@ -134,31 +127,14 @@ def test_export_onto_a_full_disk_is_one_line_and_leaves_nothing(ckpt, tmp_path):
     d = tmp_path / "exp"
     d.mkdir()
     res = _export_under_rlimit(ckpt, d / "net.ts", 20000)
-    _one_line_2(res.stderr, res.returncode, "net.ts", "File too large")
+    assert_one_line_2(res.stderr, res.returncode, "net.ts", "File too large")
     assert list(d.iterdir()) == []
 
 
 def test_export_enospc_is_one_line_and_leaves_nothing(ckpt, tmp_path, monkeypatch, capsys):
-    import mvpvnet.io.files as sio
-    real_fdopen = os.fdopen
-
-    class Full:
-        def __init__(self, fh):
-            self.fh = fh
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *a):
-            self.fh.close()
-
-        def write(self, data):
-            self.fh.write(data[: len(data) // 2])
-            raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr(sio.os, "fdopen", lambda fd, mode="r": Full(real_fdopen(fd, mode)))
+    fill_disk(monkeypatch, written_fraction=0.5)
     rc = export_main(["--checkpoint", str(ckpt), "--out", str(tmp_path / "e" / "net.ts")])
-    _one_line_2(capsys.readouterr().err, rc, "net.ts", "No space left on device")
+    assert_one_line_2(capsys.readouterr().err, rc, "net.ts", "No space left on device")
     assert list((tmp_path / "e").iterdir()) == []
 
 
@@ -182,7 +158,7 @@ def test_export_to_an_unwritable_out_is_one_line(ckpt, tmp_path, monkeypatch, ca
         out = tmp_path / "net.ts"
         needles = ["Read-only file system"]
     rc = export_main(["--checkpoint", str(ckpt), "--out", str(out)])
-    _one_line_2(capsys.readouterr().err, rc, *needles)
+    assert_one_line_2(capsys.readouterr().err, rc, *needles)
     assert not out.exists()
 
 
@@ -247,7 +223,7 @@ def test_a_bad_frame_leaves_no_partial_output(ckpt, tmp_path, capsys, kind):
     src, extra, needle = _bad_input(kind, tmp_path / "in", tmp_path / "calib.yaml")
     out = tmp_path / "out"
     rc = predict_main(_predict_args(ckpt, out, *src, *extra))
-    _one_line_2(capsys.readouterr().err, rc, *(needle if isinstance(needle, tuple) else (needle,)))
+    assert_one_line_2(capsys.readouterr().err, rc, *(needle if isinstance(needle, tuple) else (needle,)))
     assert not out.exists()
 
 
@@ -259,7 +235,7 @@ def test_a_failed_run_keeps_what_the_folder_had(ckpt, tmp_path, capsys):
     before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
     src, _, needle = _bad_input("truncated_mid", tmp_path / "in", tmp_path / "calib.yaml")
     rc = predict_main(_predict_args(ckpt, out, *src, "--overwrite", "--overlays"))
-    _one_line_2(capsys.readouterr().err, rc, needle)
+    assert_one_line_2(capsys.readouterr().err, rc, needle)
     assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
     assert sorted(p.name for p in out.iterdir()) == sorted(["notes.txt", "poses.jsonl", "poses.csv",
                                                             "bop_results.csv", "run.json", "overlays"])
@@ -280,7 +256,7 @@ def test_a_failed_move_into_place_puts_the_previous_run_back(ckpt, tmp_path, cap
         real_replace(a, b)
     monkeypatch.setattr(outputs.os, "replace", flaky_replace)
     rc = predict_main(_predict_args(ckpt, out, "--pairs", src, "--overwrite"))
-    _one_line_2(capsys.readouterr().err, rc, "Input/output error")
+    assert_one_line_2(capsys.readouterr().err, rc, "Input/output error")
     assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
 
 
@@ -307,7 +283,7 @@ def test_odd_side_by_side_width_leaves_no_output(ckpt, tmp_path, capsys):
             f.write(b"FRAME\n" + np.random.default_rng(i).integers(0, 256, (3, H, w), dtype=np.uint8).tobytes())
     out = tmp_path / "out"
     rc = predict_main(_predict_args(ckpt, out, "--video", str(sbs), "--sbs"))
-    _one_line_2(capsys.readouterr().err, rc, "even width")
+    assert_one_line_2(capsys.readouterr().err, rc, "even width")
     assert not out.exists()
 
 
@@ -322,7 +298,7 @@ def test_a_full_disk_mid_run_leaves_no_partial_output(ckpt, tmp_path, capsys):
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, old_limit)
         signal.signal(signal.SIGXFSZ, old_handler)
-    _one_line_2(capsys.readouterr().err, rc, "File too large")
+    assert_one_line_2(capsys.readouterr().err, rc, "File too large")
     assert not out.exists()
 
 
@@ -367,6 +343,6 @@ def test_network_under_a_non_utf8_path(ckpt, tmp_path, capsys):
 def test_non_positive_obj_id_is_refused(ckpt, tmp_path, capsys, obj_id):
     out = tmp_path / "out"
     rc = predict_main(_predict_args(ckpt, out, "--pairs", str(_pairs(tmp_path / "in", 1)), "--obj-id", obj_id))
-    _one_line_2(capsys.readouterr().err, rc, "--obj-id", obj_id)
+    assert_one_line_2(capsys.readouterr().err, rc, "--obj-id", obj_id)
     assert not out.exists()
 

@@ -6,24 +6,18 @@ import shutil
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 
 from mvpvnet.config import ConfigError, load_config
 from mvpvnet.train.trainer import train
 
+from cli_checks import assert_one_line_2
+
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "configs" / "demo.yaml"
 
 
-def _one_line_2(capsys, rc, *needles):
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert "\n" not in err and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 def _dead_pid() -> int:
@@ -75,7 +69,7 @@ OUT_OF_RANGE = [
 def test_out_of_range_settings_are_one_line_naming_the_key(override, key, capsys, tmp_path):
     from mvpvnet.cli.train import main
     rc = main(["--config", str(DEMO), f"train.out_dir={tmp_path / 'runs'}", "train.device=cpu", override])
-    _one_line_2(capsys, rc, key)
+    assert_one_line_2(capsys, rc, key)
     assert not (tmp_path / "runs").exists() and not (tmp_path.parent / "x").exists()  # nothing written
 
 
@@ -226,7 +220,7 @@ def test_resuming_a_damaged_checkpoint_from_the_cli_is_one_line(finished, tiny_r
     rc = main(["--config", str(DEMO), f"data.root={tiny_root}", "data.object=mug_0", f"train.out_dir={tmp_path}",
                "data.test_texture=1", "name=damaged", "train.lr_schedule=step", "train.max_steps=4",
                "train.device=cpu", "data.val_fraction=0", "--resume"])
-    _one_line_2(capsys, rc, "last.pt", "rng_state")
+    assert_one_line_2(capsys, rc, "last.pt", "rng_state")
 
 
 def test_only_temporary_checkpoints_of_dead_writers_are_removed(tmp_path):
@@ -266,7 +260,7 @@ SYNTH_FAST = ["--textures", "0", "--poses", "1", "--frames", "1", "--scale", "0.
 def test_synth_out_of_range_numbers_are_one_line(args, flag, tmp_path, capsys):
     from mvpvnet.cli.synth import main
     rc = main([str(tmp_path / "out"), "--textures", "0", "--poses", "1", "--frames", "1", "--quiet", *args])
-    _one_line_2(capsys, rc, flag)
+    assert_one_line_2(capsys, rc, flag)
     assert not (tmp_path / "out").exists()
 
 

@@ -2,7 +2,6 @@
 accepts works, damaged files and folders are skipped and listed, values that make no sense are refused,
 a failed write leaves nothing behind, and a pose is called valid only when the evidence says so."""
 import errno
-import math
 import os
 import shutil
 import subprocess
@@ -16,18 +15,13 @@ import torch
 from mvpvnet import checkpoint as ckpt
 from mvpvnet.config import ConfigError, load_config
 
+from cli_checks import assert_one_line_2, fill_disk
+
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "configs" / "demo.yaml"
 PYTHON_DIR = REPO / "python"
 
 
-def _one_line_2(capsys, rc, *needles):
-    err = capsys.readouterr().err.strip()
-    assert rc == 2, err
-    assert "\n" not in err and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-    return err
 
 
 # mvpvnet.config, mvpvnet.cli: bad settings and arguments ----------------------------------------------------
@@ -94,14 +88,14 @@ def test_yaml_that_is_not_utf8_is_one_line(tmp_path, capsys):
     from mvpvnet.cli.train import main
     bad = tmp_path / "latin1.yaml"
     bad.write_bytes("name: caf\xe9\n".encode("latin-1"))
-    _one_line_2(capsys, main(["--config", str(bad)]), "latin1.yaml", "UTF-8")
+    assert_one_line_2(capsys, main(["--config", str(bad)]), "latin1.yaml", "UTF-8")
 
 
 def test_output_folder_that_is_a_file_or_unwritable(tmp_path, capsys):
     from mvpvnet.cli.train import main
     f = tmp_path / "file"
     f.write_text("x")
-    _one_line_2(capsys, main(["--config", str(DEMO), f"train.out_dir={f}"]), "train.out_dir")
+    assert_one_line_2(capsys, main(["--config", str(DEMO), f"train.out_dir={f}"]), "train.out_dir")
     ro = tmp_path / "ro"
     ro.mkdir()
     real_write = Path.write_bytes
@@ -113,7 +107,7 @@ def test_output_folder_that_is_a_file_or_unwritable(tmp_path, capsys):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(Path, "write_bytes", write_bytes)
-        _one_line_2(capsys, main(["--config", str(DEMO), f"train.out_dir={ro}"]), "train.out_dir",
+        assert_one_line_2(capsys, main(["--config", str(DEMO), f"train.out_dir={ro}"]), "train.out_dir",
                     "Permission denied")
 
 
@@ -122,14 +116,14 @@ def test_missing_cuda_and_fp16_on_cpu_are_one_line(tmp_path, capsys, monkeypatch
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     for extra, key in ((["train.device=cuda"], "train.device"), (["train.precision=fp16"], "train.precision")):
         rc = main(["--config", str(DEMO), f"train.out_dir={tmp_path}", "data.root=/nonexistent", *extra])
-        _one_line_2(capsys, rc, key)
+        assert_one_line_2(capsys, rc, key)
 
 
 def test_test_texture_not_in_the_data(tiny_root, tmp_path, capsys):
     from mvpvnet.cli.train import main
     rc = main(["--config", str(DEMO), f"data.root={tiny_root}", "data.object=mug_0", f"train.out_dir={tmp_path}", "data.test_texture=7",
                "train.max_steps=1"])
-    _one_line_2(capsys, rc, "data.test_texture", "[0, 1]")
+    assert_one_line_2(capsys, rc, "data.test_texture", "[0, 1]")
 
 
 def test_debug_flag_keeps_the_traceback(tmp_path):
@@ -207,14 +201,14 @@ def test_eval_cli_on_a_damaged_checkpoint_is_one_line(kind, good_ckpt, tiny_root
     p = _damaged(kind, good_ckpt, tmp_path)
     rc = main(["--checkpoint", str(p), "--data", str(tiny_root), "--object", "mug_0", "--device", "cpu",
                "--out", str(tmp_path / "ev"), "--textures", "0"])
-    _one_line_2(capsys, rc, p.name, DAMAGE[kind])
+    assert_one_line_2(capsys, rc, p.name, DAMAGE[kind])
 
 
 def test_eval_cli_device_without_cuda(good_ckpt, tmp_path, capsys, monkeypatch):
     from mvpvnet.cli.evaluate import main
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    _one_line_2(capsys, main(["--checkpoint", str(good_ckpt), "--device", "cuda"]), "--device", "CUDA")
-    _one_line_2(capsys, main(["--checkpoint", str(good_ckpt), "--device", "banana"]), "--device")
+    assert_one_line_2(capsys, main(["--checkpoint", str(good_ckpt), "--device", "cuda"]), "--device", "CUDA")
+    assert_one_line_2(capsys, main(["--checkpoint", str(good_ckpt), "--device", "banana"]), "--device")
 
 
 def test_resume_from_a_damaged_last_pt(tiny_root, tmp_path, capsys, good_ckpt):
@@ -224,7 +218,7 @@ def test_resume_from_a_damaged_last_pt(tiny_root, tmp_path, capsys, good_ckpt):
     (run / "last.pt").write_bytes(good_ckpt.read_bytes()[:1000])
     rc = main(["--config", str(DEMO), f"data.root={tiny_root}", "data.object=mug_0", f"train.out_dir={tmp_path}", "name=r",
                "data.test_texture=1", "train.max_steps=1", "train.device=cpu", "--resume"])
-    _one_line_2(capsys, rc, "last.pt", "truncated")
+    assert_one_line_2(capsys, rc, "last.pt", "truncated")
 
 
 # mvpvnet.checkpoint, mvpvnet.data.synth, mvpvnet.train.logs: failed writes ----------------------------------
@@ -240,28 +234,12 @@ def test_checkpoint_save_on_a_full_disk_leaves_no_temp_file(tmp_path, monkeypatc
 
 
 def test_synth_write_on_a_full_disk_is_one_line(tmp_path, monkeypatch, capsys):
-    import mvpvnet.io.files as sio
     from mvpvnet.cli.synth import main
 
-    real_fdopen = os.fdopen
-
-    class Full:
-        def __init__(self, fh):
-            self.fh = fh
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *a):
-            self.fh.close()
-
-        def write(self, data):
-            raise OSError(errno.ENOSPC, "No space left on device")
-
-    monkeypatch.setattr(sio.os, "fdopen", lambda fd, mode="r": Full(real_fdopen(fd, mode)))
+    fill_disk(monkeypatch)
     rc = main([str(tmp_path / "out"), "--textures", "0", "--poses", "1", "--frames", "1", "--scale", "0.05",
                "--quiet"])
-    _one_line_2(capsys, rc, "No space left", "MiB free")
+    assert_one_line_2(capsys, rc, "No space left", "MiB free")
     assert not [p for p in (tmp_path / "out").rglob("*") if ".tmp" in p.name]
 
 
