@@ -114,16 +114,24 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
         view_errors[v] = view_support_error(masks[v], kvalid[v], setup.rule,
                                             None if ratios is None else ratios[v], names[v], mean[v], cov[v])
     supported = [v for v in usable if view_errors[v] is None]
+    solved = {}
+
+    def solve(views):  # each set of views solved once (the disagreement test asks for single views again)
+        key = tuple(views)
+        if key not in solved:
+            solved[key] = solve_views(setup, list(views), mean, cov, kvalid, masks, ratios, scores)
+        return solved[key]
+
     first = None
     for views in view_subsets(supported, scores):
-        pred = solve_views(setup, views, mean, cov, kvalid, masks, ratios, scores)
+        pred = solve(views)
         if pred.valid:
             break
         first = first or pred
     else:  # no subset of views gives a supported pose: the solve of them all, kept for inspection
-        pred = first if first is not None else solve_views(setup, usable, mean, cov, kvalid, masks, ratios, scores)
+        pred = first if first is not None else solve(usable)
     if pred.valid:
-        pred, disagree = settle_disagreement(setup, pred, supported, mean, cov, kvalid, masks, ratios, scores)
+        pred, disagree = settle_disagreement(setup, pred, supported, solve)
         for w, why in disagree:
             view_errors[w] = f"view {names[w]}: left out: it {why}"
     pred.view_errors = left_out_reasons(setup, pred, view_errors, mean, cov, kvalid)
@@ -142,9 +150,9 @@ def lateral_distance(t: np.ndarray, t_ref: np.ndarray) -> float:
     return float(np.linalg.norm(t - (t @ ray) * ray))
 
 
-def settle_disagreement(setup: FrameSetup, pred: PosePrediction, supported, mean, cov, kvalid, masks, ratios,
-                        scores) -> tuple[PosePrediction, list]:
-    """(the frame's pose, [(view, why)] for the views that support, alone, another pose than it).
+def settle_disagreement(setup: FrameSetup, pred: PosePrediction, supported, solve) -> tuple[PosePrediction, list]:
+    """(the frame's pose, [(view, why)] for the views that support, alone, another pose than it); ``solve``:
+    views -> their ``PosePrediction`` (:func:`solve_views`).
 
     Two sets of views that each support a pose of their own (a right image of another scene, a false
     detection that votes consistently) leave nothing to say which one is right: the pose of the set that
@@ -155,32 +163,29 @@ def settle_disagreement(setup: FrameSetup, pred: PosePrediction, supported, mean
     object's diameter (the keypoints' extent), they count as one."""
     tol = setup.rule.views_agree_fraction * object_diameter(setup.keypoints_3d)
     names = setup.view_names
-    found = []
+    used = ", ".join(names[v] for v in np.flatnonzero(pred.views_used))
+    found = {}  # view -> (its pose alone, the distance)
     for w in supported:
-        if pred.views_used[w]:
-            continue
-        alone = solve_views(setup, [w], mean, cov, kvalid, masks, ratios, scores)
-        dist = lateral_distance(alone.t, pred.t) if alone.valid else 0.0
+        alone = None if pred.views_used[w] else solve([w])
+        dist = lateral_distance(alone.t, pred.t) if alone is not None and alone.valid else 0.0
         if dist > tol:
-            found.append((w, alone, dist))
+            found[w] = (alone, dist)
     if not found:
         return pred, []
+
+    def why(dist, other, supports="supports alone"):
+        return f"{supports} a pose {dist * 1e3:.0f} mm across the line of sight from that of {other}"
+
     if pred.views_used[0]:
-        used = ", ".join(names[v] for v in np.flatnonzero(pred.views_used))
-        return pred, [(w, f"supports alone a pose {d * 1e3:.0f} mm across the line of sight from that of "
-                          f"view(s) {used}") for w, _, d in found]
-    reference = next((alone for w, alone, _ in found if w == 0), None)
-    if reference is not None:
-        dist = next(d for w, _, d in found if w == 0)
-        return reference, [(v, f"supports a pose {dist * 1e3:.0f} mm across the line of sight from that of the "
-                               f"reference camera {names[0]}") for v in np.flatnonzero(pred.views_used)]
-    w, _, dist = found[0]
-    used = ", ".join(names[v] for v in np.flatnonzero(pred.views_used))
+        return pred, [(w, why(d, f"view(s) {used}")) for w, (_, d) in found.items()]
+    if 0 in found:
+        reference, dist = found[0]
+        return reference, [(v, why(dist, f"the reference camera {names[0]}", "supports"))
+                           for v in np.flatnonzero(pred.views_used)]
+    w, (_, dist) = next(iter(found.items()))
     pred.valid = False
-    pred.error = (f"the views disagree: view {names[w]} supports alone a pose {dist * 1e3:.0f} mm across the line "
-                  f"of sight from that of view(s) {used}")
-    return pred, [(w, f"supports alone a pose {dist * 1e3:.0f} mm across the line of sight from that of "
-                      f"view(s) {used}")]
+    pred.error = f"the views disagree: view {names[w]} {why(dist, f'view(s) {used}')}"
+    return pred, [(w, why(dist, f"view(s) {used}"))]
 
 
 def left_out_reasons(setup: FrameSetup, pred, view_errors, mean, cov, kvalid) -> list:
