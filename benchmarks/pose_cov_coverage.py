@@ -5,7 +5,8 @@ For each held-out frame it runs ``Predictor`` (as Mono and as Parallel), takes `
 and the true pose's error e, and reports the squared Mahalanobis error d2 = e^T cov^-1 e against
 chi-square(6): the share of frames inside the 50 % and 95 % ellipsoids (calibrated: 50 % and 95 %) and
 the factor k = sqrt(median d2 / median chi2(6)) by which the standard deviations would have to grow
-for the median to fit (1 = calibrated, > 1 over-confident). The same solver on synthetic problems whose
+for the median to fit (1 = calibrated, > 1 over-confident). A checkpoint calibrated by ``mvpvnet-calibrate``
+has its ``pose_cov`` scaled by the calibration (and its gate applied to ``valid``). The same solver on synthetic problems whose
 keypoint noise follows the given covariances is calibrated (tests/test_pose_cov.py), so what is off
 here is the voting covariances of the network.
 
@@ -22,9 +23,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import machine_line  # noqa: E402
 
-CHI2_6 = {0.5: 5.348120627447122, 0.95: 12.591587243743977}  # quantiles of chi-square with 6 dof
-
-
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("checkpoint")
@@ -35,25 +33,6 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def rotvec(R: np.ndarray) -> np.ndarray:
-    """Axis-angle vector of a rotation matrix (angle in rad, accurate near 0 and pi)."""
-    import cv2
-    return cv2.Rodrigues(np.asarray(R, np.float64))[0].ravel()
-
-
-def pose_error(R_est, t_est, R_true, t_true) -> np.ndarray:
-    """(6,) e = (rotvec(R_est R_true^T), t_est - t_true): the parameterisation of ``PnPResult.cov``."""
-    return np.concatenate([rotvec(R_est @ R_true.T), np.asarray(t_est) - np.asarray(t_true)])
-
-
-def coverage(d2) -> dict:
-    d2 = np.asarray(d2, np.float64)
-    if d2.size == 0:
-        return {"n": 0, "in50": float("nan"), "in95": float("nan"), "k": float("nan")}
-    return {"n": int(d2.size), "in50": float(np.mean(d2 <= CHI2_6[0.5])), "in95": float(np.mean(d2 <= CHI2_6[0.95])),
-            "k": float(np.sqrt(np.median(d2) / CHI2_6[0.5]))}
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     import torch
@@ -61,6 +40,7 @@ def main(argv=None) -> int:
     from mvpvnet import checkpoint as ckpt
     from mvpvnet.checkpoint import ImageRescale
     from mvpvnet.data.tod import TODDataset
+    from mvpvnet.eval.calibration import coverage, pose_error_vector
     from mvpvnet.eval.run import build_net, dataset_predictor
     from mvpvnet.systems import image_views, network_variant, system_label
     ck = ckpt.load(args.checkpoint)
@@ -90,7 +70,7 @@ def main(argv=None) -> int:
             C = p.pose_cov
             if p.pnp is None or C is None or not np.all(np.isfinite(C)) or not np.all(np.isfinite(p.R)):
                 continue
-            e = pose_error(p.R, p.t, s.R, s.t)
+            e = pose_error_vector(p.R, p.t, s.R, s.t)
             d2 = float(e @ np.linalg.solve(C, e))
             d2_all.append(d2)
             if p.valid:

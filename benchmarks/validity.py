@@ -5,7 +5,10 @@ checkpoint's held-out texture with a seed no training used, and prints per syste
 
 - on the frames: poses called valid, of them within 2 cm, within 5 cm, more than 50 / 100 mm off, and
   the frames solved but refused (right but called invalid, at 2 cm and 5 cm): the confusion of valid
-  against right;
+  against right (errors are ADD(-S) of the network's keypoints); with a calibrated checkpoint
+  (``mvpvnet-calibrate``) the confidence's AUROC for "within 2 cm" over the frames with a pose (a refused
+  one has confidence 0) and its reliability table, and the share of valid poses' errors inside the 50 % and
+  95 % ellipsoids of ``pose_cov``;
 - on garbage made from the same scenes -- the table without its object (each frame re-rendered with the
   object taken away), the frames with a calibration whose focal length is twice the true one, and
   (Parallel) the left image paired with the right image of another frame -- the poses called valid
@@ -64,7 +67,9 @@ def rule_kwargs(rule: str, ck: dict, model_vertices, depth_range) -> dict:
 
 
 def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dict) -> dict:
+    from mvpvnet.checkpoint import image_scale, load
     from mvpvnet.data.synth.generate import render_stereo_frame
+    from mvpvnet.eval.calibration import auroc, coverage, frame_outcomes, reliability
     from mvpvnet.predict.predictor import Predictor
     pred = Predictor.from_checkpoint(checkpoint, mode=mode, **kwargs)
     K2 = pred.K.copy()
@@ -76,13 +81,11 @@ def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dic
         return p.predict(left) if mode == "mono" else p.predict(left, right)
 
     n = len(dataset)
-    err, refused, table_only, focal, other_pair = [], [], 0, 0, None
-    for i in range(n):
-        s = dataset[i]
-        q = run(pred, s.left, s.right)
-        # an invalid prediction keeps the pose it solved (NaN when none): how far off was what was refused
-        e = float(np.linalg.norm(q.t - s.t.reshape(3))) if np.all(np.isfinite(q.t)) else np.inf
-        (err if q.valid else refused).append(e)
+    samples = [dataset[i] for i in range(n)]
+    scale = image_scale(load(checkpoint))
+    o = frame_outcomes(pred, samples, bool(dataset.symmetric), scale)
+    table_only, focal, other_pair = 0, 0, None
+    for i, s in enumerate(samples):
         focal += run(long_focal, s.left, s.right).valid
         lab = dataset.label(i)
         f = render_stereo_frame(scenes["object"], scenes["texture"], int(dataset.entries[i][1]), int(s.frame),
@@ -93,14 +96,20 @@ def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dic
         other_pair = 0
         mono = Predictor.from_checkpoint(checkpoint, mode="mono", **kwargs)
         for i in range(n):
-            s = dataset[i]
-            q = pred.predict(s.left, dataset[(i + n // 2) % n].right)
+            s = samples[i]
+            q = pred.predict(s.left, samples[(i + n // 2) % n].right)
             m = mono.predict(s.left)
             other_pair += bool(q.valid and not (m.valid and np.linalg.norm(q.t - m.t) < 0.02))
-    err, refused = np.array(err), np.array(refused)
+    err, refused = o.error_m[o.valid], o.error_m[~o.valid & o.posed]
+    conf = np.where(o.valid, np.nan_to_num(o.confidence, nan=1.0), 0.0)  # no calibration: valid counts as 1
+    right = o.error_m < 0.02
     return dict(n=n, valid=len(err), v2=int((err < 0.02).sum()), v5=int((err < 0.05).sum()),
                 v50=int((err > 0.05).sum()), v100=int((err > 0.10).sum()), r2=int((refused < 0.02).sum()),
-                r5=int((refused < 0.05).sum()), table_only=table_only, focal=focal, other_pair=other_pair)
+                r5=int((refused < 0.05).sum()), posed=int(o.posed.sum()), posed2=int(right[o.posed].sum()),
+                table_only=table_only, focal=focal, other_pair=other_pair,
+                auroc=auroc(conf[o.posed], right[o.posed]), cov=coverage(o.d2[o.valid]),
+                reliability=reliability(conf[o.posed], right[o.posed]),
+                calibrated=pred.calibration is not None)
 
 
 def main(argv=None) -> int:
@@ -115,16 +124,29 @@ def main(argv=None) -> int:
     print(f"# {scenes['object']}, held-out texture {scenes['texture']}: {args.sequences} fresh sequences x "
           f"{args.frames} frames, seed {args.seed}; {args.checkpoint}")
     print("| system | rule | valid | of them < 2 / < 5 cm | > 50 / > 100 mm | refused but < 2 / < 5 cm | "
+          "kept of the posed frames < 2 cm | confidence AUROC (< 2 cm) | valid in 50 / 95 % ellipsoid | "
           "table only: valid | focal x2: valid | right of another frame: valid, not Mono's pose |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    curves = []
     for rule in args.rule or ["checkpoint"]:
         kwargs = rule_kwargs(rule, ck, ds.model.vertices, args.depth_range)
         for mode in args.mode or ["mono", "parallel"]:
             r = measure(args.checkpoint, ds, scenes, args.seed, mode, kwargs)
             n = r["n"]
             pair = "-" if r["other_pair"] is None else f"{r['other_pair']} of {n}"
+            c = r["cov"]
+            auc = f"{r['auroc']:.2f}" if r["calibrated"] and np.isfinite(r["auroc"]) else "-"
             print(f"| {mode} | {rule} | {r['valid']} of {n} | {r['v2']} / {r['v5']} | {r['v50']} / {r['v100']} | "
-                  f"{r['r2']} / {r['r5']} | {r['table_only']} of {n} | {r['focal']} of {n} | {pair} |", flush=True)
+                  f"{r['r2']} / {r['r5']} | {r['v2']} of {r['posed2']} | {auc} | "
+                  f"{100 * c['in50']:.0f} / {100 * c['in95']:.0f} % | {r['table_only']} of {n} | {r['focal']} of {n} | "
+                  f"{pair} |", flush=True)
+            if r["calibrated"]:
+                curves.append((mode, rule, r["reliability"]))
+    for mode, rule, bins in curves:
+        print(f"\nreliability, {mode} ({rule}): frames with a pose, confidence 0 where refused")
+        print("| confidence | frames | mean confidence | share < 2 cm |\n|---|---:|---:|---:|")
+        for lo, hi, k, mc, share in bins:
+            print(f"| {lo:.1f}-{hi:.1f} | {k} | {mc:.2f} | {share:.2f} |")
     return 0
 
 

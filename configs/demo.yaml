@@ -29,7 +29,7 @@ data:
   cache: true
 train:
   epochs: 1000          # an upper bound: the run is sized by max_steps
-  max_steps: 1600
+  max_steps: 3200
   lr_schedule: onecycle
   warmup_fraction: 0.15
   max_minutes: null
@@ -62,3 +62,6 @@ synth:
   test_frames: 3
   scale: 0.5            # 0.05..4 of TOD's 1280x720
   workers: 2
+  calibration_poses: 40  # fresh held-out-texture sequences (another seed) that mvpvnet-calibrate fits the
+  calibration_frames: 3  # confidence, the validity gate and the pose covariance on: never test frames
+  calibration_seed: 7

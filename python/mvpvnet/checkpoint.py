@@ -42,7 +42,7 @@ __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
 # what a prediction needs beside the network: a checkpoint's, or an exported network's JSON metadata
 META_KEYS = ("keypoints_3d", "K", "image_size", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
-             "keypoint_cov_scale", "depth_range_m", "hull_points_3d")
+             "keypoint_cov_scale", "depth_range_m", "hull_points_3d", "calibration")
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
 TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state", "epoch", "batch_in_epoch",
                  "global_step", "best_score", "best_epoch", "history", "min_mask_pixels")
@@ -172,6 +172,7 @@ _FIELD_RULES = {
     "train_seconds": (_finite(0.0), "a finite number >= 0"),
     "rng_state": (_is(dict), "a dict of generator states"),
     "config": (_is(dict), "the run's config (a dict)"),
+    "calibration": (_is(dict), "a mapping of systems to their calibration (mvpvnet-calibrate)"),
 }
 _CONFIG_RULES = {  # the config entries evaluation and split drawing read
     "data": (_is(dict), "a mapping"),
@@ -255,10 +256,11 @@ def min_mask_pixels(ck: dict) -> int | None:
     return int(value) if value else None
 
 
-def predictor_kwargs(ck: dict) -> dict:
+def predictor_kwargs(ck: dict, mode: str | None = None) -> dict:
     """The ``Predictor`` keyword arguments a checkpoint (or an exported network's metadata) sets: the
     detection prior's N_min (:func:`min_mask_pixels`), the keypoint covariance scale and the depths the
-    network was trained at and the model's outline points, where recorded.
+    network was trained at and the model's outline points, where recorded, and system ``mode``'s
+    calibration (``mvpvnet-calibrate``) where there is one.
     The one rule of every path from a checkpoint to a Predictor; arguments a caller gives win over it."""
     kwargs = {}
     n_min = min_mask_pixels(ck)
@@ -270,6 +272,8 @@ def predictor_kwargs(ck: dict) -> dict:
         kwargs["depth_range_m"] = (float(ck["depth_range_m"][0]), float(ck["depth_range_m"][1]))
     if ck.get("hull_points_3d") is not None:
         kwargs["hull_points_3d"] = np.asarray(ck["hull_points_3d"], np.float64)
+    if mode is not None and (ck.get("calibration") or {}).get(mode) is not None:
+        kwargs["calibration"] = ck["calibration"][mode]
     return kwargs
 
 

@@ -111,6 +111,8 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "synth.test_poses": ((int, _NONE), None, "pose sequences of the held-out texture (null = synth.poses)"),
     "synth.test_frames": ((int, _NONE), None, "frames per pose of the held-out texture (null = synth.frames)"),
     "synth.workers": ((int,), 2, "rendering processes"),
+    "synth.calibration_poses": ((int,), 0, "fresh held-out-texture sequences to calibrate on (0: none)"),
+    "synth.calibration_frames": ((int,), 2, "frames per sequence"), "synth.calibration_seed": ((int,), 7, "their seed"),
 }
 
 @dataclass(frozen=True)
@@ -190,6 +192,8 @@ RANGES: dict[str, Range] = {
     "synth.test_poses": _SIZE,
     "synth.test_frames": _SIZE,
     "synth.workers": Range(1, 256),
+    "synth.calibration_poses": Range(0, 100000), "synth.calibration_frames": _SIZE,
+    "synth.calibration_seed": Range(0, 2 ** 32 - 1),
 }
 # list settings: each item in the key's range; what the list is
 _PAIRS = {"augment.blur_sigma_px": "[low, high] with low <= high, each",

@@ -4,9 +4,12 @@
 
 1. synthesises (and caches) a small TOD-layout stereo set with :func:`mvpvnet.data.synth.generate`;
 2. trains the monocular PVNet on the training textures (leave-one-texture-out);
-3. evaluates the same weights on the held-out texture as Mono-18 and as Parallel-18 (each view alone
-   through the network, then the joint stereo PnP);
-4. prints the summary table and where the pictures are.
+3. calibrates the confidence, the validity gate and the pose covariance of both systems on fresh scenes of
+   the held-out texture rendered with another seed (``synth.calibration_*``; ``mvpvnet-calibrate``), written
+   to ``calibrated.pt`` beside ``best.pt``;
+4. evaluates those weights on the held-out texture's test frames as Mono-18 and as Parallel-18 (each view
+   alone through the network, then the joint stereo PnP);
+5. prints the summary table and where the pictures are.
 
 Fusing the views helps because mono depth comes from apparent size -- a keypoint error of δ px over a
 keypoint spread of s px moves the depth by about Z·δ/s -- while stereo depth comes from disparity
@@ -63,6 +66,25 @@ def synthesize(cfg: dict) -> Path:
     return root
 
 
+def calibrate(cfg: dict, result, progress: bool = True) -> Path:
+    """Render (once, cached) the calibration scenes -- fresh sequences of the held-out texture, another seed --
+    and write ``calibrated.pt`` (the best weights with the calibration of Mono and Parallel) into the run folder."""
+    from .data.synth import generate
+    from .eval.calibrate import calibrate_checkpoint
+    s = cfg["synth"]
+    if int(s["calibration_seed"]) == int(cfg["seed"]):
+        raise ValueError(f"synth.calibration_seed: {s['calibration_seed']} is the training seed; the calibration "
+                         "scenes need another one")
+    root = Path(f"{cfg['data']['root']}_calibration")
+    generate(root, objects=[cfg["data"]["object"]], textures=[int(result.test_texture)],
+             poses=int(s["calibration_poses"]), frames=int(s["calibration_frames"]), scale=float(s["scale"]),
+             seed=int(s["calibration_seed"]), texture_per_pose=True, workers=int(s["workers"]), progress=progress)
+    out = Path(result.run_dir) / "calibrated.pt"
+    calibrate_checkpoint(result.best_checkpoint, root, out=out, modes=["mono", "parallel"], overwrite=True,
+                         progress=progress)
+    return out
+
+
 def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
     """Synthesise, train the mono net, evaluate it as Mono-18 and Parallel-18; returns the numbers."""
     from .eval.run import evaluate_checkpoint
@@ -75,9 +97,14 @@ def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
     t0 = time.time()
     result = train(cfg, resume=False)[0]
     times["training_s"] = time.time() - t0
+    checkpoint = result.best_checkpoint
+    if int(cfg["synth"]["calibration_poses"]) > 0:
+        t0 = time.time()
+        checkpoint = calibrate(cfg, result, progress)
+        times["calibration_s"] = time.time() - t0
     t0 = time.time()
     eval_dir = Path(result.run_dir) / "eval"
-    rep = evaluate_checkpoint(result.best_checkpoint, cfg["data"]["root"], object_name=cfg["data"]["object"],
+    rep = evaluate_checkpoint(checkpoint, cfg["data"]["root"], object_name=cfg["data"]["object"],
                               textures=[result.test_texture], modes=["mono", "parallel"], out_dir=eval_dir,
                               priors=cfg["eval"]["priors"], max_samples=cfg["data"]["max_test_samples"],
                               overlays=cfg["eval"]["overlays"], progress=progress)

@@ -20,7 +20,7 @@ from .tables import (ReportPaths, ThesisTable, average_row, collect_results, obj
 _LAZY = {
     "SampleOutcome": ".run", "IndexEvaluation": ".run", "EvaluationReport": ".run", "evaluate_indices": ".run",
     "evaluate_checkpoint": ".run", "validation_metrics": ".run", "validation_score": ".run", "keypoint_cov_scale": ".run", "load_checkpoint": ".run", "dataset_predictor": ".run",
-    "build_net": ".run",
+    "build_net": ".run", "calibrate_checkpoint": ".calibrate",
     "write_outputs": ".outputs", "bop_object_id": ".outputs",
 }
 

@@ -114,7 +114,7 @@ def dataset_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bo
     ``backend``."""
     from ..predict.predictor import Predictor
     kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref,
-                  voting_kwargs={"backend": voting_backend}, **ckpt.predictor_kwargs(ck))
+                  voting_kwargs={"backend": voting_backend}, **ckpt.predictor_kwargs(ck, mode))
     return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
 
 

@@ -52,6 +52,10 @@ class PosePrediction:
         left camera frame, then translation in m; NaN where the solver gives none), None when it did not run.
     view_errors: (V,) why each view the pose does not use was left out (its mask, its voting support, its
         disagreement with the other views, or the solver's variance test), None for the views it uses.
+    confidence: in [0, 1], the calibrated probability that the pose is within 2 cm (ADD(-S)) of the truth
+        (:mod:`mvpvnet.predict.confidence`; 0 when not valid); None when the predictor has no calibration.
+    keypoint_inlier_ratio: (V, K) the RANSAC inlier ratio of each voted keypoint (None: not given).
+    mask_score: (V,) the mean foreground probability of the segmentation over each view's mask (None: not given).
     """
 
     R: np.ndarray
@@ -68,6 +72,9 @@ class PosePrediction:
     error: str | None = None
     pose_cov: np.ndarray | None = None
     view_errors: list = field(default_factory=list)
+    confidence: float | None = None
+    keypoint_inlier_ratio: np.ndarray | None = None
+    mask_score: np.ndarray | None = None
 
 
 def view_subsets(views: list, scores: np.ndarray, exhaustive_up_to: int = 4):

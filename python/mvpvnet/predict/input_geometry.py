@@ -108,7 +108,7 @@ def input_predictor(net, meta: dict, geom: InputGeometry, mode: str, *, device=N
                              "network is trained on horizontal pairs with the right camera on the right: use "
                              "mode='parallel' or mode='mono'" + (", or swap the cameras" if geom.layout !=
                                                                  "vertical" else ""))
-    kwargs = {**predictor_kwargs(meta), **kwargs}
+    kwargs = {**predictor_kwargs(meta, mode), **kwargs}
     rig = None
     if image_views(mode) == 2 and geom.layout != "horizontal":
         rig = [np.eye(4), np.asarray(geom.T_right, np.float64)]

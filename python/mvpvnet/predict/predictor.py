@@ -22,6 +22,7 @@ from ..voting.options import OPTIONS as VOTING_OPTIONS, check_options, integer
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
 from .checks import as_image_batch, check_keypoints_3d, check_priors, check_rig
+from .confidence import FrameCalibration, apply_calibration, frame_features
 from .frame_pose import FrameSetup, PosePrediction, solve_frame
 from .validity import CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule
 from ..voting.ransac import ransac_voting
@@ -76,6 +77,11 @@ class Predictor:
         hull_points_3d: (M, 3) m, the model's outline points (``mvpvnet.keypoints.hull_points``; stored in
             training checkpoints): a view whose mask overlaps the model's outline at the pose by an IoU below
             ``MIN_SILHOUETTE_IOU`` is not valid. None: not tested.
+        calibration: a ``FrameCalibration`` of this system (or its dict form), fitted on frames with known poses
+            the network was not trained on (``mvpvnet-calibrate``; stored in checkpoints per system, read by
+            ``from_checkpoint``): it sets ``PosePrediction.confidence``, scales ``pose_cov`` to the errors it
+            measured and calls poses below its ``min_confidence`` invalid. None: no confidence, ``pose_cov`` as
+            the solver gives it.
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
@@ -119,6 +125,7 @@ class Predictor:
         keypoint_cov_scale: float = 1.0,
         depth_range_m=None,
         hull_points_3d=None,
+        calibration=None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -169,6 +176,7 @@ class Predictor:
                 raise ValueError(f"hull_points_3d: expected finite (M, 3) model points, M >= 3, got shape "
                                  f"{hull_points_3d.shape}")
         self.hull_points_3d = hull_points_3d
+        self.calibration = None if calibration is None else FrameCalibration.from_dict(calibration, "calibration")
         self.device = check_device(device) if device is not None else next(net.parameters()).device
         self.net = net.to(self.device).eval()
         self.optimized = bool(optimize) and isinstance(net, PVNet)
@@ -249,7 +257,7 @@ class Predictor:
                 raise ValueError(f"{name}: not in checkpoint {path}; pass it to from_checkpoint")
         if mode is None:
             mode = default_system(net.views)
-        kwargs = {**ckpt.predictor_kwargs(ck), **kwargs}
+        kwargs = {**ckpt.predictor_kwargs(ck, mode), **kwargs}
         pred = cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
         pred._k_source = f"the checkpoint {path}" if k_from_checkpoint else "K"
         size = ck.get("image_size") if k_from_checkpoint else None
@@ -363,22 +371,34 @@ class Predictor:
         kvalid = vote.valid.cpu().numpy().reshape(B, V, Kp)
         ratios = vote.inlier_ratio.cpu().double().numpy().reshape(B, V, Kp)
         masks = mask.cpu().numpy().reshape(B, V, H, W)
+        # how sure the segmentation is of the pixels the mask kept: a false detection is a weaker one
+        fg = torch.softmax(seg, 1)[:, 1]
+        kept = mask.to(fg.dtype)
+        mask_scores = ((fg * kept).sum((1, 2)) / kept.sum((1, 2)).clamp_min(1)).cpu().double().numpy().reshape(B, V)
         shared = {"network": (t1 - t0) * 1e3 / B, "priors": (t2 - t1) * 1e3 / B, "voting": (t3 - t2) * 1e3 / B}
         prep_ms = (t0 - t_start) * 1e3 / B
         results = []
         for b in range(B):
             tp = time.perf_counter()
-            pred = self._solve(means[b], covs[b], kvalid[b], masks[b], ratios[b])
+            pred = self._solve(means[b], covs[b], kvalid[b], masks[b], ratios[b], mask_scores[b])
             pnp_ms = (time.perf_counter() - tp) * 1e3
             pred.timings_ms = dict(shared, pnp=pnp_ms)
             pred.timings_ms["total"] = prep_ms + sum(shared.values()) + pnp_ms
             results.append(pred)
         return results if batched else results[0]
 
-    def _solve(self, mean, cov, kvalid, masks, ratios=None) -> PosePrediction:
+    def _solve(self, mean, cov, kvalid, masks, ratios=None, mask_scores=None) -> PosePrediction:
         setup = FrameSetup(self.keypoints_3d, self.K, self.T_cam_ref, self.pnp_kwargs, self.validity_rule,
                            self.view_names, self.hull_points_3d)
-        return solve_frame(setup, mean, cov, kvalid, masks, ratios)
+        pred = solve_frame(setup, mean, cov, kvalid, masks, ratios)
+        pred.keypoint_inlier_ratio = ratios
+        pred.mask_score = mask_scores
+        if self.calibration is not None:
+            finite = pred.pnp is not None and np.all(np.isfinite(pred.R)) and np.all(np.isfinite(pred.t))
+            x = frame_features(pred, self.keypoints_3d, self.K, self.T_cam_ref, self.hull_points_3d,
+                               self.depth_range_m) if pred.valid and finite else None
+            apply_calibration(self.calibration, pred, x)
+        return pred
 
     def __repr__(self) -> str:
         return (f"Predictor(mode={self.mode!r}, views={self.views}, backbone={self.net.backbone_name!r}, K={len(self.keypoints_3d)}, "
