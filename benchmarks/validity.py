@@ -66,8 +66,8 @@ def rule_kwargs(rule: str, ck: dict, model_vertices, depth_range) -> dict:
             "hull_points_3d": hull_points(model_vertices) if "outline" in parts else None}
 
 
-def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dict) -> dict:
-    from mvpvnet.checkpoint import image_scale, load
+def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dict, scale: float) -> dict:
+    """``scale``: the checkpoint's image scale (stored images -> the network's)."""
     from mvpvnet.data.synth.generate import render_stereo_frame
     from mvpvnet.eval.calibration import auroc, coverage, frame_outcomes, reliability
     from mvpvnet.predict.predictor import Predictor
@@ -82,7 +82,6 @@ def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dic
 
     n = len(dataset)
     samples = [dataset[i] for i in range(n)]
-    scale = image_scale(load(checkpoint))
     o = frame_outcomes(pred, samples, bool(dataset.symmetric), scale)
     table_only, focal, other_pair = 0, 0, None
     for i, s in enumerate(samples):
@@ -114,7 +113,7 @@ def measure(checkpoint, dataset, scenes: dict, seed: int, mode: str, kwargs: dic
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from mvpvnet.checkpoint import load
+    from mvpvnet.checkpoint import image_scale, load
     from mvpvnet.data.tod import TODDataset
     scenes = render_fresh_scenes(args.checkpoint, seed=args.seed, sequences=args.sequences, frames=args.frames,
                                  data=args.data, workers=args.workers)
@@ -131,7 +130,7 @@ def main(argv=None) -> int:
     for rule in args.rule or ["checkpoint"]:
         kwargs = rule_kwargs(rule, ck, ds.model.vertices, args.depth_range)
         for mode in args.mode or ["mono", "parallel"]:
-            r = measure(args.checkpoint, ds, scenes, args.seed, mode, kwargs)
+            r = measure(args.checkpoint, ds, scenes, args.seed, mode, kwargs, image_scale(ck))
             n = r["n"]
             pair = "-" if r["other_pair"] is None else f"{r['other_pair']} of {n}"
             c = r["cov"]

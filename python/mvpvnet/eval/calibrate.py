@@ -24,8 +24,7 @@ def calibrate_checkpoint(checkpoint, data_root, *, out, textures=None, modes=Non
     from .. import checkpoint as ckpt
     from ..data.tod import TODDataset
     from ..data.tod_labels import SampleError
-    from ..systems import systems_for
-    from .run import _spaced, build_net, dataset_predictor, load_checkpoint
+    from .run import _spaced, build_net, checkpoint_modes, dataset_predictor, dataset_textures, load_checkpoint
     ck = load_checkpoint(checkpoint)
     out = Path(out)
     if out.exists() and not overwrite:
@@ -37,18 +36,12 @@ def calibrate_checkpoint(checkpoint, data_root, *, out, textures=None, modes=Non
                          "test frames); calibrate on frames it was never shown, e.g. fresh mvpvnet-synth scenes")
     object_name = object_name or ck.get("object_name") or data_cfg.get("object")
     dataset = TODDataset(data_root, object_name, model_path=model_path, keypoints=np.asarray(ck["keypoints_3d"]))
-    textures = list(dataset.textures) if textures is None else [int(t) for t in textures]
-    missing = [t for t in textures if t not in dataset.textures]
-    if missing:
-        raise ValueError(f"textures: {missing} not in {data_root}/{object_name} (has {dataset.textures})")
+    textures = dataset_textures(dataset, list(dataset.textures) if textures is None else textures,
+                                f"{data_root}/{object_name}")
     idx = [i for i, e in enumerate(dataset.entries) if int(e[0]) in textures]
     if max_samples is not None and len(idx) > max_samples:
         idx = _spaced(idx, max_samples)
-    views = int(ck["model_config"].get("views", 1))
-    modes = list(modes) if modes else list(systems_for(views))
-    for m in modes:
-        if m not in systems_for(views):
-            raise ValueError(f"modes: a {views}-view network runs as {list(systems_for(views))}, not {m!r}")
+    modes = checkpoint_modes(ck, modes)
     device = torch.device(device or "cpu")
     net = build_net(ck, device, source=str(checkpoint))
     samples = []

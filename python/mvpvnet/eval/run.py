@@ -282,6 +282,27 @@ def _spaced(idx: list, count: int) -> list:
     return [idx[int(j)] for j in np.linspace(0, len(idx) - 1, count).round().astype(int)]
 
 
+def checkpoint_modes(ck: dict, modes: Sequence[str] | None) -> list:
+    """``modes`` (default: every system the checkpoint's network runs as), each checked against them."""
+    views = int(ck["model_config"].get("views", 1))
+    allowed = systems_for(views)
+    modes = list(modes) if modes else list(allowed)
+    for m in modes:
+        if m not in allowed:
+            raise ValueError(f"modes: a {views}-view network runs as {list(allowed)}, not {m!r}")
+    return modes
+
+
+def dataset_textures(dataset, textures: Sequence[int], where: str) -> list:
+    """``textures`` as ints, each one ``dataset`` (the frames under ``where``) holds (ValueError naming the
+    missing ones)."""
+    textures = [int(t) for t in textures]
+    missing = [t for t in textures if t not in dataset.textures]
+    if missing:
+        raise ValueError(f"textures: {missing} not in {where} (has {dataset.textures})")
+    return textures
+
+
 def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = None, *, object_name: str | None = None,
                         textures: Sequence[int] | None = None, modes: Sequence[str] | None = None,
                         out_dir: str | Path | None = None, priors: bool = True, max_samples: int | None = None,
@@ -308,12 +329,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     data_root = data_root or data_cfg.get("root")
     if object_name is None or data_root is None:
         raise ValueError("object_name and data_root: not given and not recorded in the checkpoint")
-    views = int(ck["model_config"].get("views", 1))
-    allowed = systems_for(views)
-    modes = list(modes) if modes else list(allowed)
-    for m in modes:
-        if m not in allowed:
-            raise ValueError(f"modes: a {views}-view network runs as {list(allowed)}, not {m!r}")
+    modes = checkpoint_modes(ck, modes)
     if device is None:
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(device)
@@ -324,10 +340,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     if textures is None:
         tt = ck.get("test_texture")
         textures = [int(tt)] if tt is not None else list(dataset.textures)
-    textures = [int(t) for t in textures]
-    missing = [t for t in textures if t not in dataset.textures]
-    if missing:
-        raise ValueError(f"textures: {missing} not in {data_root}/{object_name} (has {dataset.textures})")
+    textures = dataset_textures(dataset, textures, f"{data_root}/{object_name}")
     net = build_net(ck, device, source=str(checkpoint))
     per_tex_idx = {}
     for t in textures:

@@ -24,6 +24,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from ..voting.options import real
 from .validity import silhouette_iou, whitened_residuals
 
 __all__ = ["FEATURES", "FrameCalibration", "frame_features", "fit_logistic", "logistic", "choose_min_confidence",
@@ -57,17 +58,13 @@ class FrameCalibration(NamedTuple):
     wrong_m: float = 0.05
     frames: int = 0
 
-    def _standard(self, x) -> np.ndarray:
-        z = (np.asarray(x, np.float64) - self.mean) / self.std
-        return np.nan_to_num(z, nan=0.0)  # a feature that is NaN counts as its calibration mean
-
     def confidence(self, x: np.ndarray) -> np.ndarray:
         """(...,) the probability that the pose is within ``right_m``, from features (..., F)."""
-        return logistic(self.bias + self._standard(x) @ self.weights)
+        return logistic(self.bias + standardise(x, self.mean, self.std) @ self.weights)
 
     def plausibility(self, x: np.ndarray) -> np.ndarray:
         """(...,) the probability that the pose is within ``wrong_m``, from features (..., F)."""
-        return logistic(self.plausible_bias + self._standard(x) @ self.plausible_weights)
+        return logistic(self.plausible_bias + standardise(x, self.mean, self.std) @ self.plausible_weights)
 
     def cov_scale(self, views_used: int) -> float:
         return float(self.pose_cov_scale.get(str(int(views_used)), self.pose_cov_scale["all"]))
@@ -90,7 +87,7 @@ class FrameCalibration(NamedTuple):
         if not isinstance(d, dict):
             raise ValueError(f"{source}: expected a mapping of the calibration's fields, got {type(d).__name__}")
         vectors = ("mean", "std", "weights", "plausible_weights")
-        numbers = (("bias", -math.inf, math.inf), ("plausible_bias", -math.inf, math.inf),
+        numbers = (("bias", -math.inf, math.inf), ("plausible_bias", -math.inf, math.inf),  # finite
                    ("min_plausibility", 0.0, 1.0), ("right_m", 0.0, math.inf), ("wrong_m", 0.0, math.inf))
         missing = [k for k in ("features", *vectors, *(n for n, _, _ in numbers), "pose_cov_scale") if k not in d]
         if missing:
@@ -107,25 +104,27 @@ class FrameCalibration(NamedTuple):
             if a is None or a.shape != (len(FEATURES),) or not np.all(np.isfinite(a)) or (k == "std" and np.any(a <= 0)):
                 raise ValueError(f"{source}: {k}: expected {len(FEATURES)} finite numbers" + (" > 0" if k == "std" else ""))
             arrays[k] = a
-        scalars = {}
-        for k, lo, hi in numbers:
-            v = d[k]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v) or not lo <= float(v) <= hi:
-                raise ValueError(f"{source}: {k}: expected a number in [{lo:g}, {hi:g}], got {v!r}")
-            scalars[k] = float(v)
+        scalars = {k: real(d[k], f"{source}: {k}", lo, hi) for k, lo, hi in numbers}
         scale = d["pose_cov_scale"]
-        if not isinstance(scale, dict) or "all" not in scale or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-                for v in scale.values()):
+        if not isinstance(scale, dict) or "all" not in scale:
             raise ValueError(f"{source}: pose_cov_scale: expected a mapping of views used (and 'all') to numbers > 0")
+        scale = {str(k): real(v, f"{source}: pose_cov_scale[{k!r}]", 0.0, math.inf, open_lo=True)
+                 for k, v in scale.items()}
         return cls(features, arrays["mean"], arrays["std"], arrays["weights"], scalars["bias"],
                    arrays["plausible_weights"], scalars["plausible_bias"], scalars["min_plausibility"],
-                   {str(k): float(v) for k, v in scale.items()}, scalars["right_m"], scalars["wrong_m"],
+                   scale, scalars["right_m"], scalars["wrong_m"],
                    int(d.get("frames", 0)))
 
 
 def logistic(z):
     return 1.0 / (1.0 + np.exp(-np.clip(z, -50.0, 50.0)))
+
+
+def standardise(X, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    """(..., F) features (..., F) standardised by ``mean`` and ``std`` (F,); a feature that is not finite (NaN:
+    not computable) counts as its mean (0), as in the fit."""
+    X = np.asarray(X, np.float64)
+    return np.where(np.isfinite(X), (X - mean) / std, 0.0)
 
 
 def frame_features(pred, keypoints_3d: np.ndarray, K: np.ndarray, T_cam_ref: Sequence,
@@ -173,7 +172,7 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, l2: float = 1.0, iterations: int 
         raise ValueError(f"X, y: expected (N, F) and (N,), N >= 1, got {X.shape} and {y.shape}")
     finite = np.isfinite(X)
     mean = np.where(finite, X, 0.0).sum(0) / np.maximum(finite.sum(0), 1)  # a feature never given: mean 0
-    Z = np.where(np.isfinite(X), X, mean) - mean
+    Z = standardise(X, mean, 1.0)
     std = Z.std(0)
     std = np.where(std > 1e-9, std, 1.0)
     Z = np.hstack([Z / std, np.ones((len(Z), 1))])
@@ -223,17 +222,16 @@ def fit_cov_scale(d2: np.ndarray) -> float:
     return float(np.clip(s, *COV_SCALE_RANGE))
 
 
-def _cross_validated(X: np.ndarray, y: np.ndarray, folds: int, l2: float, seed: int) -> np.ndarray:
-    """(N,) each frame's probability from a logistic model fitted on the other folds (the whole-set fit where a
-    fold's complement holds one class only)."""
+def _cross_validated(X: np.ndarray, y: np.ndarray, whole: tuple, folds: int, l2: float, seed: int) -> np.ndarray:
+    """(N,) each frame's probability from a logistic model fitted on the other folds (``whole``, the
+    :func:`fit_logistic` of all frames, where a fold's complement holds one class only)."""
     N = len(X)
     out = np.empty(N)
     fold = np.random.default_rng(seed).permutation(N) % max(2, min(folds, N))
-    whole = fit_logistic(X, y, l2)
     for k in np.unique(fold):
         test = fold == k
         m, s, w, b = whole if y[~test].all() or not y[~test].any() else fit_logistic(X[~test], y[~test], l2)
-        out[test] = logistic(b + np.nan_to_num((np.where(np.isfinite(X[test]), X[test], m) - m) / s) @ w)
+        out[test] = logistic(b + standardise(X[test], m, s) @ w)
     return out
 
 
@@ -264,8 +262,9 @@ def fit_frame_calibration(features: np.ndarray, error_m: np.ndarray, d2: np.ndar
         pw, pb, min_plausibility = np.zeros_like(w), 50.0, 0.0
         kept = np.ones(N, bool)
     else:
-        _, _, pw, pb = fit_logistic(X, plausible, l2)
-        held_out = _cross_validated(X, plausible, folds, l2, seed)
+        whole = fit_logistic(X, plausible, l2)
+        pw, pb = whole[2], whole[3]
+        held_out = _cross_validated(X, plausible, whole, folds, l2, seed)
         min_plausibility = choose_min_confidence(held_out, e, wrong_m=wrong_m, right_m=right_m)
         kept = held_out >= min_plausibility
     # the covariance describes the poses the gate lets through: a false detection half a metre off is the

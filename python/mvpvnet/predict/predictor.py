@@ -80,7 +80,7 @@ class Predictor:
         calibration: a ``FrameCalibration`` of this system (or its dict form), fitted on frames with known poses
             the network was not trained on (``mvpvnet-calibrate``; stored in checkpoints per system, read by
             ``from_checkpoint``): it sets ``PosePrediction.confidence``, scales ``pose_cov`` to the errors it
-            measured and calls poses below its ``min_confidence`` invalid. None: no confidence, ``pose_cov`` as
+            measured and calls poses less plausible than its ``min_plausibility`` invalid. None: no confidence, ``pose_cov`` as
             the solver gives it.
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
@@ -393,10 +393,9 @@ class Predictor:
         pred = solve_frame(setup, mean, cov, kvalid, masks, ratios)
         pred.keypoint_inlier_ratio = ratios
         pred.mask_score = mask_scores
-        if self.calibration is not None:
-            finite = pred.pnp is not None and np.all(np.isfinite(pred.R)) and np.all(np.isfinite(pred.t))
+        if self.calibration is not None:  # a valid pose is a finite, converged solve
             x = frame_features(pred, self.keypoints_3d, self.K, self.T_cam_ref, self.hull_points_3d,
-                               self.depth_range_m) if pred.valid and finite else None
+                               self.depth_range_m) if pred.valid else None
             apply_calibration(self.calibration, pred, x)
         return pred
 
