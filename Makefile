@@ -20,7 +20,7 @@ $(BIN)/python:
 
 install: system $(BIN)/python
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q ".[test]"
+	$(BIN)/python -m pip install -q ".[test,onnx]"
 
 test: install
 	$(BIN)/python -m pytest -q tests

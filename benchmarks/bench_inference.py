@@ -1,91 +1,84 @@
-"""Inference speed of the four systems, per stage, per stereo pair; prints markdown tables.
+"""Inference speed of the systems through ``Predictor``, per stage and per image size; prints markdown tables.
 
-    python benchmarks/bench_inference.py            # CPU, 2 threads, 320x180 and 640x360 (+1280x720 on CUDA)
-    python benchmarks/bench_inference.py --quick    # fewer repeats
+    python benchmarks/bench_inference.py                 # CPU, 2 threads: idle, then beside a busy neighbour
+    python benchmarks/bench_inference.py --quick         # fewer repeats, the /cpu networks and Parallel-18 only
+    python benchmarks/bench_inference.py --no-neighbour  # the idle rows only
+    python benchmarks/bench_inference.py --device cuda   # on a GPU (idle rows; benchmarks/gpu_check.sh runs it)
 
-The networks are untrained (speed does not depend on the weights), so the priors, voting and PnP stages
-run on the ideal outputs of a synthetic object (a disc covering ~7% of the image, 9 keypoints, one
-outside the image) while the real network runs in front of them: every stage does its real work.
-Each system runs twice in the same run, back to back: "eager" (the network as trained, fp32) and
-"fused" (``Predictor(optimize=True)``, the default: batch norms folded into the convolutions,
-channels-last, fp32) with the PyTorch voting, on CPU once more with the C++ voting (what the default
-``backend="auto"`` runs on a CPU), and on CPUs with AVX512-BF16 / AMX (and on CUDA) a third time with bf16
-autocast.
-Each figure is the best of the repeats: on a shared machine the least disturbed run is the closest to
-the code's own cost. The goals column gives the per-pair targets (2 CPU cores, fp32).
+The networks are untrained (speed does not depend on the weights): each runs on the image it is given, for
+its cost, and then hands on the ideal outputs of a synthetic object (a disc of ~0.4 % of the image, as
+TOD's bottle at 640x360, 9 keypoints) at the place of that image -- the whole image, the coarse pass's
+image or a window -- so the priors, voting, windows and PnP do their real work. Variants, back to back in
+one run on one machine:
+
+- "before": the network as trained (eager), whole image, PyTorch voting: the defaults before two-stage inference;
+- "one stage": the inference copy (batch norms folded, channels-last), whole image, C++ voting (``backend="auto"``);
+- "two stages": the coarse pass at 1/2 scale, then a 96x128 (or larger) window per view at full scale: what a
+  checkpoint trained for the coarse pass (``augment.coarse_p``, the demo's) runs by default;
+- "two stages, onnxruntime": the same with ``Predictor(runtime="onnxruntime")`` where onnxruntime is installed.
+
+The neighbour is another process running small PyTorch operations on 2 threads with OpenMP's default
+(spinning) waits, as a test run does; this process waits passively (``OMP_WAIT_POLICY=PASSIVE``, which
+``import mvpvnet`` sets before torch loads unless the environment already says otherwise). Each figure is
+the median of the repeats.
 """
 from __future__ import annotations
 
-import platform
+import os
+import statistics
+import subprocess
 import sys
 import time
 
+import mvpvnet  # noqa: F401  (before torch: the wait policy)
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-sys.path.insert(0, __import__("os").path.dirname(__import__("os").path.abspath(__file__)))
-from machine import machine_line  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from machine import has_bf16, machine_line  # noqa: E402
 
-from mvpvnet.nets.fuse import inference_copy
-from mvpvnet.geometry import project
-from mvpvnet.nets.losses import vector_field_target
-from mvpvnet.nets.pvnet import PVNet, PVNetOutput, count_parameters
-from mvpvnet.predict.predictor import Predictor
-from mvpvnet.voting import ransac_voting, ransac_voting_naive
+from mvpvnet.geometry import project  # noqa: E402
+from mvpvnet.nets.losses import vector_field_target  # noqa: E402
+from mvpvnet.nets.pvnet import IMAGENET_MEAN, IMAGENET_STD, PVNet, PVNetOutput, count_parameters  # noqa: E402
+from mvpvnet.predict.predictor import Predictor  # noqa: E402
+from mvpvnet.voting import ransac_voting, ransac_voting_naive  # noqa: E402
 
-SYSTEMS = [("Mono-18", "mono", "resnet18", 1), ("Parallel-18", "parallel", "resnet18", 1),
-           ("Stereo-18", "stereo", "resnet18", 2), ("Stereo-34", "stereo", "resnet34", 2)]
+CPU_NET = {"backbone": "resnet18", "width": 0.25, "output_stride": 16, "head_stride": 2}
+SYSTEMS = [("Mono-18/cpu", "mono", CPU_NET, 1), ("Parallel-18/cpu", "parallel", CPU_NET, 1),
+           ("Parallel-18", "parallel", {"backbone": "resnet18"}, 1), ("Stereo-18", "stereo", {"backbone": "resnet18"}, 2),
+           ("Stereo-34", "stereo", {"backbone": "resnet34"}, 2)]
+QUICK = ("Mono-18/cpu", "Parallel-18/cpu", "Parallel-18")
 BASELINE = 0.06
-# per-pair goals on 2 CPU cores in fp32 (mvpvnet-eval's per-frame cost at 640x360 and Parallel's rate at 320x180)
-GOALS = {("parallel", 320): ">= 8 pairs/s", ("parallel", 640): "<= 700 ms", ("mono", 640): "<= 350 ms"}
-
-
-def _cpu_bf16() -> bool:
-    try:
-        flags = open("/proc/cpuinfo").read()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
-
-
-class _RealNetIdealOutputs(torch.nn.Module):
-    """Runs the real network (for its cost), then returns ideal outputs of the synthetic object."""
-
-    def __init__(self, net, outputs, channels_last=False):
-        super().__init__()
-        self.net, self.outputs = net, outputs  # outputs[view] = (seg (2,H,W), field (K,2,H,W))
-        self.views, self.num_keypoints, self.backbone_name = net.views, net.num_keypoints, net.backbone_name
-        self.channels_last = channels_last
-
-    def forward(self, x):
-        out = self.net(x.contiguous(memory_format=torch.channels_last) if self.channels_last else x)
-        B = x.shape[0]
-        dev = out.seg.device
-        if self.views == 2:
-            seg = torch.stack([torch.stack([self.outputs[0][0], self.outputs[1][0]])] * B).to(dev)
-            vf = torch.stack([torch.stack([self.outputs[0][1], self.outputs[1][1]])] * B).to(dev)
-        else:  # parallel: first half of the batch is left, second right; mono: left only
-            half = [self.outputs[0]] * B if B == 1 else [self.outputs[0]] * (B // 2) + [self.outputs[1]] * (B // 2)
-            seg = torch.stack([o[0] for o in half])[:, None].to(dev)
-            vf = torch.stack([o[1] for o in half])[:, None].to(dev)
-        return PVNetOutput(seg + 0 * out.seg[:, :, :, :1, :1].float(), vf)
+COARSE = 0.5
+# goals on 2 CPU cores in fp32, no bf16 (frames or pairs per second through the public defaults)
+GOALS = {("Parallel-18/cpu", 640): ">= 10 pairs/s", ("Mono-18/cpu", 640): ">= 20 frames/s",
+         ("Parallel-18/cpu", 1280): ">= 4 pairs/s", ("Parallel-18", 640): ">= 2 pairs/s"}
+NEIGHBOUR = """
+import time, torch
+torch.set_num_threads(2)
+x = torch.rand(1, 16, 16, 64); conv = torch.nn.Conv2d(16, 16, 3, padding=1)
+with torch.inference_mode():
+    while True:
+        conv(x)
+"""
 
 
 def _scene(H, W):
+    """K, model keypoints and, per view, the ideal (seg (2,H,W), field (K,2,H,W)) of a small object."""
     f = 0.9 * W
     K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
     rng = np.random.default_rng(0)
-    kp3 = np.vstack([rng.uniform(-0.05, 0.05, (7, 3)), [[0.25, 0.0, 0.0]], np.zeros((1, 3))])  # one far out
-    R, t = np.eye(3), np.array([0.0, 0.0, 0.5])
+    kp3 = np.vstack([rng.uniform(-0.03, 0.03, (8, 3)), np.zeros((1, 3))])
+    R, t = np.eye(3), np.array([0.02, 0.01, 0.6])
     outs = []
     for tv in (t, t + np.array([-BASELINE, 0, 0])):
         kp = project(kp3, K, R, tv)
         vv, uu = np.mgrid[0:H, 0:W]
-        r = 0.15 * H
+        r = 0.035 * W
         m = torch.from_numpy((uu - kp[-1, 0]) ** 2 + (vv - kp[-1, 1]) ** 2 < r * r)
         field = vector_field_target(m[None, None], torch.from_numpy(kp).float()[None, None])[0, 0]
-        g = torch.Generator().manual_seed(1)
-        a = torch.randn(field.shape[0], H, W, generator=g) * 0.03  # ~1.7 deg vote noise
+        a = torch.randn(field.shape[0], H, W, generator=torch.Generator().manual_seed(1)) * 0.03  # ~1.7 deg noise
         c, s = torch.cos(a), torch.sin(a)
         field = torch.stack([c * field[:, 0] - s * field[:, 1], s * field[:, 0] + c * field[:, 1]], 1) * m
         seg = torch.where(m, torch.tensor(6.0), torch.tensor(-6.0))
@@ -93,90 +86,190 @@ def _scene(H, W):
     return K, kp3, outs
 
 
-def _median_ms(fn, repeats, warmup=2):
-    for _ in range(warmup):
-        fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append((time.perf_counter() - t0) * 1e3)
-    return min(ts)
+def _coded_image(H, W, view):
+    """uint8 RGB whose pixels say where they are (red, green: column and row mod 256; blue: the rest, the view)."""
+    vv, uu = np.mgrid[0:H, 0:W]
+    return np.stack([uu % 256, vv % 256, 4 * (uu // 256) + vv // 256 + 128 * view], -1).astype(np.uint8)
 
 
-def run(device: str = "cpu", threads: int = 2, quick: bool = False):
+class RealNetIdealOutputs(torch.nn.Module):
+    """Runs the real network on its input (for the cost), then returns the ideal outputs of the place in the
+    whole image the input shows: the whole image, the coarse pass's image, or a window (read from the code
+    of its top-left pixel)."""
+
+    def __init__(self, net, outs):
+        super().__init__()
+        self.net, self.outs = net, outs
+        self.views, self.num_keypoints, self.backbone_name = net.views, net.num_keypoints, net.backbone_name
+        H, W = outs[0][0].shape[1:]
+        self.full_hw = (H, W)
+        self.coarse = [(F.interpolate(s[None], scale_factor=COARSE, mode="bilinear", antialias=True)[0],
+                        F.interpolate(f, scale_factor=COARSE, mode="bilinear", antialias=True)) for s, f in outs]
+        self.memo = {}
+        self.mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        self.std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+
+    def _place(self, img, h, w):
+        """Which view and where: the top-left pixel's code."""
+        r, g, b = ((img[:3, 0, 0] * self.std[:, 0, 0] + self.mean[:, 0, 0]) * 255).round().long().tolist()
+        return b // 128, (b % 128 // 4) * 256 + r, (b % 4) * 256 + g
+
+    def _ideal(self, img, h, w):
+        view, u0, v0 = self._place(img, h, w)
+        if (h, w) == self.full_hw:
+            return self.outs[view]
+        if (h, w) == tuple(self.coarse[view][0].shape[1:]):  # windows are on the 16 px grid, this is not
+            return self.coarse[view]
+        seg, field = self.outs[view]
+        return seg[:, v0:v0 + h, u0:u0 + w], field[:, :, v0:v0 + h, u0:u0 + w]
+
+    def forward(self, x):
+        out = self.net(x)
+        h, w = x.shape[2:]
+        codes = x[:, :, 0, 0].cpu()
+        key = (h, w, tuple(map(tuple, codes.tolist())))
+        if key not in self.memo:  # assembled once per place: the stand-in's own work is not the network's
+            segs, fields = [], []
+            for item in x.cpu():
+                views = [self._ideal(item[3 * j:3 * j + 3], h, w) for j in range(self.views)]
+                segs.append(torch.stack([s for s, _ in views]))
+                fields.append(torch.stack([f for _, f in views]))
+            self.memo[key] = (torch.stack(segs).to(out.seg.device), torch.stack(fields).to(out.seg.device))
+        seg, field = self.memo[key]
+        return PVNetOutput(seg + 0 * out.seg[:, :, :, :1, :1].float(), field)
+
+
+def _variants(net_cfg, views, onnx: bool):
+    torch.manual_seed(0)
+    plain = PVNet(9, views=views, **net_cfg).eval()
+    rows = [("before", plain, dict(optimize=False, voting_kwargs={"backend": "torch"})),
+            ("one stage", plain, dict()),
+            ("two stages", plain, dict(coarse_scale=COARSE))]
+    if onnx:
+        rows.append(("two stages, onnxruntime", plain, dict(coarse_scale=COARSE, runtime="onnxruntime")))
+    if has_bf16():
+        rows.append(("two stages, bf16", plain, dict(coarse_scale=COARSE, autocast_dtype=torch.bfloat16)))
+    return rows
+
+
+def _measure(label, mode, net_cfg, views, H, W, repeats, onnx, only=None, device="cpu"):
+    K, kp3, outs = _scene(H, W)
+    images = [_coded_image(H, W, 0)] if mode == "mono" else [_coded_image(H, W, 0), _coded_image(H, W, 1)]
+    rows = []
+    for vname, plain, kwargs in _variants(net_cfg, views, onnx):
+        if only is not None and vname not in only:
+            continue
+        pred = Predictor(plain, kp3, K, BASELINE, mode=mode, device=device, **kwargs)
+        # the stand-in wraps the network the predictor runs (fused, exported or as given)
+        pred._forward_net = RealNetIdealOutputs(pred._forward_net, outs)
+        stages = {k: [] for k in ("network", "priors", "voting", "pnp", "total")}
+        for i in range(repeats + 2):
+            p = pred.predict(*images)
+            if i >= 2:
+                for k in stages:
+                    stages[k].append(p.timings_ms[k])
+        assert p.valid and np.linalg.norm(p.t - np.array([0.02, 0.01, 0.6])) < 5e-3, (label, vname, p.error, p.t)
+        rows.append((label, f"{W}x{H}", vname, {k: statistics.median(v) for k, v in stages.items()}))
+    return rows
+
+
+def _print_rows(rows, unit_of):
+    for label, size, vname, med in rows:
+        unit = unit_of(label)
+        goal = GOALS.get((label, int(size.split("x")[0])), "") if vname == "two stages" else ""
+        print(f"| {label} | {size} | {vname} | {med['network']:.1f} | {med['priors']:.1f} | {med['voting']:.1f} | "
+              f"{med['pnp']:.2f} | {med['total']:.1f} | {1e3 / med['total']:.1f} {unit} | {goal} |")
+        sys.stdout.flush()
+
+
+def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: str = "cpu"):
     torch.set_num_threads(threads)
-    dev = torch.device(device)
-    bf16 = dev.type == "cuda" or _cpu_bf16()
-    sizes = [(180, 320), (360, 640)] + ([(720, 1280)] if dev.type == "cuda" else [])
-    repeats = 3 if quick else 7
-    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"{platform.processor() or 'CPU'}, {threads} threads"
-    print(f"# mvpvnet inference, {name}, torch {torch.__version__}, bf16 rows {'yes' if bf16 else 'no (fp32 only)'}")
-    print((machine_line(threads) if dev.type == 'cpu' else f"# machine: {name}") + "\n")
+    try:
+        import onnxruntime  # noqa: F401
+        onnx = device == "cpu"
+    except ImportError:
+        onnx = False
+    neighbour = neighbour and device == "cpu"
+    repeats = 5 if quick else 9
+    systems = [s for s in SYSTEMS if not quick or s[0] in QUICK]
+    where = torch.cuda.get_device_name(0) if device == "cuda" else "CPU"
+    print(f"# mvpvnet inference, {where}, torch {torch.__version__}, OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}, "
+          f"onnxruntime {'yes' if onnx else 'not installed'}")
+    print(machine_line(threads) + "\n")
 
-    print("| system | params | backbone | input |")
-    print("| --- | ---: | --- | --- |")
-    for label, mode, bb, views in SYSTEMS:
-        n = PVNet(9, bb, views)
-        print(f"| {label} | {count_parameters(n) / 1e6:.2f} M | {bb} | {3 * views} ch |")
+    print("| system | params | network |")
+    print("| --- | ---: | --- |")
+    for label, mode, cfg, views in systems:
+        n = PVNet(9, views=views, **cfg)
+        print(f"| {label} | {count_parameters(n) / 1e6:.2f} M | {cfg} |")
     print()
 
-    print("| system | size | network | network ms | priors ms | voting ms | PnP ms | total ms / pair | pairs/s | goal |")
-    print("| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
-    for H, W in sizes:
-        K, kp3, outs = _scene(H, W)
-        left = np.random.default_rng(0).integers(0, 256, (H, W, 3), dtype=np.uint8)
-        right = np.roll(left, -8, axis=1)
-        for label, mode, bb, views in SYSTEMS:
-            torch.manual_seed(0)
-            plain = PVNet(9, bb, views).to(dev).eval()
-            fused = _RealNetIdealOutputs(inference_copy(plain), outs, True)
-            variants = [("eager fp32", _RealNetIdealOutputs(plain, outs), None, "torch"),
-                        ("fused fp32", fused, None, "torch")]
-            if dev.type == "cpu":
-                variants.append(("fused fp32, cpp voting (default)", fused, None, "cpp"))
-            if bf16:
-                variants.append(("fused bf16", fused, torch.bfloat16, "cpp" if dev.type == "cpu" else "torch"))
-            for vname, net, dtype, backend in variants:
-                pred = Predictor(net, kp3, K, BASELINE, mode=mode, device=dev, autocast_dtype=dtype,
-                                 voting_kwargs={"backend": backend})
-                args = (left,) if mode == "mono" else (left, right)
-                stages = {k: [] for k in ("network", "priors", "voting", "pnp", "total")}
-                for i in range(repeats + 2):
-                    p = pred.predict(*args)
-                    if i >= 2:
-                        for k in stages:
-                            stages[k].append(p.timings_ms[k])
-                assert p.valid, p.error
-                med = {k: min(v) for k, v in stages.items()}
-                goal = GOALS.get((mode, W), "")
-                # timings are per image; a "pair" for mono is one left image (the system sees no right)
-                print(f"| {label} | {W}x{H} | {vname} | {med['network']:.1f} | {med['priors']:.1f} | {med['voting']:.1f} | "
-                      f"{med['pnp']:.2f} | {med['total']:.1f} | {1e3 / med['total']:.1f} | {goal} |")
-                sys.stdout.flush()
+    header = ("| system | size | variant | network ms | priors ms | voting ms | PnP ms | total ms | rate | goal |\n"
+              "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
+    unit_of = lambda label: "frames/s" if label.startswith("Mono") else "pairs/s"  # noqa: E731
+    print("## Idle\n\n" + header)
+    idle = {}
+    for H, W in ((180, 320), (360, 640), (720, 1280)):
+        for label, mode, cfg, views in systems:
+            if cfg is not CPU_NET and W == 1280 and device == "cpu":
+                continue  # the full-width networks at 1280x720: seconds per pair on 2 cores
+            rows = _measure(label, mode, cfg, views, H, W, repeats, onnx, device=device)
+            _print_rows(rows, unit_of)
+            idle.update({(r[0], r[1], r[2]): r[3]["total"] for r in rows})
     print()
+
+    if neighbour:
+        env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+        proc = subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env=env)
+        try:
+            time.sleep(2.0)
+            print(f"## Beside a busy neighbour (a process of small PyTorch operations on 2 threads, spinning waits)\n")
+            print(machine_line(threads) + "\n")
+            print("| system | size | variant | idle ms | loaded ms | loaded rate | share of the idle rate |")
+            print("| --- | --- | --- | ---: | ---: | ---: | ---: |")
+            for H, W in ((180, 320), (360, 640), (720, 1280)):
+                for label, mode, cfg, views in systems:
+                    if label not in ("Mono-18/cpu", "Parallel-18/cpu") and not (label == "Parallel-18" and W == 640):
+                        continue
+                    for row in _measure(label, mode, cfg, views, H, W, repeats, onnx, only=("one stage", "two stages")):
+                        base = idle[(row[0], row[1], row[2])]
+                        loaded = row[3]["total"]
+                        print(f"| {row[0]} | {row[1]} | {row[2]} | {base:.1f} | {loaded:.1f} | "
+                              f"{1e3 / loaded:.1f} {unit_of(label)} | {base / loaded:.2f} |")
+                        sys.stdout.flush()
+        finally:
+            proc.kill()
+            proc.wait()
+        print()
 
     print("| voting (one view, 9 keypoints) | size | object px | ms |")
     print("| --- | --- | ---: | ---: |")
-    for H, W in sizes[:2]:
+    for H, W in ((180, 320), (360, 640)):
         K, kp3, outs = _scene(H, W)
         seg, field = outs[0]
-        mask = (seg[1] > 0)[None].to(dev)
-        field = field[None].to(dev)
-        ms = _median_ms(lambda: ransac_voting(mask, field, seed=0), repeats)
-        print(f"| ransac_voting (torch, {dev.type}) | {W}x{H} | {int(mask.sum())} | {ms:.1f} |")
-        if dev.type == "cpu":
-            ms = _median_ms(lambda: ransac_voting(mask, field, seed=0, backend="cpp"), repeats)
-            print(f"| ransac_voting (cpp kernels, cpu) | {W}x{H} | {int(mask.sum())} | {ms:.1f} |")
+        mask, field = (seg[1] > 0)[None], field[None]
+        for backend in ("auto", "torch"):
+            ms = statistics.median(_times(lambda: ransac_voting(mask, field, seed=0, backend=backend), repeats))
+            print(f"| ransac_voting (backend={backend}) | {W}x{H} | {int(mask.sum())} | {ms:.2f} |")
         if H <= 180:
             t0 = time.perf_counter()
-            ransac_voting_naive(mask.cpu(), field.cpu(), seed=0)
+            ransac_voting_naive(mask, field, seed=0)
             print(f"| ransac_voting_naive (numpy loops) | {W}x{H} | {int(mask.sum())} | {(time.perf_counter() - t0) * 1e3:.0f} |")
     print()
 
 
+def _times(fn, repeats, warmup=2):
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
 if __name__ == "__main__":
-    quick = "--quick" in sys.argv[1:]
-    run("cpu", threads=2, quick=quick)
-    if torch.cuda.is_available():
-        run("cuda", threads=2, quick=quick)
+    args = sys.argv[1:]
+    dev = args[args.index("--device") + 1] if "--device" in args else "cpu"
+    run(threads=2, quick="--quick" in args, neighbour="--no-neighbour" not in args, device=dev)

@@ -2,7 +2,8 @@
 # The GPU check, one script of at most ~8 minutes on a machine with CUDA (torch with CUDA and the
 # package built in place: `make dev`, then run from the repository root):
 #   1. the tests that exercise the device paths (networks, voting, predictor, training) on CUDA;
-#   2. voting on CUDA (goal <= 1 ms per view) and inference of the four systems up to 1280x720;
+#   2. voting on CUDA (goal <= 1 ms per view) and inference of the systems up to 1280x720, one and two
+#      stages, on CUDA and on the host CPU;
 #   3. the thesis's Parallel-18 (full width, stride 8, from scratch: no download) trained for a few minutes
 #      at TOD's full resolution on synthetic data, with s/epoch and the accuracy it reached.
 # Numbers go to $OUT (default runs/gpu_check); copy them into benchmarks/RESULTS.md naming the card.
@@ -33,7 +34,8 @@ for H, W, r in ((180, 320, 35), (360, 640, 80), (720, 1280, 160)):
         torch.cuda.synchronize(); ts.append((time.perf_counter() - t0) * 1e3)
     print(f"ransac_voting cuda {W}x{H}, {int(mask.sum())} px: median {statistics.median(ts[2:]):.2f} ms (goal <= 1 ms)")
 PY
-timeout 180 $PY benchmarks/bench_inference.py --quick 2>&1 | tee "$OUT/inference.txt"
+timeout 180 $PY benchmarks/bench_inference.py --quick --device cuda 2>&1 | tee "$OUT/inference.txt"
+timeout 240 $PY benchmarks/bench_inference.py --quick --no-neighbour 2>&1 | tee "$OUT/inference_cpu.txt"
 # Parallel-18 at 1280x720 for $MINUTES minutes, then its held-out numbers
 DATA=$OUT/data
 timeout 120 $PY -m mvpvnet.cli.synth "$DATA" --objects mug_0 --textures 0 1 2 3 --poses 2 --frames 12 --scale 1.0 \

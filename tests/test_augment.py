@@ -164,3 +164,51 @@ def test_random_window_moves_keypoints_with_pixels():
             hits += 1
             assert np.linalg.norm([xs.mean() - u, ys.mean() - v]) < 0.5
     assert hits > 0
+
+
+def test_coarse_samples_are_drawn_at_the_coarse_scale_and_off_changes_no_draw():
+    from mvpvnet.train.augment import draw_coarse
+    cfg = dict(default_config()["augment"], scale_range=[0.8, 1.2])
+    rng = np.random.default_rng(5)
+    assert not any(draw_coarse(rng, dict(cfg, coarse_p=0.0)) for _ in range(50))
+    assert rng.random() == np.random.default_rng(5).random()  # coarse_p = 0 drew nothing: earlier runs unchanged
+    coarse = dict(cfg, coarse_p=0.3, coarse_scale=0.5)
+    drawn = np.array([draw_coarse(rng, coarse) for _ in range(2000)])
+    assert 0.25 < drawn.mean() < 0.35
+    scales = np.array([sample_params(rng, coarse, allow_rotation=False, num_backgrounds=0, coarse=True).scale
+                       for _ in range(200)])
+    assert scales.min() >= 0.4 and scales.max() <= 0.6
+
+
+def test_a_coarse_crop_is_filled_by_the_shrunken_image():
+    H, W, r = 240, 320, 24
+    vv, uu = np.mgrid[0:H, 0:W]
+    masks = ((uu - 160) ** 2 + (vv - 120) ** 2 < r * r)[None]
+    images = np.stack([0.7 * uu, 0.9 * vv, np.full_like(uu, 100)], -1)[None].astype(np.uint8)  # ramps
+    kp = np.array([[[160.0, 120.0]]])
+    cfg = dict(default_config()["augment"], enabled=True, crop_px=[48, 64], scale_range=[1.0, 1.0], rotation_deg=0.0,
+               coarse_p=1.0, coarse_scale=0.5, background_p=0.0, blur_p=0.0, brightness=0.0, contrast=0.0,
+               saturation=0.0, hue=0.0)
+    aug = Augmenter(cfg, allow_rotation=False)
+    aug.negative_crop_p = 0.0
+    out = aug(images, masks, kp, np.random.default_rng(1))
+    assert out.images.shape == (1, 48, 64, 3)
+    assert out.masks.sum() == pytest.approx(np.pi * (r / 2) ** 2, rel=0.15)  # the object at half its size
+    # the ramps go on to the crop's edges, shrunk (a border the shrunken image did not fill would be flat)
+    img = out.images[0].astype(float)
+    assert np.all(np.abs(np.diff(img[:, :, 0], axis=1)) >= 1) and np.all(np.abs(np.diff(img[:, :, 1], axis=0)) >= 1)
+    assert np.median(np.diff(img[:, :, 0], axis=1)) == pytest.approx(1.4, abs=0.45)
+
+
+def test_the_depth_range_takes_in_the_coarse_scale():
+    from mvpvnet.train.runs import training_depth_range, two_stage_settings
+
+    class Labels:
+        def label(self, i):
+            return type("L", (), {"t": np.array([0.0, 0.0, 0.5 + 0.1 * i])})()
+    cfg = dict(default_config()["augment"], enabled=True, scale_range=[0.8, 1.25], crop_px=[96, 128])
+    assert training_depth_range(Labels(), [0, 1], cfg) == pytest.approx((0.5 / 1.25, 0.6 / 0.8))
+    coarse = dict(cfg, coarse_p=0.25, coarse_scale=0.5)
+    assert training_depth_range(Labels(), [0, 1], coarse) == pytest.approx((0.5 / 1.25, 0.6 / 0.4))
+    assert two_stage_settings(cfg) is None
+    assert two_stage_settings(coarse) == {"coarse_scale": 0.5, "window_px": [96, 128]}

@@ -69,3 +69,10 @@ def test_shipped_configs_load(name):
         # rotation only for the single-view networks (design.md)
         assert (cfg["augment"]["rotation_deg"] > 0) == (cfg["system"] in ("mono", "parallel"))
     assert (cfg["model"]["backbone"] == "resnet34") == (name == "stereo34")
+
+
+def test_the_demo_refuses_a_system_it_does_not_train(capsys):
+    from mvpvnet.demo import main
+    assert main(["system=stereo", "data.root=/nonexistent/never/made"]) == 2
+    err = capsys.readouterr().err
+    assert "'system'" in err and "stereo" in err and "configs/stereo18.yaml" in err

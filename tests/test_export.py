@@ -93,3 +93,25 @@ def test_onnx_equals_eager(tmp_path):
         exported, meta = load_exported(out)
         assert exported.views == views
         _compare(net, exported, views)
+
+
+@pytest.mark.parametrize("views", [1, 2])
+def test_onnxruntime_runtime_equals_pytorch_in_the_predictor(tmp_path, views):
+    pytest.importorskip("onnxruntime")
+    net, _ = _checkpoint(tmp_path / "ck.pt", views)
+    mode = "stereo" if views == 2 else "parallel"
+    torch_pred = Predictor(net, KP3, K, 0.1, mode=mode, min_mask_pixels=10)
+    ort_pred = Predictor(net, KP3, K, 0.1, mode=mode, min_mask_pixels=10, runtime="onnxruntime")
+    assert ort_pred.runtime == "onnxruntime" and ort_pred._forward_net.session is not None
+    _compare(torch_pred._forward_net, ort_pred._forward_net, views)
+    g = np.random.default_rng(2)
+    left, right = (g.integers(0, 256, (48, 64, 3), dtype=np.uint8) for _ in range(2))
+    a, b = torch_pred.predict(left, right), ort_pred.predict(left, right)
+    np.testing.assert_array_equal(a.masks, b.masks)  # the same network outputs: the same masks and votes
+    np.testing.assert_allclose(a.keypoints_px, b.keypoints_px, atol=1e-2)
+
+
+def test_a_runtime_that_is_not_one_is_refused_by_name():
+    net = PVNet(num_keypoints=9, width=0.125, output_stride=16).eval()
+    with pytest.raises(ValueError, match="runtime"):
+        Predictor(net, KP3, K, 0.1, mode="mono", runtime="tensorrt")

@@ -3,7 +3,16 @@
 The solver (``solve_pnp``, ``solve_stereo_pnp``, ``solve_multiview_pnp``, ``solve_stereo_pnp_batch``)
 imports without PyTorch; the networks, voting and ``Predictor`` load on first use.
 """
+import os as _os
+import sys as _sys
+
 from .lazy import lazy_getattr
+
+# OpenMP threads that spin while they wait hold the cores a busy neighbour process needs, and both then run
+# 8-11x slower; waiting asleep costs nothing measurable here (benchmarks/bench_inference.py). The runtime reads
+# this once, when torch loads: so it is set only before that, and never over a value the environment gives.
+if "torch" not in _sys.modules:
+    _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
 

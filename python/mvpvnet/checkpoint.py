@@ -42,7 +42,7 @@ __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
 # what a prediction needs beside the network: a checkpoint's, or an exported network's JSON metadata
 META_KEYS = ("keypoints_3d", "K", "image_size", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
-             "keypoint_cov_scale", "depth_range_m", "hull_points_3d", "calibration")
+             "keypoint_cov_scale", "depth_range_m", "hull_points_3d", "calibration", "two_stage")
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
 TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state", "epoch", "batch_in_epoch",
                  "global_step", "best_score", "best_epoch", "history", "min_mask_pixels")
@@ -173,6 +173,10 @@ _FIELD_RULES = {
     "rng_state": (_is(dict), "a dict of generator states"),
     "config": (_is(dict), "the run's config (a dict)"),
     "calibration": (_is(dict), "a mapping of systems to their calibration (mvpvnet-calibrate)"),
+    "two_stage": (lambda v: isinstance(v, dict) and _finite(0.0, 1.0, lo_open=True)(v.get("coarse_scale"))
+                  and v["coarse_scale"] < 1 and isinstance(v.get("window_px"), (list, tuple)) and len(v["window_px"]) == 2
+                  and all(_int(x) and x >= 16 for x in v["window_px"]),
+                  "{coarse_scale: a number in (0, 1), window_px: [height, width], integers >= 16}"),
 }
 _CONFIG_RULES = {  # the config entries evaluation and split drawing read
     "data": (_is(dict), "a mapping"),
@@ -260,7 +264,8 @@ def predictor_kwargs(ck: dict, mode: str | None = None) -> dict:
     """The ``Predictor`` keyword arguments a checkpoint (or an exported network's metadata) sets: the
     detection prior's N_min (:func:`min_mask_pixels`), the keypoint covariance scale and the depths the
     network was trained at and the model's outline points, where recorded, and system ``mode``'s
-    calibration (``mvpvnet-calibrate``) where there is one.
+    calibration (``mvpvnet-calibrate``) where there is one, and the two-stage inference of a network trained
+    for its coarse pass (``two_stage``: coarse_scale, window_px).
     The one rule of every path from a checkpoint to a Predictor; arguments a caller gives win over it."""
     kwargs = {}
     n_min = min_mask_pixels(ck)
@@ -272,6 +277,9 @@ def predictor_kwargs(ck: dict, mode: str | None = None) -> dict:
         kwargs["depth_range_m"] = (float(ck["depth_range_m"][0]), float(ck["depth_range_m"][1]))
     if ck.get("hull_points_3d") is not None:
         kwargs["hull_points_3d"] = np.asarray(ck["hull_points_3d"], np.float64)
+    if ck.get("two_stage") is not None:
+        kwargs["coarse_scale"] = float(ck["two_stage"]["coarse_scale"])
+        kwargs["window_px"] = tuple(int(v) for v in ck["two_stage"]["window_px"])
     if mode is not None and (ck.get("calibration") or {}).get(mode) is not None:
         kwargs["calibration"] = ck["calibration"][mode]
     return kwargs
@@ -384,7 +392,7 @@ def set_rng_state(st: dict) -> None:
 
 
 def training_checkpoint(*, net, keypoints_3d, K, image_size, depth_range_m, hull_points_3d, baseline: float,
-                        min_mask: int | None,
+                        min_mask: int | None, two_stage: dict | None,
                         image_scale: float,
                         system: str, object_name: str, test_texture: int, symmetric: bool, diameter_m: float,
                         optimizer, scheduler, scaler, epoch: int, batch_in_epoch: int, step: int, config: dict,
@@ -398,6 +406,7 @@ def training_checkpoint(*, net, keypoints_3d, K, image_size, depth_range_m, hull
         "image_size": [int(image_size[0]), int(image_size[1])],  # (W, H) of the images K belongs to
         "depth_range_m": None if depth_range_m is None else [float(depth_range_m[0]), float(depth_range_m[1])],
         "hull_points_3d": None if hull_points_3d is None else np.asarray(hull_points_3d, np.float64),
+        "two_stage": two_stage,
         "baseline": float(baseline),
         "min_mask_pixels": int(min_mask) if min_mask is not None else 0,
         "image_scale": float(image_scale),

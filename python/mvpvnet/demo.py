@@ -93,7 +93,8 @@ def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
     t0 = time.time()
     synthesize(cfg)
     times["synthesis_s"] = time.time() - t0
-    cfg = dict(cfg, system="mono")
+    if cfg["system"] != "mono":
+        raise ConfigError(f"config key 'system': the demo trains the mono network, got {cfg['system']!r}")
     t0 = time.time()
     result = train(cfg, resume=False)[0]
     times["training_s"] = time.time() - t0
@@ -122,6 +123,10 @@ def main(argv=None) -> int:
         return 0
     try:
         cfg = load_config(_demo_config_path(), argv)
+        if cfg["system"] != "mono":  # run_demo trains the mono network: an override it cannot honour is refused
+            raise ConfigError(f"config key 'system': the demo trains the mono network and reports it as Mono-18 and "
+                              f"Parallel-18; got {cfg['system']!r} (train it with mvpvnet-train --config "
+                              f"configs/{ {'parallel': 'parallel18'}.get(cfg['system'], 'stereo18')}.yaml)")
     except (ConfigError, FileNotFoundError) as exc:
         print(f"mvpvnet.demo: {exc}", file=sys.stderr)
         return 2

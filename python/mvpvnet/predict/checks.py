@@ -7,7 +7,7 @@ import torch
 from ..geometry import check_rigid_transform
 from ..nets.pvnet import normalize_rgb
 
-__all__ = ["PRIORS", "check_priors", "check_keypoints_3d", "check_rig", "as_image_batch"]
+__all__ = ["PRIORS", "check_priors", "check_keypoints_3d", "check_rig", "as_image_batch", "check_image_size"]
 
 PRIORS = ("detection", "unimodal")
 
@@ -73,3 +73,26 @@ def as_image_batch(images, name: str):
     except ValueError as e:
         raise ValueError(f"{name}: {e}") from e
     return x, batched
+
+
+PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # (cx + 0.5) / W and (cy + 0.5) / H of an image that fits its K
+
+
+def check_image_size(K: np.ndarray, H: int, W: int, k_source: str = "K", k_image_size=None) -> None:
+    """ValueError when H x W images cannot be the images the (V, 3, 3) intrinsics ``K`` belong to: not the
+    ``k_image_size`` (W, H) they were stored with, or the principal point outside the central part of the
+    image (another resolution, a crop). ``k_source`` names where K came from."""
+    if k_image_size is not None and (W, H) != tuple(k_image_size):
+        raise ValueError(f"left: images of {W}x{H} px, but the intrinsics of {k_source} are those of "
+                         f"{k_image_size[0]}x{k_image_size[1]} images (resize the images to that size, or pass the K "
+                         "of yours; mvpvnet-predict rescales for you)")
+    lo, hi = PRINCIPAL_POINT_RANGE
+    for Kv in K:
+        fu, fv = (Kv[0, 2] + 0.5) / max(W, 1), (Kv[1, 2] + 0.5) / max(H, 1)
+        if not (lo <= fu <= hi and lo <= fv <= hi):
+            implied = (int(round(2 * Kv[0, 2] + 1)), int(round(2 * Kv[1, 2] + 1)))
+            hint = (" (resize the images to the size the network was trained on, or pass the K of yours; "
+                    "mvpvnet-predict rescales for you)" if k_source != "K" else " (pass the K of these images)")
+            raise ValueError(f"left: images of {W}x{H} px do not fit the intrinsics of {k_source} (principal "
+                             f"point ({Kv[0, 2]:.1f}, {Kv[1, 2]:.1f}), images of about "
+                             f"{implied[0]}x{implied[1]} px){hint}")

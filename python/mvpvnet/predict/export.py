@@ -23,10 +23,11 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["FORMATS", "ScriptablePVNet", "ExportedNetwork", "export_network", "export_checkpoint", "load_exported",
-           "is_exported", "onnx_available"]
+__all__ = ["FORMATS", "RUNTIMES", "ScriptablePVNet", "ExportedNetwork", "export_network", "export_checkpoint",
+           "load_exported", "is_exported", "onnx_available", "onnxruntime_network"]
 
 FORMATS = ("torchscript", "onnx")
+RUNTIMES = ("torch", "onnxruntime")  # what runs a Predictor's network
 META_NAME = "mvpvnet.json"
 
 
@@ -68,6 +69,44 @@ class ExportedNetwork(nn.Module):
             return PVNetOutput(torch.from_numpy(seg).to(x.device), torch.from_numpy(vf).to(x.device))
         seg, vf = self.module(x)
         return PVNetOutput(seg, vf)
+
+
+def _onnx_bytes(net, opset: int = 17) -> bytes:
+    """``net`` (a PVNet, on the CPU) as an ONNX graph with a dynamic batch and image size."""
+    import warnings
+    x = torch.zeros(1, 3 * net.views, 64, 96)
+    dyn = {"image": {0: "batch", 2: "height", 3: "width"}, "seg": {0: "batch", 3: "height", 4: "width"},
+           "vector_field": {0: "batch", 4: "height", 5: "width"}}
+    buf = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(ScriptablePVNet(net), (x,), buf, input_names=["image"], output_names=["seg", "vector_field"],
+                          dynamic_axes=dyn, opset_version=opset, dynamo=False)
+    return buf.getvalue()
+
+
+def _session(data: bytes, threads: int | None = None):
+    import onnxruntime as ort
+    options = ort.SessionOptions()
+    if threads is not None:
+        options.intra_op_num_threads = int(threads)
+    # threads that spin between operations take the cores a busy neighbour needs: both then collapse
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+
+
+def onnxruntime_network(net, threads: int | None = None) -> ExportedNetwork:
+    """``net`` (a PVNet; its inference copy is fastest) exported in memory and run by ONNX Runtime on the CPU,
+    as a network a ``Predictor`` runs (``Predictor(runtime="onnxruntime")``). ``threads``: ONNX Runtime's
+    intra-op threads (None: its default, one per core). ValueError when onnxruntime is not installed."""
+    try:
+        import onnxruntime  # noqa: F401
+    except ImportError:
+        raise ValueError("runtime='onnxruntime': needs the optional 'onnxruntime' package "
+                         "(pip install 'mvpvnet[onnx]')") from None
+    views, k = int(net.views), int(net.num_keypoints)
+    data = _onnx_bytes(net.cpu().eval())
+    return ExportedNetwork(None, views, k, getattr(net, "backbone_name", "resnet18"), session=_session(data, threads))
 
 
 def onnx_available() -> bool:
@@ -123,15 +162,7 @@ def export_network(net, path, fmt: str = "torchscript", meta: dict | None = None
     if not onnx_available():
         raise ValueError("fmt='onnx': needs the optional 'onnx' package (pip install 'mvpvnet[onnx]')")
     import onnx
-    x = torch.zeros(1, 3 * net.views, 64, 96)
-    dyn = {"image": {0: "batch", 2: "height", 3: "width"}, "seg": {0: "batch", 3: "height", 4: "width"},
-           "vector_field": {0: "batch", 4: "height", 5: "width"}}
-    import warnings
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(wrapped, (x,), buf, input_names=["image"], output_names=["seg", "vector_field"],
-                          dynamic_axes=dyn, opset_version=opset, dynamo=False)
-    model = onnx.load_model_from_string(buf.getvalue())
+    model = onnx.load_model_from_string(_onnx_bytes(wrapped.net, opset))
     entry = model.metadata_props.add()
     entry.key, entry.value = META_NAME, text
     atomic_write_bytes(path, model.SerializeToString())
@@ -173,7 +204,7 @@ def load_exported(path, device=None) -> tuple[ExportedNetwork, dict]:
         raise ValueError(f"{path}: no such exported network")
     if path.suffix.lower() == ".onnx":
         try:
-            import onnxruntime as ort
+            import onnxruntime  # noqa: F401
         except ImportError:
             raise ValueError(f"{path}: running an ONNX network needs the 'onnxruntime' package") from None
         import onnx
@@ -183,7 +214,7 @@ def load_exported(path, device=None) -> tuple[ExportedNetwork, dict]:
         if META_NAME not in props:
             raise ValueError(f"{path}: an ONNX file without mvpvnet metadata (not written by mvpvnet-export)")
         meta = json.loads(props[META_NAME])
-        session = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+        session = _session(data)
         net = ExportedNetwork(None, meta["views"], meta["num_keypoints"], meta.get("backbone", "exported"),
                               session=session, meta=meta)
     else:

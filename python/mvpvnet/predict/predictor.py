@@ -17,20 +17,21 @@ import torch
 from .. import checkpoint as ckpt
 from ..devices import check_device
 from ..geometry import stereo_right_transform
-from ..nets.pvnet import PVNet
+from ..nets.pvnet import PVNet, PVNetOutput
 from ..voting.options import OPTIONS as VOTING_OPTIONS, check_options, integer
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
-from .checks import as_image_batch, check_keypoints_3d, check_priors, check_rig
+from .checks import as_image_batch, check_image_size, check_keypoints_3d, check_priors, check_rig
 from .confidence import FrameCalibration, apply_calibration, frame_features
 from .frame_pose import FrameSetup, PosePrediction, solve_frame
+from .export import RUNTIMES, onnxruntime_network
+from .windows import check_two_stage, crop_windows, object_windows
 from .validity import CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule
 from ..voting.ransac import ransac_voting
 
 __all__ = ["Predictor", "MODES"]
 
 MODES = SYSTEMS  # Predictor(mode=...) takes the systems of mvpvnet.systems (the config's `system`)
-PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # (cx + 0.5) / W and (cy + 0.5) / H of an image that fits its K
 
 class Predictor:
     """Pose from RGB (pairs) with a trained PVNet (see module docstring).
@@ -82,6 +83,15 @@ class Predictor:
             ``from_checkpoint``): it sets ``PosePrediction.confidence``, scales ``pose_cov`` to the errors it
             measured and calls poses less plausible than its ``min_plausibility`` invalid. None: no confidence, ``pose_cov`` as
             the solver gives it.
+        coarse_scale: two-stage inference (:mod:`mvpvnet.predict.windows`): the network first runs over the whole
+            image at this scale to find the object, then at full scale on a window around it in each view (each
+            network input); an input whose coarse pass finds nothing is run whole. For a network trained at this
+            scale too (``augment.coarse_p``; stored in training checkpoints as ``two_stage``, read by
+            ``from_checkpoint``). None: one stage, the whole image at full scale.
+        window_px: (height, width), the smallest full-scale window of the two-stage inference: the network's
+            training crops (``augment.crop_px``); a window is also at least twice the object's coarse box.
+        runtime: what runs the network: "torch", or "onnxruntime" (the optional ``onnxruntime`` package, CPU only:
+            the inference copy exported in memory, on as many threads as PyTorch has now, waiting without spinning).
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
             folded into the convolutions, channels-last), made here: later changes to ``net``'s weights
             need a new Predictor. False runs ``net`` as given.
@@ -126,6 +136,9 @@ class Predictor:
         depth_range_m=None,
         hull_points_3d=None,
         calibration=None,
+        coarse_scale=None,
+        window_px=(96, 128),
+        runtime: str = "torch",
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -177,6 +190,7 @@ class Predictor:
                                  f"{hull_points_3d.shape}")
         self.hull_points_3d = hull_points_3d
         self.calibration = None if calibration is None else FrameCalibration.from_dict(calibration, "calibration")
+        self.coarse_scale, self.window_px = check_two_stage(coarse_scale, window_px)
         self.device = check_device(device) if device is not None else next(net.parameters()).device
         self.net = net.to(self.device).eval()
         self.optimized = bool(optimize) and isinstance(net, PVNet)
@@ -185,6 +199,14 @@ class Predictor:
             self._forward_net = inference_copy(self.net)
         else:
             self._forward_net = self.net
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime: expected one of {RUNTIMES}, got {runtime!r}")
+        if runtime == "onnxruntime":
+            if self.device.type != "cpu" or not isinstance(net, PVNet):
+                raise ValueError(f"runtime: 'onnxruntime' runs a PVNet on the CPU, got a {type(net).__name__} on "
+                                 f"{self.device}")
+            self._forward_net = onnxruntime_network(self._forward_net, threads=torch.get_num_threads())
+        self.runtime = runtime
         self.mode = mode
         self.keypoints_3d = kp3
         self.K = Ks
@@ -265,27 +287,6 @@ class Predictor:
         return pred
 
     # -- input handling -------------------------------------------------------------------------
-    def _check_image_size(self, H: int, W: int) -> None:
-        """ValueError when an H x W image cannot be the image K belongs to (its principal point
-        outside the central part of the image: another resolution, a crop)."""
-        size = getattr(self, "_k_image_size", None)
-        if size is not None and (W, H) != size:
-            raise ValueError(f"left: images of {W}x{H} px, but the intrinsics of {self._k_source} are those of "
-                             f"{size[0]}x{size[1]} images (resize the images to that size, or pass the K of yours; "
-                             "mvpvnet-predict rescales for you)")
-        lo, hi = PRINCIPAL_POINT_RANGE
-        for v in range(self.views):
-            fu = (self.K[v, 0, 2] + 0.5) / max(W, 1)
-            fv = (self.K[v, 1, 2] + 0.5) / max(H, 1)
-            if not (lo <= fu <= hi and lo <= fv <= hi):
-                implied = (int(round(2 * self.K[v, 0, 2] + 1)), int(round(2 * self.K[v, 1, 2] + 1)))
-                source = getattr(self, "_k_source", "K")
-                hint = (" (resize the images to the size the network was trained on, or pass the K of yours; "
-                        "mvpvnet-predict rescales for you)" if source != "K" else " (pass the K of these images)")
-                raise ValueError(f"left: images of {W}x{H} px do not fit the intrinsics of {source} (principal "
-                                 f"point ({self.K[v, 0, 2]:.1f}, {self.K[v, 1, 2]:.1f}), images of about "
-                                 f"{implied[0]}x{implied[1]} px){hint}")
-
     def _sync(self):
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -325,7 +326,7 @@ class Predictor:
             batched = b_v
         B, _, H, W = xs[0].shape
         V = self.views
-        self._check_image_size(H, W)
+        check_image_size(self.K, H, W, getattr(self, "_k_source", "K"), getattr(self, "_k_image_size", None))
         if B == 0:
             return []
 
@@ -335,47 +336,25 @@ class Predictor:
             xs = [x_v.to(self.device) for x_v in xs]
             # "parallel": every camera's images in one batch (V*B, 3, H, W); "stereo": stacked channels
             x = torch.cat(xs, 1 if self.mode == "stereo" else 0)
-            if self.optimized:
-                x = x.contiguous(memory_format=torch.channels_last)
-            if self.autocast_dtype is not None:
-                with torch.autocast(self.device.type, dtype=self.autocast_dtype):
-                    out = self._forward_net(x)
-            else:
-                out = self._forward_net(x)
-            seg, vf = out.seg.float(), out.vector_field.float()
-            if self.mode == "parallel":  # (V*B, 1, ...) -> (B, V, ...)
-                seg = seg.reshape(V, B, *seg.shape[2:]).transpose(0, 1)
-                vf = vf.reshape(V, B, *vf.shape[2:]).transpose(0, 1)
-            seg = seg.reshape(B * V, 2, H, W)
-            vf = vf.reshape(B * V, -1, 2, H, W)
-            self._sync()
-            t1 = time.perf_counter()
-
-            if "detection" in self.priors:
-                mask = enforce_detection(seg, self.min_mask_pixels, self.detection_step)
-            else:
-                mask = seg[:, 1] > seg[:, 0]
-            if "unimodal" in self.priors:
-                mask = unimodal_mask(mask, vf, **self.unimodal_kwargs)
-            self._sync()
-            t2 = time.perf_counter()
-
-            vote = ransac_voting(mask, vf, **self.voting_kwargs)
-            self._sync()
-            t3 = time.perf_counter()
-
-        Kp = vf.shape[1]
-        means = vote.mean.cpu().double().numpy().reshape(B, V, Kp, 2)
-        covs = (vote.cov.cpu().double().numpy().reshape(B, V, Kp, 2, 2) + self.cov_floor_px2 * np.eye(2)) \
-            * self.keypoint_cov_scale
-        kvalid = vote.valid.cpu().numpy().reshape(B, V, Kp)
-        ratios = vote.inlier_ratio.cpu().double().numpy().reshape(B, V, Kp)
-        masks = mask.cpu().numpy().reshape(B, V, H, W)
-        # how sure the segmentation is of the pixels the mask kept: a false detection is a weaker one
-        fg = torch.softmax(seg, 1)[:, 1]
-        kept = mask.to(fg.dtype)
-        mask_scores = ((fg * kept).sum((1, 2)) / kept.sum((1, 2)).clamp_min(1)).cpu().double().numpy().reshape(B, V)
-        shared = {"network": (t1 - t0) * 1e3 / B, "priors": (t2 - t1) * 1e3 / B, "voting": (t3 - t2) * 1e3 / B}
+            groups, ms = self._network_groups(x)
+            stages = {"network": ms, "priors": 0.0, "voting": 0.0}
+            Kp = self.net.num_keypoints
+            means, covs = np.zeros((B, V, Kp, 2)), np.zeros((B, V, Kp, 2, 2))
+            kvalid, ratios = np.zeros((B, V, Kp), bool), np.zeros((B, V, Kp))
+            masks, mask_scores = np.zeros((B, V, H, W), bool), np.zeros((B, V))
+            for items, wins, out in groups:
+                votes = self._votes(out, stages)
+                for n, i in enumerate(items):
+                    win = wins[n] if wins is not None else None
+                    x0, y0 = (win.x0, win.y0) if win is not None else (0, 0)
+                    for j in range(out.seg.shape[1]):  # the views of one network input
+                        b, v = (i % B, i // B) if self.mode == "parallel" else (i, j)
+                        mean, cov, ok, ratio, mask, score = (a[n, j] for a in votes)
+                        means[b, v] = mean + (x0, y0)  # the window's offset: its K's principal point
+                        covs[b, v], kvalid[b, v], ratios[b, v], mask_scores[b, v] = cov, ok, ratio, score
+                        masks[b, v, y0:y0 + mask.shape[0], x0:x0 + mask.shape[1]] = mask
+        covs = (covs + self.cov_floor_px2 * np.eye(2)) * self.keypoint_cov_scale
+        shared = {k: t / B for k, t in stages.items()}
         prep_ms = (t0 - t_start) * 1e3 / B
         results = []
         for b in range(B):
@@ -386,6 +365,71 @@ class Predictor:
             pred.timings_ms["total"] = prep_ms + sum(shared.values()) + pnp_ms
             results.append(pred)
         return results if batched else results[0]
+
+    def _forward(self, x: torch.Tensor):
+        """The network on (n, C, h, w) inputs: (seg (n, views, 2, h, w), field (n, views, K, 2, h, w)), float."""
+        if self.optimized:
+            x = x.contiguous(memory_format=torch.channels_last)
+        if self.autocast_dtype is not None:
+            with torch.autocast(self.device.type, dtype=self.autocast_dtype):
+                out = self._forward_net(x)
+        else:
+            out = self._forward_net(x)
+        return PVNetOutput(out.seg.float(), out.vector_field.float())
+
+    def _network_groups(self, x: torch.Tensor):
+        """The network's outputs for the inputs ``x`` (N, C, H, W), in groups of one size: a list of
+        (input indices, their windows or None for whole images, PVNetOutput), and the milliseconds taken.
+        One stage: every input whole. Two stages: the coarse pass, then each input's window where the
+        coarse pass found the object, the whole image where it did not."""
+        t0 = time.perf_counter()
+        N, _, H, W = x.shape
+        if self.coarse_scale is None:
+            groups = [(list(range(N)), None, self._forward(x))]
+        else:
+            coarse = torch.nn.functional.interpolate(x, scale_factor=self.coarse_scale, mode="bilinear",
+                                                     antialias=True, align_corners=False)
+            seg = self._forward(coarse).seg
+            prob = torch.softmax(seg, 2)[:, :, 1].amax(1).cpu().numpy()  # a stereo input: either view
+            wins = object_windows(prob, self.coarse_scale, (H, W), self.window_px)
+            found = [i for i in range(N) if wins[i] is not None]
+            whole = [i for i in range(N) if wins[i] is None]
+            groups = []
+            if found:
+                found_wins = [wins[i] for i in found]
+                groups.append((found, found_wins, self._forward(crop_windows(x[found], found_wins))))
+            if whole:
+                groups.append((whole, None, self._forward(x[whole])))
+        self._sync()
+        return groups, (time.perf_counter() - t0) * 1e3
+
+    def _votes(self, out, stages: dict):
+        """Priors and voting of one group of network outputs (n inputs, nv views each, h x w): per input and
+        view, as numpy arrays (n, nv, ...): keypoint means (px of the group's images), covariances, validity,
+        inlier ratios, masks and the masks' mean object probability. Adds the stages' milliseconds."""
+        n, nv, _, h, w = out.seg.shape
+        seg, vf = out.seg.reshape(n * nv, 2, h, w), out.vector_field.reshape(n * nv, -1, 2, h, w)
+        t1 = time.perf_counter()
+        if "detection" in self.priors:
+            mask = enforce_detection(seg, self.min_mask_pixels, self.detection_step)
+        else:
+            mask = seg[:, 1] > seg[:, 0]
+        if "unimodal" in self.priors:
+            mask = unimodal_mask(mask, vf, **self.unimodal_kwargs)
+        self._sync()
+        t2 = time.perf_counter()
+        vote = ransac_voting(mask, vf, **self.voting_kwargs)
+        self._sync()
+        t3 = time.perf_counter()
+        stages["priors"] += (t2 - t1) * 1e3
+        stages["voting"] += (t3 - t2) * 1e3
+        # how sure the segmentation is of the pixels the mask kept: a false detection is a weaker one
+        fg = torch.softmax(seg, 1)[:, 1]
+        kept = mask.to(fg.dtype)
+        score = (fg * kept).sum((1, 2)) / kept.sum((1, 2)).clamp_min(1)
+        shape = lambda a: a.cpu().numpy().reshape(n, nv, *a.shape[1:])  # noqa: E731
+        return (shape(vote.mean.double()), shape(vote.cov.double()), shape(vote.valid), shape(vote.inlier_ratio.double()),
+                shape(mask), shape(score.double()))
 
     def _solve(self, mean, cov, kvalid, masks, ratios=None, mask_scores=None) -> PosePrediction:
         setup = FrameSetup(self.keypoints_3d, self.K, self.T_cam_ref, self.pnp_kwargs, self.validity_rule,

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..io.images import imread
 
-__all__ = ["AugmentParams", "AugmentedViews", "sample_params", "apply_augmentation", "similarity_matrix",
+__all__ = ["AugmentParams", "AugmentedViews", "sample_params", "draw_coarse", "apply_augmentation", "similarity_matrix",
            "warp_views", "color_jitter", "gaussian_blur", "replace_background", "procedural_background",
            "BackgroundBank", "Augmenter", "object_crop", "random_window"]
 
@@ -216,12 +216,13 @@ def _skimage_photos() -> list[np.ndarray]:
 
 
 def sample_params(rng: np.random.Generator, cfg: dict, *, allow_rotation: bool, num_backgrounds: int,
-                  max_background_shift_px: float = 0.0) -> AugmentParams:
-    """Draw one AugmentParams from the ``augment`` config section (see mvpvnet.config.SCHEMA)."""
+                  max_background_shift_px: float = 0.0, coarse: bool = False) -> AugmentParams:
+    """Draw one AugmentParams from the ``augment`` config section (see mvpvnet.config.SCHEMA); ``coarse``: a
+    sample of the coarse pass, its scale times ``coarse_scale`` (:func:`draw_coarse`)."""
     if not cfg.get("enabled", True):
         return AugmentParams(1.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, -1, 0.0)
     lo, hi = cfg["scale_range"]
-    scale = float(rng.uniform(lo, hi))
+    scale = float(rng.uniform(lo, hi)) * (cfg["coarse_scale"] if coarse else 1.0)
     angle = float(rng.uniform(-cfg["rotation_deg"], cfg["rotation_deg"])) if allow_rotation else 0.0
     jit = lambda a: float(rng.uniform(1 - a, 1 + a))  # noqa: E731
     brightness, contrast, saturation = jit(cfg["brightness"]), jit(cfg["contrast"]), jit(cfg["saturation"])
@@ -231,6 +232,13 @@ def sample_params(rng: np.random.Generator, cfg: dict, *, allow_rotation: bool, 
     bg = int(rng.integers(0, num_backgrounds)) if use_bg else -1
     shift = float(rng.uniform(0.0, max_background_shift_px)) if use_bg else 0.0
     return AugmentParams(scale, angle, brightness, contrast, saturation, hue, blur, bg, shift)
+
+
+def draw_coarse(rng: np.random.Generator, cfg: dict) -> bool:
+    """Whether a sample is one of the coarse pass's (``augment.coarse_p``); no draw when that is 0, so the random
+    stream of a config without coarse samples is what it always was."""
+    p = cfg.get("coarse_p", 0.0) if cfg.get("enabled", True) else 0.0
+    return p > 0 and bool(rng.random() < p)
 
 
 def apply_augmentation(images: np.ndarray, masks: np.ndarray, keypoints_px: np.ndarray, params: AugmentParams,
@@ -334,17 +342,20 @@ class Augmenter:
                  max_background_shift_px: float = 0.0) -> AugmentedViews:
         n_bg = 0 if self.backgrounds is None else len(self.backgrounds)
         crop = self.cfg.get("crop_px")
+        coarse = draw_coarse(rng, self.cfg)
         if crop is not None:
             # cut a window 1.6x the crop first, so the rest of the work is on few pixels: around the object,
-            # or (with p = negative_crop_p) anywhere, which teaches the network what is not the object
-            pre = (int(math.ceil(1.6 * crop[0])), int(math.ceil(1.6 * crop[1])))
+            # or (with p = negative_crop_p) anywhere, which teaches the network what is not the object; a coarse
+            # sample's window is larger by 1 / coarse_scale, so that once shrunk it still fills the crop
+            grow = 1.6 / (self.cfg["coarse_scale"] if coarse else 1.0)
+            pre = (int(math.ceil(grow * crop[0])), int(math.ceil(grow * crop[1])))
             if rng.random() < self.negative_crop_p:
                 images, masks, keypoints_px = random_window(images, masks, keypoints_px, pre, rng)
             else:
                 images, masks, keypoints_px = object_crop(images, masks, keypoints_px, pre, rng, (0.5, 0.5))
             center_px = ((pre[1] - 1) / 2.0, (pre[0] - 1) / 2.0)
         params = sample_params(rng, self.cfg, allow_rotation=self.allow_rotation, num_backgrounds=n_bg,
-                               max_background_shift_px=max_background_shift_px)
+                               max_background_shift_px=max_background_shift_px, coarse=coarse)
         out = apply_augmentation(images, masks, keypoints_px, params, center_px=center_px,
                                  backgrounds=self.backgrounds, rng=rng)
         if crop is not None:

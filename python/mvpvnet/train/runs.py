@@ -57,6 +57,15 @@ def check_out_dir(out_dir) -> None:
         raise ConfigError(f"config key 'train.out_dir': cannot write in {out} ({exc.strerror or exc})") from None
 
 
+def two_stage_settings(augment_cfg: dict) -> dict | None:
+    """The checkpoint's ``two_stage`` (coarse_scale, window_px) of a network trained for the coarse pass of
+    two-stage inference (``augment.coarse_p`` > 0; the windows are at least its training crops), else None."""
+    if not augment_cfg.get("enabled", True) or not (augment_cfg.get("coarse_p") or 0) > 0:
+        return None
+    return {"coarse_scale": float(augment_cfg["coarse_scale"]),
+            "window_px": [int(v) for v in augment_cfg.get("crop_px") or (96, 128)]}
+
+
 def training_depth_range(dataset, indices, augment_cfg: dict) -> tuple[float, float] | None:
     """(near, far) m: the depths of the object over the training frames ``indices``, widened by the scale
     augmentation (an object scaled by s looks as it does at depth z / s) -- the depths the network has seen
@@ -69,4 +78,6 @@ def training_depth_range(dataset, indices, augment_cfg: dict) -> tuple[float, fl
     if not len(z):
         return None
     s_lo, s_hi = augment_cfg.get("scale_range", (1.0, 1.0)) if augment_cfg.get("enabled") else (1.0, 1.0)
+    if augment_cfg.get("enabled") and augment_cfg.get("coarse_p", 0.0) > 0:
+        s_lo *= augment_cfg.get("coarse_scale", 1.0)
     return float(z.min() / max(s_hi, 1.0)), float(z.max() / min(s_lo, 1.0))

@@ -35,7 +35,7 @@ from ..keypoints import hull_points
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger
-from .runs import check_out_dir, remove_stale_temp_files, run_dir_for, training_depth_range
+from .runs import check_out_dir, remove_stale_temp_files, run_dir_for, training_depth_range, two_stage_settings
 
 __all__ = ["TrainResult", "Trainer", "train", "check_device_config", "MIN_IMAGE_PX"]
 
@@ -354,7 +354,7 @@ class Trainer:
         return ckpt.training_checkpoint(
             net=run.net, keypoints_3d=self.dataset.keypoints_3d, K=run.K0, image_size=run.image_size,
             depth_range_m=self.depth_range_m, hull_points_3d=self.hull_points_3d,
-            baseline=run.baseline0, min_mask=min_mask,
+            baseline=run.baseline0, min_mask=min_mask, two_stage=two_stage_settings(cfg["augment"]),
             image_scale=cfg["data"]["image_scale"], system=cfg["system"], object_name=cfg["data"]["object"],
             test_texture=self.test_texture, symmetric=getattr(self.dataset, "symmetric", False),
             diameter_m=getattr(self.dataset, "diameter_m", float("nan")), optimizer=run.opt, scheduler=run.sched,

@@ -1,0 +1,120 @@
+"""Two-stage inference (coarse pass, then full-scale windows): the same pose as one stage, on windows that hold
+the object, with the whole image when the coarse pass finds nothing."""
+import numpy as np
+import pytest
+import torch
+
+from mvpvnet import checkpoint as ckpt
+from mvpvnet.geometry import project
+from mvpvnet.nets.losses import vector_field_target
+from mvpvnet.nets.pvnet import IMAGENET_MEAN, IMAGENET_STD, PVNetOutput
+from mvpvnet.predict.predictor import Predictor
+from mvpvnet.predict.windows import ALIGN_PX, CONTEXT, check_two_stage, object_box, object_windows
+
+H, W = 176, 240
+K = np.array([[300.0, 0.0, 119.5], [0.0, 300.0, 87.5], [0.0, 0.0, 1.0]])
+BASELINE = 0.08
+KP3 = np.vstack([np.random.default_rng(3).uniform(-0.03, 0.03, (8, 3)), np.zeros((1, 3))])
+R_GT = np.eye(3)
+T_GT = np.array([0.05, -0.03, 0.6])
+
+
+def _ideal(t_view):
+    kp = project(KP3, K, R_GT, t_view)
+    vv, uu = np.mgrid[0:H, 0:W]
+    m = torch.from_numpy((uu - kp[-1, 0]) ** 2 + (vv - kp[-1, 1]) ** 2 < 16.0 ** 2)
+    field = vector_field_target(m[None, None], torch.from_numpy(kp).float()[None, None])[0, 0]
+    seg = torch.where(m, torch.tensor(8.0), torch.tensor(-8.0))
+    return torch.stack([-seg, seg]), field
+
+
+OUTS = [_ideal(T_GT), _ideal(T_GT + np.array([-BASELINE, 0.0, 0.0]))]
+
+
+def _image(view):
+    """Each pixel says where it is: red = column, green = row, blue = which view."""
+    vv, uu = np.mgrid[0:H, 0:W]
+    return np.stack([uu, vv, np.full_like(uu, 255 * view)], -1).astype(np.uint8)
+
+
+class WhereNet(torch.nn.Module):
+    """Stands in for a trained, translation-equivariant PVNet: reads from each input pixel where in the whole
+    image it is (and which view) and returns the ideal outputs there, so a window or a coarse image gets what a
+    perfect network would give it. ``blind_coarse``: nothing found on a downscaled input."""
+
+    def __init__(self, blind_coarse=False):
+        super().__init__()
+        self.views, self.num_keypoints, self.backbone_name = 1, len(KP3), "where"
+        self.dummy = torch.nn.Parameter(torch.zeros(1))
+        self.blind_coarse, self.sizes = blind_coarse, []
+
+    def forward(self, x):
+        rgb = (x * torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) + torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) * 255
+        self.sizes.append(tuple(x.shape[2:]))
+        segs, fields = [], []
+        for img in rgb:
+            u = img[0].round().long().clamp(0, W - 1)
+            v = img[1].round().long().clamp(0, H - 1)
+            seg, field = OUTS[int(img[2].mean() > 127)]
+            s, f = seg[:, v, u], field[:, :, v, u]
+            if self.blind_coarse and x.shape[3] > 1 and float((img[0, :, 1] - img[0, :, 0]).abs().mean()) > 1.5:
+                s = torch.stack([s[0].abs(), -s[0].abs()])
+            segs.append(s)
+            fields.append(f)
+        return PVNetOutput(torch.stack(segs)[:, None], torch.stack(fields)[:, None])
+
+
+@pytest.mark.parametrize("mode", ["mono", "parallel"])
+def test_two_stage_gives_the_one_stage_pose_from_windows(mode):
+    args = (_image(0),) if mode == "mono" else (_image(0), _image(1))
+    one = Predictor(WhereNet(), KP3, K, BASELINE, mode=mode).predict(*args)
+    net = WhereNet()
+    two = Predictor(net, KP3, K, BASELINE, mode=mode, coarse_scale=0.5, window_px=(48, 64)).predict(*args)
+    assert one.valid and two.valid, (one.error, two.error)
+    assert np.linalg.norm(two.t - T_GT) < 1e-3 and np.linalg.norm(two.t - one.t) < 1e-3
+    np.testing.assert_allclose(two.keypoints_px, one.keypoints_px, atol=0.05)
+    # the masks are pasted into the whole image where the window was
+    assert two.masks.shape == one.masks.shape and (two.masks == one.masks).mean() > 0.999
+    coarse, window = net.sizes
+    assert coarse == (H // 2, W // 2)
+    assert window[0] < H and window[1] < W and window[0] % ALIGN_PX == 0 and window[1] % ALIGN_PX == 0
+    assert window[0] >= 48 and window[1] >= 64 and window[0] >= CONTEXT * 32 and window[1] >= CONTEXT * 32
+
+
+def test_nothing_found_coarse_runs_the_whole_image():
+    net = WhereNet(blind_coarse=True)
+    p = Predictor(net, KP3, K, BASELINE, mode="parallel", coarse_scale=0.5).predict(_image(0), _image(1))
+    assert p.valid and np.linalg.norm(p.t - T_GT) < 1e-3, p.error
+    assert net.sizes == [(H // 2, W // 2), (H, W)]
+
+
+def test_object_windows_hold_the_box_inside_the_image():
+    prob = np.zeros((3, 60, 80))
+    prob[0, 10:20, 30:42] = 0.9        # a box of 10 x 12 coarse px
+    prob[0, 50:52, 2:4] = 0.6          # a stray false positive, less probability mass
+    prob[1, 0:6, 74:80] = 0.9          # at the image corner
+    windows = object_windows(prob, 0.5, (120, 160), (48, 64))
+    assert windows[2] is None          # nothing found: the whole image
+    assert object_box(prob[0]) == (30.0, 10.0, 42.0, 20.0)
+    for win, (x0, y0, x1, y1) in zip(windows[:2], [(60, 20, 84, 40), (148, 0, 160, 12)]):
+        assert win.h == windows[0].h and win.w == windows[0].w  # one size: one batch
+        assert win.h >= max(48, CONTEXT * 20) and win.w >= max(64, CONTEXT * 24)
+        assert 0 <= win.x0 <= x0 and x1 <= win.x0 + win.w <= 160
+        assert 0 <= win.y0 <= y0 and y1 <= win.y0 + win.h <= 120
+
+
+@pytest.mark.parametrize("coarse_scale,window_px,name", [(1.0, (96, 128), "coarse_scale"), ("half", (96, 128), "coarse_scale"),
+                                                           (0.5, (8, 128), "window_px"), (0.5, (96.5, 128), "window_px"),
+                                                           (0.5, 96, "window_px")])
+def test_bad_two_stage_arguments_are_refused_by_name(coarse_scale, window_px, name):
+    with pytest.raises(ValueError, match=name):
+        check_two_stage(coarse_scale, window_px)
+
+
+def test_a_network_trained_for_the_coarse_pass_runs_in_two_stages_from_its_checkpoint():
+    ck = {"two_stage": {"coarse_scale": 0.5, "window_px": [96, 128]}}
+    kwargs = ckpt.predictor_kwargs(ck, "mono")
+    assert kwargs["coarse_scale"] == 0.5 and kwargs["window_px"] == (96, 128)
+    ckpt.check_fields(ck)
+    with pytest.raises(ValueError, match="two_stage"):
+        ckpt.check_fields({"two_stage": {"coarse_scale": 2.0, "window_px": [96, 128]}})
