@@ -4,6 +4,8 @@
     python benchmarks/bench_inference.py --quick         # fewer repeats, the /cpu networks and Parallel-18 only
     python benchmarks/bench_inference.py --no-neighbour  # the idle rows only
     python benchmarks/bench_inference.py --device cuda   # on a GPU (idle rows; benchmarks/gpu_check.sh runs it)
+    python benchmarks/bench_inference.py --checkpoint runs/demo/calibrated.pt --pair L.png R.png
+                                                         # + a trained checkpoint on a real pair, public defaults
 
 The networks are untrained (speed does not depend on the weights): each runs on the image it is given, for
 its cost, and then hands on the ideal outputs of a synthetic object (a disc of ~0.4 % of the image, as
@@ -182,7 +184,38 @@ def _print_rows(rows, unit_of):
         sys.stdout.flush()
 
 
-def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: str = "cpu"):
+def _checkpoint_rows(checkpoint, pair, repeats):
+    """Frames (pairs) per second of ``Predictor.from_checkpoint(checkpoint)`` -- the public defaults -- on a real
+    image pair, as Mono and Parallel, and the same with one stage (``coarse_scale=None``)."""
+    import cv2
+    images = []
+    for path in pair:
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise SystemExit(f"--pair: cannot read {path}")
+        images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    rows = []
+    for mode in ("mono", "parallel"):
+        args = images[:1] if mode == "mono" else images
+        for vname, kwargs in (("defaults", {}), ("one stage", {"coarse_scale": None})):
+            pred = Predictor.from_checkpoint(checkpoint, mode=mode, **kwargs)
+            ts = _times(lambda: pred.predict(*args), repeats)
+            p = pred.predict(*args)
+            stages = {k: round(v, 1) for k, v in p.timings_ms.items() if k != "total"}
+            rows.append((mode, vname, pred.coarse_scale, statistics.median(ts), p.valid, stages))
+    return rows
+
+
+def _print_checkpoint_rows(rows, idle=None):
+    for i, (mode, vname, coarse, ms, valid, stages) in enumerate(rows):
+        unit = "frames/s" if mode == "mono" else "pairs/s"
+        share = "" if idle is None else f" | {idle[i][3] / ms:.2f}"
+        print(f"| {mode} | {vname} ({'two stages' if coarse else 'one stage'}) | {ms:.1f} | {1e3 / ms:.1f} {unit} | "
+              f"{valid} | {stages}{share} |")
+
+
+def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: str = "cpu", checkpoint=None,
+        pair=None):
     torch.set_num_threads(threads)
     try:
         import onnxruntime  # noqa: F401
@@ -207,6 +240,13 @@ def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: s
     header = ("| system | size | variant | network ms | priors ms | voting ms | PnP ms | total ms | rate | goal |\n"
               "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     unit_of = lambda label: "frames/s" if label.startswith("Mono") else "pairs/s"  # noqa: E731
+    if checkpoint is not None:
+        print(f"## {checkpoint} on {pair[0]} (+ {pair[1]}), Predictor.from_checkpoint defaults, idle\n")
+        print("| system | variant | ms per frame / pair | rate | valid | stages ms |")
+        print("| --- | --- | ---: | ---: | --- | --- |")
+        ck_idle = _checkpoint_rows(checkpoint, pair, repeats)
+        _print_checkpoint_rows(ck_idle)
+        print()
     print("## Idle\n\n" + header)
     idle = {}
     for H, W in ((180, 320), (360, 640), (720, 1280)):
@@ -225,6 +265,11 @@ def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: s
             time.sleep(2.0)
             print(f"## Beside a busy neighbour (a process of small PyTorch operations on 2 threads, spinning waits)\n")
             print(machine_line(threads) + "\n")
+            if checkpoint is not None:
+                print("| system | variant | ms per frame / pair | rate | valid | stages ms | share of the idle rate |")
+                print("| --- | --- | ---: | ---: | --- | --- | ---: |")
+                _print_checkpoint_rows(_checkpoint_rows(checkpoint, pair, repeats), ck_idle)
+                print()
             print("| system | size | variant | idle ms | loaded ms | loaded rate | share of the idle rate |")
             print("| --- | --- | --- | ---: | ---: | ---: | ---: |")
             for H, W in ((180, 320), (360, 640), (720, 1280)):
@@ -270,6 +315,14 @@ def _times(fn, repeats, warmup=2):
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    dev = args[args.index("--device") + 1] if "--device" in args else "cpu"
-    run(threads=2, quick="--quick" in args, neighbour="--no-neighbour" not in args, device=dev)
+    import argparse
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats; the /cpu networks and Parallel-18 only")
+    ap.add_argument("--no-neighbour", action="store_true", help="the idle rows only")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--checkpoint", default=None, help="a trained checkpoint, timed on --pair through its defaults")
+    ap.add_argument("--pair", nargs=2, default=None, metavar=("LEFT", "RIGHT"), help="a real image pair of its size")
+    a = ap.parse_args()
+    if (a.checkpoint is None) != (a.pair is None):
+        ap.error("--checkpoint and --pair go together")
+    run(threads=2, quick=a.quick, neighbour=not a.no_neighbour, device=a.device, checkpoint=a.checkpoint, pair=a.pair)

@@ -42,11 +42,11 @@ class WhereNet(torch.nn.Module):
     image it is (and which view) and returns the ideal outputs there, so a window or a coarse image gets what a
     perfect network would give it. ``blind_coarse``: nothing found on a downscaled input."""
 
-    def __init__(self, blind_coarse=False):
+    def __init__(self, blind_coarse=False, decoy_coarse=False):
         super().__init__()
         self.views, self.num_keypoints, self.backbone_name = 1, len(KP3), "where"
         self.dummy = torch.nn.Parameter(torch.zeros(1))
-        self.blind_coarse, self.sizes = blind_coarse, []
+        self.blind_coarse, self.decoy_coarse, self.sizes = blind_coarse, decoy_coarse, []
 
     def forward(self, x):
         rgb = (x * torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) + torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) * 255
@@ -57,8 +57,11 @@ class WhereNet(torch.nn.Module):
             v = img[1].round().long().clamp(0, H - 1)
             seg, field = OUTS[int(img[2].mean() > 127)]
             s, f = seg[:, v, u], field[:, :, v, u]
-            if self.blind_coarse and x.shape[3] > 1 and float((img[0, :, 1] - img[0, :, 0]).abs().mean()) > 1.5:
+            coarse = x.shape[3] > 1 and float((img[0, :, 1] - img[0, :, 0]).abs().mean()) > 1.5
+            if coarse and (self.blind_coarse or self.decoy_coarse):
                 s = torch.stack([s[0].abs(), -s[0].abs()])
+                if self.decoy_coarse:  # a false positive in a corner, nothing where the object is
+                    s[:, -10:, :15] = torch.tensor([-8.0, 8.0]).view(2, 1, 1)
             segs.append(s)
             fields.append(f)
         return PVNetOutput(torch.stack(segs)[:, None], torch.stack(fields)[:, None])
@@ -86,6 +89,16 @@ def test_nothing_found_coarse_runs_the_whole_image():
     p = Predictor(net, KP3, K, BASELINE, mode="parallel", coarse_scale=0.5).predict(_image(0), _image(1))
     assert p.valid and np.linalg.norm(p.t - T_GT) < 1e-3, p.error
     assert net.sizes == [(H // 2, W // 2), (H, W)]
+
+
+def test_windows_that_give_no_valid_pose_are_retried_on_the_whole_image():
+    net = WhereNet(decoy_coarse=True)
+    pred = Predictor(net, KP3, K, BASELINE, mode="parallel", coarse_scale=0.5, window_px=(48, 64))
+    p = pred.predict(_image(0), _image(1))
+    assert p.valid and np.linalg.norm(p.t - T_GT) < 1e-3, p.error
+    coarse, window, whole = net.sizes
+    assert coarse == (H // 2, W // 2) and window[0] < H and whole == (H, W)
+    assert p.timings_ms["network"] > 0 and set(p.timings_ms) == {"network", "priors", "voting", "pnp", "total"}
 
 
 def test_object_windows_hold_the_box_inside_the_image():

@@ -85,8 +85,9 @@ class Predictor:
             the solver gives it.
         coarse_scale: two-stage inference (:mod:`mvpvnet.predict.windows`): the network first runs over the whole
             image at this scale to find the object, then at full scale on a window around it in each view (each
-            network input); an input whose coarse pass finds nothing is run whole. For a network trained at this
-            scale too (``augment.coarse_p``; stored in training checkpoints as ``two_stage``, read by
+            network input); an input whose coarse pass finds nothing is run whole, and a frame its windows give no
+            valid pose is predicted again on whole images (the coarse pass may have found something else). For a
+            network trained at this scale too (``augment.coarse_p``; stored in training checkpoints as ``two_stage``, read by
             ``from_checkpoint``). None: one stage, the whole image at full scale.
         window_px: (height, width), the smallest full-scale window of the two-stage inference: the network's
             training crops (``augment.crop_px``); a window is also at least twice the object's coarse box.
@@ -325,19 +326,32 @@ class Predictor:
             xs.append(x_v)
             batched = b_v
         B, _, H, W = xs[0].shape
-        V = self.views
         check_image_size(self.K, H, W, getattr(self, "_k_source", "K"), getattr(self, "_k_image_size", None))
         if B == 0:
             return []
+        prep_ms = (time.perf_counter() - t_start) * 1e3 / B
+        results = self._predict_batch(xs, self.coarse_scale, prep_ms)
+        retry = [b for b, p in enumerate(results) if self.coarse_scale is not None and not p.valid]
+        if retry:  # the windows did not give a valid pose (the coarse pass may have found something else): whole images
+            again = self._predict_batch([x_v[retry] for x_v in xs], None, 0.0)
+            for b, pred in zip(retry, again):
+                pred.timings_ms = {k: v + results[b].timings_ms[k] for k, v in pred.timings_ms.items()}
+                results[b] = pred
+        return results if batched else results[0]
 
+    def _predict_batch(self, xs, coarse_scale, prep_ms: float) -> list:
+        """PosePredictions of one (B, 3, H, W) batch per view, in one stage (``coarse_scale`` None) or two."""
+        B, _, H, W = xs[0].shape
+        V = self.views
         with torch.inference_mode():
             self._sync()
             t0 = time.perf_counter()
             xs = [x_v.to(self.device) for x_v in xs]
             # "parallel": every camera's images in one batch (V*B, 3, H, W); "stereo": stacked channels
             x = torch.cat(xs, 1 if self.mode == "stereo" else 0)
-            groups, ms = self._network_groups(x)
-            stages = {"network": ms, "priors": 0.0, "voting": 0.0}
+            groups = self._network_groups(x, coarse_scale)
+            self._sync()
+            stages = {"network": (time.perf_counter() - t0) * 1e3, "priors": 0.0, "voting": 0.0}
             Kp = self.net.num_keypoints
             means, covs = np.zeros((B, V, Kp, 2)), np.zeros((B, V, Kp, 2, 2))
             kvalid, ratios = np.zeros((B, V, Kp), bool), np.zeros((B, V, Kp))
@@ -355,7 +369,6 @@ class Predictor:
                         masks[b, v, y0:y0 + mask.shape[0], x0:x0 + mask.shape[1]] = mask
         covs = (covs + self.cov_floor_px2 * np.eye(2)) * self.keypoint_cov_scale
         shared = {k: t / B for k, t in stages.items()}
-        prep_ms = (t0 - t_start) * 1e3 / B
         results = []
         for b in range(B):
             tp = time.perf_counter()
@@ -364,7 +377,7 @@ class Predictor:
             pred.timings_ms = dict(shared, pnp=pnp_ms)
             pred.timings_ms["total"] = prep_ms + sum(shared.values()) + pnp_ms
             results.append(pred)
-        return results if batched else results[0]
+        return results
 
     def _forward(self, x: torch.Tensor):
         """The network on (n, C, h, w) inputs: (seg (n, views, 2, h, w), field (n, views, K, 2, h, w)), float."""
@@ -377,21 +390,20 @@ class Predictor:
             out = self._forward_net(x)
         return PVNetOutput(out.seg.float(), out.vector_field.float())
 
-    def _network_groups(self, x: torch.Tensor):
+    def _network_groups(self, x: torch.Tensor, coarse_scale):
         """The network's outputs for the inputs ``x`` (N, C, H, W), in groups of one size: a list of
-        (input indices, their windows or None for whole images, PVNetOutput), and the milliseconds taken.
-        One stage: every input whole. Two stages: the coarse pass, then each input's window where the
-        coarse pass found the object, the whole image where it did not."""
-        t0 = time.perf_counter()
+        (input indices, their windows or None for whole images, PVNetOutput). One stage (``coarse_scale``
+        None): every input whole. Two stages: the coarse pass, then each input's window where the coarse
+        pass found the object, the whole image where it did not."""
         N, _, H, W = x.shape
-        if self.coarse_scale is None:
+        if coarse_scale is None:
             groups = [(list(range(N)), None, self._forward(x))]
         else:
-            coarse = torch.nn.functional.interpolate(x, scale_factor=self.coarse_scale, mode="bilinear",
+            coarse = torch.nn.functional.interpolate(x, scale_factor=coarse_scale, mode="bilinear",
                                                      antialias=True, align_corners=False)
             seg = self._forward(coarse).seg
             prob = torch.softmax(seg, 2)[:, :, 1].amax(1).cpu().numpy()  # a stereo input: either view
-            wins = object_windows(prob, self.coarse_scale, (H, W), self.window_px)
+            wins = object_windows(prob, coarse_scale, (H, W), self.window_px)
             found = [i for i in range(N) if wins[i] is not None]
             whole = [i for i in range(N) if wins[i] is None]
             groups = []
@@ -400,8 +412,7 @@ class Predictor:
                 groups.append((found, found_wins, self._forward(crop_windows(x[found], found_wins))))
             if whole:
                 groups.append((whole, None, self._forward(x[whole])))
-        self._sync()
-        return groups, (time.perf_counter() - t0) * 1e3
+        return groups
 
     def _votes(self, out, stages: dict):
         """Priors and voting of one group of network outputs (n inputs, nv views each, h x w): per input and
