@@ -9,7 +9,8 @@ from mvpvnet.geometry import project
 from mvpvnet.nets.losses import vector_field_target
 from mvpvnet.nets.pvnet import IMAGENET_MEAN, IMAGENET_STD, PVNetOutput
 from mvpvnet.predict.predictor import Predictor
-from mvpvnet.predict.windows import ALIGN_PX, CONTEXT, check_two_stage, object_box, object_windows
+from mvpvnet.geometry import stereo_right_transform
+from mvpvnet.predict.windows import ALIGN_PX, CONTEXT, check_two_stage, epipolar_windows, object_box, object_windows
 
 H, W = 176, 240
 K = np.array([[300.0, 0.0, 119.5], [0.0, 300.0, 87.5], [0.0, 0.0, 1.0]])
@@ -46,11 +47,12 @@ class WhereNet(torch.nn.Module):
         super().__init__()
         self.views, self.num_keypoints, self.backbone_name = 1, len(KP3), "where"
         self.dummy = torch.nn.Parameter(torch.zeros(1))
-        self.blind_coarse, self.decoy_coarse, self.sizes = blind_coarse, decoy_coarse, []
+        self.blind_coarse, self.decoy_coarse, self.sizes, self.batches = blind_coarse, decoy_coarse, [], []
 
     def forward(self, x):
         rgb = (x * torch.tensor(IMAGENET_STD).view(1, 3, 1, 1) + torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)) * 255
         self.sizes.append(tuple(x.shape[2:]))
+        self.batches.append(x.shape[0])
         segs, fields = [], []
         for img in rgb:
             u = img[0].round().long().clamp(0, W - 1)
@@ -84,6 +86,47 @@ def test_two_stage_gives_the_one_stage_pose_from_windows(mode):
     assert window[0] >= 48 and window[1] >= 64 and window[0] >= CONTEXT * 32 and window[1] >= CONTEXT * 32
 
 
+@pytest.mark.parametrize("coarse_scale", [None, 0.5])
+def test_the_right_camera_looks_only_along_the_left_cameras_ray(coarse_scale):
+    one = Predictor(WhereNet(), KP3, K, BASELINE, mode="parallel", epipolar_windows=False).predict(_image(0), _image(1))
+    net = WhereNet()
+    pred = Predictor(net, KP3, K, BASELINE, mode="parallel", coarse_scale=coarse_scale, window_px=(48, 64),
+                     depth_range_m=(0.4, 1.2))
+    p = pred.predict(_image(0), _image(1))
+    assert p.valid and np.linalg.norm(p.t - one.t) < 1e-3, p.error
+    np.testing.assert_allclose(p.keypoints_px, one.keypoints_px, atol=0.05)
+    left = [(H, W)] if coarse_scale is None else [(H // 2, W // 2), net.sizes[1]]
+    assert net.sizes[:-1] == left  # the left camera alone (one input), then the right camera's window
+    right = net.sizes[-1]
+    assert right[0] < H and right[1] < W
+    # the window spans the disparities of the depths 0.4 / 1.1 .. 1.2 * 1.1 m, and the object around them
+    span = K[0, 0] * BASELINE * (1.1 / 0.4 - 1 / (1.2 * 1.1))
+    assert right[1] >= span + CONTEXT * 2 * 16 * 0.9
+
+
+def test_epipolar_windows_hold_the_object_at_every_depth_in_range():
+    K2 = np.array([[320.0, 0, 150.0], [0, 320.0, 100.0], [0, 0, 1]])
+    a = np.deg2rad(10.0)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T[:3, 3] = [-0.2, 0.03, 0.02]
+    box = (100.0, 80.0, 130.0, 120.0)
+    wins = epipolar_windows([box, None], K, [K2, K2], [T, T], (0.5, 2.0), (200, 300), (32, 48))
+    assert wins[1] is None
+    win = wins[0]
+    ray = np.linalg.inv(K) @ np.array([115.0, 100.0, 1.0])
+    for z in np.linspace(0.5, 2.0, 7):
+        Xv = T[:3, :3] @ (z * ray) + T[:3, 3]
+        u, v = (K2 @ (Xv / Xv[2]))[:2]
+        assert win.x0 <= u <= win.x0 + win.w and win.y0 <= v <= win.y0 + win.h, (z, u, v, win)
+    assert win.x0 % ALIGN_PX == 0 or win.x0 + win.w == 300
+    # behind the camera: no window, the whole image
+    T_back = stereo_right_transform(0.1)
+    T_back[:3, :3] = -np.eye(3)
+    T_back[1, 1] = 1.0
+    assert epipolar_windows([box], K, [K2], [T_back], (0.5, 2.0), (200, 300), (32, 48)) == [None]
+
+
 def test_nothing_found_coarse_runs_the_whole_image():
     net = WhereNet(blind_coarse=True)
     p = Predictor(net, KP3, K, BASELINE, mode="parallel", coarse_scale=0.5).predict(_image(0), _image(1))
@@ -91,13 +134,16 @@ def test_nothing_found_coarse_runs_the_whole_image():
     assert net.sizes == [(H // 2, W // 2), (H, W)]
 
 
-def test_windows_that_give_no_valid_pose_are_retried_on_the_whole_image():
+@pytest.mark.parametrize("epipolar", [False, True])
+def test_windows_that_give_no_valid_pose_are_retried_on_the_whole_image(epipolar):
     net = WhereNet(decoy_coarse=True)
-    pred = Predictor(net, KP3, K, BASELINE, mode="parallel", coarse_scale=0.5, window_px=(48, 64))
+    pred = Predictor(net, KP3, K, BASELINE, mode="parallel", coarse_scale=0.5, window_px=(48, 64),
+                     depth_range_m=(0.4, 1.2) if epipolar else None)
     p = pred.predict(_image(0), _image(1))
     assert p.valid and np.linalg.norm(p.t - T_GT) < 1e-3, p.error
-    coarse, window, whole = net.sizes
+    coarse, window, *_, whole = net.sizes
     assert coarse == (H // 2, W // 2) and window[0] < H and whole == (H, W)
+    assert net.batches[-1] == 2 and len(net.sizes) == (4 if epipolar else 3)  # the retry: both cameras whole
     assert p.timings_ms["network"] > 0 and set(p.timings_ms) == {"network", "priors", "voting", "pnp", "total"}
 
 

@@ -25,8 +25,8 @@ from .checks import as_image_batch, check_image_size, check_keypoints_3d, check_
 from .confidence import FrameCalibration, apply_calibration, frame_features
 from .frame_pose import FrameSetup, PosePrediction, solve_frame
 from .export import RUNTIMES, onnxruntime_network
-from .windows import check_two_stage, crop_windows, object_windows
-from .validity import CHI2_QUANTILE, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule
+from .windows import check_two_stage, network_groups
+from .validity import CHI2_QUANTILE, DEPTH_MARGIN, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule
 from ..voting.ransac import ransac_voting
 
 __all__ = ["Predictor", "MODES"]
@@ -91,6 +91,11 @@ class Predictor:
             ``from_checkpoint``). None: one stage, the whole image at full scale.
         window_px: (height, width), the smallest full-scale window of the two-stage inference: the network's
             training crops (``augment.crop_px``); a window is also at least twice the object's coarse box.
+        epipolar_windows: "parallel" with ``depth_range_m``: the reference camera's images first, then each other
+            camera's at full scale only in a window around the stretch of the reference camera's ray through the
+            object between the depths it can be at (``mvpvnet.predict.windows.epipolar_windows``); a frame whose
+            windows give no valid pose, or whose pose does not rest on the reference camera, is predicted again on
+            whole images. False: every camera's whole image.
         runtime: what runs the network: "torch", or "onnxruntime" (the optional ``onnxruntime`` package, CPU only:
             the inference copy exported in memory, on as many threads as PyTorch has now, waiting without spinning).
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
@@ -140,6 +145,7 @@ class Predictor:
         coarse_scale=None,
         window_px=(96, 128),
         runtime: str = "torch",
+        epipolar_windows: bool = True,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -208,6 +214,11 @@ class Predictor:
                                  f"{self.device}")
             self._forward_net = onnxruntime_network(self._forward_net, threads=torch.get_num_threads())
         self.runtime = runtime
+        # the other cameras look only along the reference camera's ray through the object: a rig and the depths
+        # the object can be at (the training depths, widened by the validity rule's margin) are needed
+        self._epipolar = bool(epipolar_windows) and mode == "parallel" and depth_range_m is not None
+        self._search_depths = None if depth_range_m is None else \
+            (depth_range_m[0] / DEPTH_MARGIN, depth_range_m[1] * DEPTH_MARGIN)
         self.mode = mode
         self.keypoints_3d = kp3
         self.K = Ks
@@ -330,17 +341,21 @@ class Predictor:
         if B == 0:
             return []
         prep_ms = (time.perf_counter() - t_start) * 1e3 / B
-        results = self._predict_batch(xs, self.coarse_scale, prep_ms)
-        retry = [b for b, p in enumerate(results) if self.coarse_scale is not None and not p.valid]
-        if retry:  # the windows did not give a valid pose (the coarse pass may have found something else): whole images
-            again = self._predict_batch([x_v[retry] for x_v in xs], None, 0.0)
+        results = self._predict_batch(xs, prep_ms, windows=True)
+        # windows that gave no valid pose (the coarse pass may have found something else), or epipolar windows of
+        # a reference view the pose does not rest on: the frame again, on whole images
+        retry = [b for b, p in enumerate(results) if (self.coarse_scale is not None and not p.valid)
+                 or (self._epipolar and not (p.valid and p.views_used[0]))]
+        if retry:
+            again = self._predict_batch([x_v[retry] for x_v in xs], 0.0, windows=False)
             for b, pred in zip(retry, again):
                 pred.timings_ms = {k: v + results[b].timings_ms[k] for k, v in pred.timings_ms.items()}
                 results[b] = pred
         return results if batched else results[0]
 
-    def _predict_batch(self, xs, coarse_scale, prep_ms: float) -> list:
-        """PosePredictions of one (B, 3, H, W) batch per view, in one stage (``coarse_scale`` None) or two."""
+    def _predict_batch(self, xs, prep_ms: float, windows: bool) -> list:
+        """PosePredictions of one (B, 3, H, W) batch per view: with the windows this predictor looks through (two
+        stages, epipolar windows), or (``windows`` False) on whole images."""
         B, _, H, W = xs[0].shape
         V = self.views
         with torch.inference_mode():
@@ -349,7 +364,8 @@ class Predictor:
             xs = [x_v.to(self.device) for x_v in xs]
             # "parallel": every camera's images in one batch (V*B, 3, H, W); "stereo": stacked channels
             x = torch.cat(xs, 1 if self.mode == "stereo" else 0)
-            groups = self._network_groups(x, coarse_scale)
+            rig = (self.views, self.K, self.T_cam_ref, self._search_depths) if self._epipolar and windows else None
+            groups = network_groups(self._forward, x, self.coarse_scale if windows else None, self.window_px, rig)
             self._sync()
             stages = {"network": (time.perf_counter() - t0) * 1e3, "priors": 0.0, "voting": 0.0}
             Kp = self.net.num_keypoints
@@ -389,30 +405,6 @@ class Predictor:
         else:
             out = self._forward_net(x)
         return PVNetOutput(out.seg.float(), out.vector_field.float())
-
-    def _network_groups(self, x: torch.Tensor, coarse_scale):
-        """The network's outputs for the inputs ``x`` (N, C, H, W), in groups of one size: a list of
-        (input indices, their windows or None for whole images, PVNetOutput). One stage (``coarse_scale``
-        None): every input whole. Two stages: the coarse pass, then each input's window where the coarse
-        pass found the object, the whole image where it did not."""
-        N, _, H, W = x.shape
-        if coarse_scale is None:
-            groups = [(list(range(N)), None, self._forward(x))]
-        else:
-            coarse = torch.nn.functional.interpolate(x, scale_factor=coarse_scale, mode="bilinear",
-                                                     antialias=True, align_corners=False)
-            seg = self._forward(coarse).seg
-            prob = torch.softmax(seg, 2)[:, :, 1].amax(1).cpu().numpy()  # a stereo input: either view
-            wins = object_windows(prob, coarse_scale, (H, W), self.window_px)
-            found = [i for i in range(N) if wins[i] is not None]
-            whole = [i for i in range(N) if wins[i] is None]
-            groups = []
-            if found:
-                found_wins = [wins[i] for i in found]
-                groups.append((found, found_wins, self._forward(crop_windows(x[found], found_wins))))
-            if whole:
-                groups.append((whole, None, self._forward(x[whole])))
-        return groups
 
     def _votes(self, out, stages: dict):
         """Priors and voting of one group of network outputs (n inputs, nv views each, h x w): per input and

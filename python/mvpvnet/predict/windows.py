@@ -15,7 +15,8 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["Window", "CONTEXT", "ALIGN_PX", "check_two_stage", "object_box", "object_windows", "crop_windows"]
+__all__ = ["Window", "CONTEXT", "ALIGN_PX", "check_two_stage", "object_box", "object_windows", "epipolar_windows",
+           "crop_windows", "network_groups"]
 
 CONTEXT = 2.0   # a window is at least this many times the object's box, on each axis
 ALIGN_PX = 16   # window corners and sizes on the network's output stride: the whole image's feature grid
@@ -81,20 +82,111 @@ def object_windows(coarse_prob: np.ndarray, coarse_scale: float, image_hw: tuple
         return [None] * len(boxes)
     need_h = max(window_px[0], CONTEXT * max(b[3] - b[1] for b in found))
     need_w = max(window_px[1], CONTEXT * max(b[2] - b[0] for b in found))
+    return _placed([None if b is None else ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2) for b in boxes], need_h, need_w, H, W)
+
+
+def _placed(centres, need_h: float, need_w: float, H: int, W: int) -> list[Window | None]:
+    """Windows of one size (need_h x need_w rounded up to the grid, at most the image) centred on ``centres``
+    (None: no window), their corners on the grid, inside the image."""
     h = min(H, ALIGN_PX * math.ceil(need_h / ALIGN_PX))
     w = min(W, ALIGN_PX * math.ceil(need_w / ALIGN_PX))
     windows = []
-    for b in boxes:
-        if b is None:
+    for c in centres:
+        if c is None:
             windows.append(None)
             continue
-        cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
-        x0 = ALIGN_PX * round((cx - w / 2) / ALIGN_PX)
-        y0 = ALIGN_PX * round((cy - h / 2) / ALIGN_PX)
+        x0 = ALIGN_PX * round((c[0] - w / 2) / ALIGN_PX)
+        y0 = ALIGN_PX * round((c[1] - h / 2) / ALIGN_PX)
         windows.append(Window(int(min(max(x0, 0), W - w)), int(min(max(y0, 0), H - h)), h, w))
     return windows
+
+
+def epipolar_windows(boxes, K_ref: np.ndarray, K_views, T_views_ref, depth_range_m, image_hw: tuple[int, int],
+                     window_px: tuple[int, int]) -> list[Window | None]:
+    """Windows of the other cameras of a calibrated rig where the reference camera saw the object: the object's
+    centre lies on the ray through its box's centre, between the depths it can be at, so in camera v on the
+    projection of that stretch of ray; the window holds it and ``CONTEXT`` x the object's box around it.
+
+    boxes: one (x0, y0, x1, y1) box (px of the reference image) or None per input; K_ref (3, 3); K_views and
+    T_views_ref: per input, its camera's (3, 3) intrinsics and (4, 4) transform camera <- reference;
+    depth_range_m: (near, far). All windows have one size. An input without a box, or whose stretch of ray
+    is not in front of its camera, gets None (the whole image).
+    """
+    H, W = image_hw
+    near, far = depth_range_m
+    centres, need_h, need_w = [], float(window_px[0]), float(window_px[1])
+    K_inv = np.linalg.inv(K_ref)
+    for box, K_v, T in zip(boxes, K_views, T_views_ref):
+        if box is None:
+            centres.append(None)
+            continue
+        ray = K_inv @ np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2, 1.0])
+        ends = np.array([z * ray for z in (near, far)]) @ T[:3, :3].T + T[:3, 3]
+        if not np.all(ends[:, 2] > 1e-6):
+            centres.append(None)
+            continue
+        uv = (ends / ends[:, 2:]) @ K_v.T
+        grow = float(np.max(K_v[0, 0] / K_ref[0, 0] * np.array([near, far]) / ends[:, 2]))  # the object's size there
+        span = np.ptp(uv[:, :2], axis=0)
+        need_w = max(need_w, span[0] + CONTEXT * grow * (box[2] - box[0]))
+        need_h = max(need_h, span[1] + CONTEXT * grow * (box[3] - box[1]))
+        centres.append(tuple(uv[:, :2].mean(0)))
+    return _placed(centres, need_h, need_w, H, W)
 
 
 def crop_windows(x: torch.Tensor, windows: list[Window]) -> torch.Tensor:
     """(n, C, h, w): the windows of ``x`` (n, C, H, W), one per input, all of one size."""
     return torch.stack([x[i, :, win.y0:win.y0 + win.h, win.x0:win.x0 + win.w] for i, win in enumerate(windows)])
+
+
+def network_groups(forward, x: torch.Tensor, coarse_scale, window_px, rig=None) -> list:
+    """The network ``forward`` ((n, C, h, w) -> PVNetOutput) on the inputs ``x`` (N, C, H, W), in groups of one
+    size: a list of (input indices, their windows or None for whole images, PVNetOutput).
+
+    One stage (``coarse_scale`` None): every input whole. Two stages: the coarse pass, then each input's window
+    where it found the object, the whole image where it did not. ``rig`` = (views, K (V, 3, 3), T_cam_ref,
+    (near, far) m) for inputs ordered camera-major (input i: camera i // B, frame i % B): the reference
+    camera's inputs first (one or two stages), then each other camera's :func:`epipolar_windows`.
+    """
+    N = x.shape[0]
+    if rig is None:
+        return _stage(forward, x, list(range(N)), coarse_scale, window_px)
+    views, K, T_cam_ref, depths = rig
+    B = N // views
+    groups = _stage(forward, x, list(range(B)), coarse_scale, window_px)
+    boxes = [None] * B
+    for items, wins, out in groups:
+        prob = torch.softmax(out.seg[:, 0], 1)[:, 1].cpu().numpy()
+        for n, i in enumerate(items):
+            box = object_box(prob[n])
+            if box is not None and wins is not None:
+                box = (box[0] + wins[n].x0, box[1] + wins[n].y0, box[2] + wins[n].x0, box[3] + wins[n].y0)
+            boxes[i] = box
+    others = list(range(B, N))
+    wins = epipolar_windows([boxes[i % B] for i in others], K[0], [K[i // B] for i in others],
+                            [T_cam_ref[i // B] for i in others], depths, tuple(x.shape[2:]), window_px)
+    return groups + _windowed(forward, x, others, wins)
+
+
+def _stage(forward, x, items: list, coarse_scale, window_px) -> list:
+    """The groups of ``x``'s inputs ``items``, whole (``coarse_scale`` None) or in two stages."""
+    if coarse_scale is None:
+        return [(items, None, forward(x if len(items) == len(x) else x[items]))]
+    coarse = torch.nn.functional.interpolate(x[items], scale_factor=coarse_scale, mode="bilinear", antialias=True,
+                                             align_corners=False)
+    prob = torch.softmax(forward(coarse).seg, 2)[:, :, 1].amax(1).cpu().numpy()  # a stereo input: either view
+    return _windowed(forward, x, items, object_windows(prob, coarse_scale, tuple(x.shape[2:]), window_px))
+
+
+def _windowed(forward, x, items: list, wins: list) -> list:
+    """The groups of ``x``'s inputs ``items`` on their windows ``wins`` (None: the whole image)."""
+    found = [n for n, win in enumerate(wins) if win is not None]
+    whole = [items[n] for n, win in enumerate(wins) if win is None]
+    groups = []
+    if found:
+        found_wins = [wins[n] for n in found]
+        groups.append(([items[n] for n in found], found_wins,
+                       forward(crop_windows(x[[items[n] for n in found]], found_wins))))
+    if whole:
+        groups.append((whole, None, forward(x[whole])))
+    return groups
