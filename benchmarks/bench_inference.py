@@ -17,7 +17,10 @@ one run on one machine:
 - "one stage": the inference copy (batch norms folded, channels-last), whole image, C++ voting (``backend="auto"``);
 - "two stages": the coarse pass at 1/2 scale, then a 96x128 (or larger) window per view at full scale: what a
   checkpoint trained for the coarse pass (``augment.coarse_p``, the demo's) runs by default;
-- "two stages, onnxruntime": the same with ``Predictor(runtime="onnxruntime")`` where onnxruntime is installed.
+- "two stages, onnxruntime": the same with ``Predictor(runtime="onnxruntime")`` where onnxruntime is installed;
+- "located": the network to its 1/4-resolution features over the whole image, the rest of the decoder in a window
+  around the object its locator finds (``Predictor(locator=...)``, what a checkpoint of ``mvpvnet-train`` runs by
+  default); here a stand-in locator reads the ideal object from planted features.
 
 The neighbour is another process running small PyTorch operations on 2 threads with OpenMP's default
 (spinning) waits, as a test run does; this process waits passively (``OMP_WAIT_POLICY=PASSIVE``, which
@@ -123,10 +126,35 @@ class RealNetIdealOutputs(torch.nn.Module):
         if (h, w) == tuple(self.coarse[view][0].shape[1:]):  # windows are on the 16 px grid, this is not
             return self.coarse[view]
         seg, field = self.outs[view]
-        return seg[:, v0:v0 + h, u0:u0 + w], field[:, :, v0:v0 + h, u0:u0 + w]
+        seg, field = seg[:, v0:v0 + h, u0:u0 + w], field[:, :, v0:v0 + h, u0:u0 + w]
+        if seg.shape[1:] != (h, w):  # a decoder region over the padded rows or columns past the image
+            pad = [0, w - seg.shape[2], 0, h - seg.shape[1]]
+            seg, field = F.pad(seg[None], pad, mode="replicate")[0], F.pad(field, pad, mode="replicate")
+        return seg, field
 
-    def forward(self, x):
-        out = self.net(x)
+    def encode(self, x):
+        """The real network's encoding (for its cost), its 1/4-resolution features replaced by planted ones: channel
+        0 is the object's ideal probability there, which the stand-in locator (weight e0) reads."""
+        x2s, f4s, xp = self.net.encode(x)
+        H, W = x.shape[2:]
+        seg = [torch.stack([self._ideal(item[3 * j:3 * j + 3], H, W)[0] for j in range(self.views)]) for item in x.cpu()]
+        prob = torch.stack([torch.softmax(sv.float(), 1)[:, 1].amax(0) for sv in seg])  # either view's object
+        prob = F.avg_pool2d(prob[:, None], 4, ceil_mode=True)[:, 0]
+        planted = torch.zeros_like(f4s)
+        planted[:, 0, :prob.shape[1], :prob.shape[2]] = 20 * (prob.to(f4s.device) - 0.5)
+        return x2s, planted + 0 * f4s, xp
+
+    def decode(self, x2s, f4s, xp):
+        """The real decoder on the region (for its cost), then the ideal outputs of that region, as one tensor."""
+        self.net.decode(x2s, f4s, xp)
+        out = self.forward(xp, run=False)
+        return torch.cat([out.seg.flatten(1, 2), out.vector_field.flatten(1, 3)], 1)
+
+    def split_outputs(self, out):
+        return self.net.split_outputs(out)
+
+    def forward(self, x, run: bool = True):
+        out = self.net(x) if run else None
         h, w = x.shape[2:]
         codes = x[:, :, 0, 0].cpu()
         key = (h, w, tuple(map(tuple, codes.tolist())))
@@ -136,9 +164,9 @@ class RealNetIdealOutputs(torch.nn.Module):
                 views = [self._ideal(item[3 * j:3 * j + 3], h, w) for j in range(self.views)]
                 segs.append(torch.stack([s for s, _ in views]))
                 fields.append(torch.stack([f for _, f in views]))
-            self.memo[key] = (torch.stack(segs).to(out.seg.device), torch.stack(fields).to(out.seg.device))
+            self.memo[key] = (torch.stack(segs).to(x.device), torch.stack(fields).to(x.device))
         seg, field = self.memo[key]
-        return PVNetOutput(seg + 0 * out.seg[:, :, :, :1, :1].float(), field)
+        return PVNetOutput(seg if out is None else seg + 0 * out.seg[:, :, :, :1, :1].float(), field)
 
 
 def _variants(net_cfg, views, onnx: bool):
@@ -146,7 +174,9 @@ def _variants(net_cfg, views, onnx: bool):
     plain = PVNet(9, views=views, **net_cfg).eval()
     rows = [("before", plain, dict(optimize=False, voting_kwargs={"backend": "torch"})),
             ("one stage", plain, dict()),
-            ("two stages", plain, dict(coarse_scale=COARSE))]
+            ("two stages", plain, dict(coarse_scale=COARSE)),
+            # a locator that reads RealNetIdealOutputs.encode's channel 0
+            ("located", plain, dict(locator={"weight": [1.0] + [0.0] * (plain.conv4s[0].out_channels - 1), "bias": 0.0}))]
     if onnx:
         rows.append(("two stages, onnxruntime", plain, dict(coarse_scale=COARSE, runtime="onnxruntime")))
     if has_bf16():
@@ -178,7 +208,7 @@ def _measure(label, mode, net_cfg, views, H, W, repeats, onnx, only=None, device
 def _print_rows(rows, unit_of):
     for label, size, vname, med in rows:
         unit = unit_of(label)
-        goal = GOALS.get((label, int(size.split("x")[0])), "") if vname == "two stages" else ""
+        goal = GOALS.get((label, int(size.split("x")[0])), "") if vname == "located" else ""
         print(f"| {label} | {size} | {vname} | {med['network']:.1f} | {med['priors']:.1f} | {med['voting']:.1f} | "
               f"{med['pnp']:.2f} | {med['total']:.1f} | {1e3 / med['total']:.1f} {unit} | {goal} |")
         sys.stdout.flush()
@@ -186,7 +216,8 @@ def _print_rows(rows, unit_of):
 
 def _checkpoint_rows(checkpoint, pair, repeats):
     """Frames (pairs) per second of ``Predictor.from_checkpoint(checkpoint)`` -- the public defaults -- on a real
-    image pair, as Mono and Parallel, and the same with one stage (``coarse_scale=None``)."""
+    image pair, as Mono and Parallel, the same on whole images (no locator, no epipolar windows), and "before": whole
+    images, the network as trained, PyTorch voting."""
     import cv2
     images = []
     for path in pair:
@@ -197,20 +228,23 @@ def _checkpoint_rows(checkpoint, pair, repeats):
     rows = []
     for mode in ("mono", "parallel"):
         args = images[:1] if mode == "mono" else images
-        for vname, kwargs in (("defaults", {}), ("one stage", {"coarse_scale": None})):
+        for vname, kwargs in (("defaults", {}), ("whole images", {"locator": None, "epipolar_windows": False}),
+                              ("before", {"locator": None, "epipolar_windows": False, "optimize": False,
+                                          "voting_kwargs": {"backend": "torch"}})):
             pred = Predictor.from_checkpoint(checkpoint, mode=mode, **kwargs)
             ts = _times(lambda: pred.predict(*args), repeats)
             p = pred.predict(*args)
             stages = {k: round(v, 1) for k, v in p.timings_ms.items() if k != "total"}
-            rows.append((mode, vname, pred.coarse_scale, statistics.median(ts), p.valid, stages))
+            how = "located" if pred.locator is not None else "epipolar windows" if pred._epipolar else "whole images"
+            rows.append((mode, vname, how, statistics.median(ts), p.valid, stages))
     return rows
 
 
 def _print_checkpoint_rows(rows, idle=None):
-    for i, (mode, vname, coarse, ms, valid, stages) in enumerate(rows):
+    for i, (mode, vname, how, ms, valid, stages) in enumerate(rows):
         unit = "frames/s" if mode == "mono" else "pairs/s"
         share = "" if idle is None else f" | {idle[i][3] / ms:.2f}"
-        print(f"| {mode} | {vname} ({'two stages' if coarse else 'one stage'}) | {ms:.1f} | {1e3 / ms:.1f} {unit} | "
+        print(f"| {mode} | {vname} ({how}) | {ms:.1f} | {1e3 / ms:.1f} {unit} | "
               f"{valid} | {stages}{share} |")
 
 
@@ -276,7 +310,7 @@ def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: s
                 for label, mode, cfg, views in systems:
                     if label not in ("Mono-18/cpu", "Parallel-18/cpu") and not (label == "Parallel-18" and W == 640):
                         continue
-                    for row in _measure(label, mode, cfg, views, H, W, repeats, onnx, only=("one stage", "two stages")):
+                    for row in _measure(label, mode, cfg, views, H, W, repeats, onnx, only=("one stage", "located")):
                         base = idle[(row[0], row[1], row[2])]
                         loaded = row[3]["total"]
                         print(f"| {row[0]} | {row[1]} | {row[2]} | {base:.1f} | {loaded:.1f} | "

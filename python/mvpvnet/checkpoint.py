@@ -3,20 +3,18 @@
 A checkpoint is a dict saved with ``torch.save`` (unpickled on load: load only checkpoints you trust):
 
 - the network: ``model_config`` (PVNet keyword arguments), ``model_state``;
-- what prediction needs: ``keypoints_3d`` (K,3) m, ``K`` (3,3) of the network's images (the stored
-  images resized by ``image_scale``), ``baseline`` m, ``min_mask_pixels`` (the smallest training
-  mask, N_min of the detection prior; 0 = unknown);
+- what prediction needs: ``keypoints_3d`` (K,3) m, ``K`` (3,3) of the network's images (the stored images resized
+  by ``image_scale``), ``baseline`` m, ``min_mask_pixels`` (the smallest training mask, N_min of the detection
+  prior; 0 = unknown), and what makes it faster and surer (``META_KEYS``: e.g. ``locator``, ``calibration``);
 - the run: ``system``, ``object_name``, ``test_texture``, ``symmetric``, ``diameter_m``, ``config``;
-- the training state: ``optimizer_state``, ``scheduler_state``, ``scaler_state``, ``rng_state``,
-  ``epoch``, ``batch_in_epoch``, ``global_step``, ``best_score``, ``best_epoch``, ``history``,
-  ``train_seconds``.
+- the training state: ``optimizer_state``, ``scheduler_state``, ``scaler_state``, ``rng_state``, ``epoch``,
+  ``batch_in_epoch``, ``global_step``, ``best_score``, ``best_epoch``, ``history``, ``train_seconds``.
 
 :func:`training_checkpoint` writes these keys, :func:`save` writes the file atomically, :func:`load`
 reads it and checks its fields (:func:`check_fields`: kinds and ranges, e.g. ``baseline`` 0..10 m, ``K``
 a camera matrix with positive focal lengths), :func:`build_net` rebuilds the network and
 :func:`restore_training` puts a run back where it stopped. The rules that tie a checkpoint to images live here too:
-:class:`ImageRescale` (stored image -> network image under ``image_scale``, and back) and
-:func:`min_mask_pixels`.
+:class:`ImageRescale` (stored image -> network image under ``image_scale``, and back) and :func:`min_mask_pixels`.
 """
 from __future__ import annotations
 
@@ -42,7 +40,7 @@ __all__ = ["PREDICTION_KEYS", "EVALUATION_KEYS", "TRAINING_KEYS", "META_KEYS", "
 PREDICTION_KEYS = ("model_config", "model_state")  # the least a Predictor can be built from
 # what a prediction needs beside the network: a checkpoint's, or an exported network's JSON metadata
 META_KEYS = ("keypoints_3d", "K", "image_size", "baseline", "min_mask_pixels", "image_scale", "object_name", "system",
-             "keypoint_cov_scale", "depth_range_m", "hull_points_3d", "calibration", "two_stage")
+             "keypoint_cov_scale", "depth_range_m", "hull_points_3d", "calibration", "two_stage", "locator")
 EVALUATION_KEYS = ("model_config", "model_state", "keypoints_3d", "K", "baseline")
 TRAINING_KEYS = ("model_state", "optimizer_state", "scheduler_state", "rng_state", "epoch", "batch_in_epoch",
                  "global_step", "best_score", "best_epoch", "history", "min_mask_pixels")
@@ -177,6 +175,7 @@ _FIELD_RULES = {
                   and v["coarse_scale"] < 1 and isinstance(v.get("window_px"), (list, tuple)) and len(v["window_px"]) == 2
                   and all(_int(x) and x >= 16 for x in v["window_px"]),
                   "{coarse_scale: a number in (0, 1), window_px: [height, width], integers >= 16}"),
+    "locator": (lambda v: isinstance(v, dict) and set(v) == {"weight", "bias"}, "{weight: [numbers], bias: number}"),
 }
 _CONFIG_RULES = {  # the config entries evaluation and split drawing read
     "data": (_is(dict), "a mapping"),
@@ -264,8 +263,8 @@ def predictor_kwargs(ck: dict, mode: str | None = None) -> dict:
     """The ``Predictor`` keyword arguments a checkpoint (or an exported network's metadata) sets: the
     detection prior's N_min (:func:`min_mask_pixels`), the keypoint covariance scale and the depths the
     network was trained at and the model's outline points, where recorded, and system ``mode``'s
-    calibration (``mvpvnet-calibrate``) where there is one, and the two-stage inference of a network trained
-    for its coarse pass (``two_stage``: coarse_scale, window_px).
+    calibration (``mvpvnet-calibrate``) where there is one, the two-stage inference of a network trained
+    for its coarse pass (``two_stage``: coarse_scale, window_px) and the network's object ``locator``.
     The one rule of every path from a checkpoint to a Predictor; arguments a caller gives win over it."""
     kwargs = {}
     n_min = min_mask_pixels(ck)
@@ -280,6 +279,8 @@ def predictor_kwargs(ck: dict, mode: str | None = None) -> dict:
     if ck.get("two_stage") is not None:
         kwargs["coarse_scale"] = float(ck["two_stage"]["coarse_scale"])
         kwargs["window_px"] = tuple(int(v) for v in ck["two_stage"]["window_px"])
+    if ck.get("locator") is not None:
+        kwargs["locator"] = ck["locator"]
     if mode is not None and (ck.get("calibration") or {}).get(mode) is not None:
         kwargs["calibration"] = ck["calibration"][mode]
     return kwargs

@@ -31,6 +31,10 @@ def _check_unit_range(peak: float) -> None:
                          f"divide it by 255, or pass it as uint8)")
 
 
+_UINT8_TABLE = (np.arange(256, dtype=np.float32)[None] / np.float32(255.0) - np.asarray(IMAGENET_MEAN, np.float32)[:, None]) \
+    / np.asarray(IMAGENET_STD, np.float32)[:, None]  # (3, 256): normalize_rgb of every uint8 value per channel
+
+
 def normalize_rgb(images) -> torch.Tensor:
     """RGB images -> ImageNet-normalised float32 tensor (B, 3, H, W).
 
@@ -44,8 +48,12 @@ def normalize_rgb(images) -> torch.Tensor:
         if images.ndim not in (3, 4) or images.shape[-1] != 3:
             raise ValueError(f"images: expected numpy (B, H, W, 3) or (H, W, 3) RGB, got shape {images.shape}")
         # numpy, single-threaded: torch's thread pool costs more than the arithmetic on data-loader-sized images
-        if images.dtype == np.uint8:
-            x = images.astype(np.float32) / np.float32(255.0)
+        if images.dtype == np.uint8:  # a table of the 256 values per channel: the same float32 arithmetic, 8x faster
+            x = images[None] if images.ndim == 3 else images
+            out = np.empty((x.shape[0], 3, x.shape[1], x.shape[2]), np.float32)
+            for c in range(3):
+                np.take(_UINT8_TABLE[c], x[..., c], out=out[:, c])
+            return torch.from_numpy(out)
         elif np.issubdtype(images.dtype, np.floating):
             x = images.astype(np.float32, copy=False)
             _check_unit_range(float(np.nanmax(x)) if x.size else 0.0)
@@ -209,12 +217,13 @@ class PVNet(nn.Module):
     # TorchScript compiles forward (mvpvnet.predict.export); the config dict stays Python-only
     __jit_unused_properties__ = ["config"]
 
-    def forward(self, x: torch.Tensor) -> PVNetOutput:
-        if not torch.jit.is_scripting():
-            if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3 * self.views:
-                shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-                raise ValueError(f"x: expected (B, {3 * self.views}, H, W) tensor, got {shape}")
-        B, H, W = x.shape[0], x.shape[2], x.shape[3]
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The network up to its 1/4-resolution decoder features, over the whole image: what :meth:`decode` needs.
+
+        x: (B, 3*views, H, W). Returns (x2s (B, c1, H'/2, W'/2) stem features, f4s (B, d4, H'/4, W'/4) decoder
+        features, xp (B, 3*views, H', W') the input) for the input padded to H' x W', multiples of the output stride.
+        """
+        H, W = x.shape[2], x.shape[3]
         m = self.output_stride
         ph, pw = (m - H % m) % m, (m - W % m) % m
         # replicate, not zeros: a zero (mean-grey) band at the border is an edge the network never saw in
@@ -226,18 +235,35 @@ class PVNet(nn.Module):
             top = F.interpolate(top, scale_factor=2.0, mode="bilinear", align_corners=False)
         fm = self.conv8s(torch.cat([top, x8s], 1))
         fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
-        fm = self.conv4s(torch.cat([fm, x4s], 1))
-        fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
+        return x2s, self.conv4s(torch.cat([fm, x4s], 1)), xp
+
+    def decode(self, x2s: torch.Tensor, f4s: torch.Tensor, xp: torch.Tensor) -> torch.Tensor:
+        """The rest of the decoder on :meth:`encode`'s outputs, or on one region of them (a region 4h x 4w px of
+        the image: x2s (B, c1, 2h, 2w), f4s (B, d4, h, w), xp (B, 3*views, 4h, 4w)): (B, views*(2+2K), 4h, 4w),
+        every output of the region. Two 3x3 convolutions and three bilinear upsamplings: a region's outputs are
+        the whole image's except within 8 px of a side of the region that is not the image's."""
+        fm = F.interpolate(f4s, scale_factor=2.0, mode="bilinear", align_corners=False)
         fm = self.conv2s(torch.cat([fm, x2s], 1))
         if self.head_stride == 1:
             fm = F.interpolate(fm, scale_factor=2.0, mode="bilinear", align_corners=False)
-            out = self.convraw(torch.cat([fm, xp], 1))
-        else:
-            # the full-resolution 3x3 convolution is over half of a CPU training step: run it at 1/2 and
-            # upsample its 2 + 2K outputs instead of its 32 input channels
-            out = self.convraw(torch.cat([fm, F.avg_pool2d(xp, 2)], 1))
-            out = F.interpolate(out, scale_factor=2.0, mode="bilinear", align_corners=False)
-        out = out[:, :, :H, :W]
+            return self.convraw(torch.cat([fm, xp], 1))
+        # the full-resolution 3x3 convolution is over half of a CPU training step: run it at 1/2 and
+        # upsample its 2 + 2K outputs instead of its 32 input channels
+        out = self.convraw(torch.cat([fm, F.avg_pool2d(xp, 2)], 1))
+        return F.interpolate(out, scale_factor=2.0, mode="bilinear", align_corners=False)
+
+    def forward(self, x: torch.Tensor) -> PVNetOutput:
+        if not torch.jit.is_scripting():
+            if not isinstance(x, torch.Tensor) or x.ndim != 4 or x.shape[1] != 3 * self.views:
+                shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+                raise ValueError(f"x: expected (B, {3 * self.views}, H, W) tensor, got {shape}")
+        H, W = x.shape[2], x.shape[3]
+        x2s, f4s, xp = self.encode(x)
+        return self.split_outputs(self.decode(x2s, f4s, xp)[:, :, :H, :W])
+
+    def split_outputs(self, out: torch.Tensor) -> PVNetOutput:
+        """:meth:`decode`'s (B, views*(2+2K), H, W) outputs as ``PVNetOutput``."""
+        B, H, W = out.shape[0], out.shape[2], out.shape[3]
         V, K = self.views, self.num_keypoints
         seg = out[:, : 2 * V].reshape(B, V, 2, H, W)
         vector_field = out[:, 2 * V :].reshape(B, V, K, 2, H, W)

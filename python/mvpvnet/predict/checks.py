@@ -1,13 +1,16 @@
 """The checks of a Predictor's arguments and images: each raises a ValueError that names the argument."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
 from ..geometry import check_rigid_transform
 from ..nets.pvnet import normalize_rgb
 
-__all__ = ["PRIORS", "check_priors", "check_keypoints_3d", "check_rig", "as_image_batch", "check_image_size"]
+__all__ = ["PRIORS", "check_priors", "check_keypoints_3d", "check_rig", "as_image_batch", "check_image_size",
+           "check_depth_range", "check_hull_points"]
 
 PRIORS = ("detection", "unimodal")
 
@@ -96,3 +99,28 @@ def check_image_size(K: np.ndarray, H: int, W: int, k_source: str = "K", k_image
             raise ValueError(f"left: images of {W}x{H} px do not fit the intrinsics of {k_source} (principal "
                              f"point ({Kv[0, 2]:.1f}, {Kv[1, 2]:.1f}), images of about "
                              f"{implied[0]}x{implied[1]} px){hint}")
+
+
+def check_depth_range(depth_range_m):
+    """``depth_range_m`` of a Predictor: None, or (near, far) m with 0 < near <= far, finite."""
+    if depth_range_m is None:
+        return None
+    try:
+        near, far = (float(z) for z in depth_range_m)
+    except (TypeError, ValueError):
+        raise ValueError(f"depth_range_m: expected (near, far) in metres, got {depth_range_m!r}") from None
+    if not (0 < near <= far and math.isfinite(far)):
+        raise ValueError(f"depth_range_m: expected 0 < near <= far, finite, got {depth_range_m!r}")
+    return near, far
+
+
+def check_hull_points(hull_points_3d):
+    """``hull_points_3d`` of a Predictor: None, or finite (M, 3) model points, M >= 3, as float64."""
+    if hull_points_3d is None:
+        return None
+    hull_points_3d = np.asarray(hull_points_3d, np.float64)
+    if hull_points_3d.ndim != 2 or hull_points_3d.shape[1] != 3 or len(hull_points_3d) < 3 \
+            or not np.all(np.isfinite(hull_points_3d)):
+        raise ValueError(f"hull_points_3d: expected finite (M, 3) model points, M >= 3, got shape "
+                         f"{hull_points_3d.shape}")
+    return hull_points_3d

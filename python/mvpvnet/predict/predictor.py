@@ -21,11 +21,13 @@ from ..nets.pvnet import PVNet, PVNetOutput
 from ..voting.options import OPTIONS as VOTING_OPTIONS, check_options, integer
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
-from .checks import as_image_batch, check_image_size, check_keypoints_3d, check_priors, check_rig
+from .checks import (as_image_batch, check_depth_range, check_hull_points, check_image_size, check_keypoints_3d,
+                     check_priors, check_rig)
 from .confidence import FrameCalibration, apply_calibration, frame_features
 from .frame_pose import FrameSetup, PosePrediction, solve_frame
 from .export import RUNTIMES, onnxruntime_network
-from .windows import check_two_stage, network_groups
+from .windows import check_two_stage, located_groups, network_groups
+from ..nets.locator import Locator
 from .validity import CHI2_QUANTILE, DEPTH_MARGIN, MAX_MASK_FRACTION, MIN_INLIER_RATIO, ValidityRule
 from ..voting.ransac import ransac_voting
 
@@ -96,6 +98,14 @@ class Predictor:
             object between the depths it can be at (``mvpvnet.predict.windows.epipolar_windows``); a frame whose
             windows give no valid pose, or whose pose does not rest on the reference camera, is predicted again on
             whole images. False: every camera's whole image.
+        locator: the network's object locator (:mod:`mvpvnet.nets.locator`; stored in training checkpoints, read by
+            ``from_checkpoint``), or its dict form: the network runs to its 1/4-resolution features over each
+            whole image, and the rest of its decoder only in a window around the object they show
+            (:func:`mvpvnet.predict.windows.located_groups`: there the outputs are the whole image's); an image
+            where it finds nothing is decoded whole, and a frame its windows give no valid pose is predicted
+            again on whole images. It replaces the coarse pass; with epipolar windows it finds the reference
+            camera's object, the other cameras are decoded on their epipolar windows. None, or a runtime
+            other than "torch": every image decoded whole.
         runtime: what runs the network: "torch", or "onnxruntime" (the optional ``onnxruntime`` package, CPU only:
             the inference copy exported in memory, on as many threads as PyTorch has now, waiting without spinning).
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
@@ -146,6 +156,7 @@ class Predictor:
         window_px=(96, 128),
         runtime: str = "torch",
         epipolar_windows: bool = True,
+        locator=None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -180,22 +191,8 @@ class Predictor:
         if not (math.isfinite(float(keypoint_cov_scale)) and float(keypoint_cov_scale) > 0):
             raise ValueError(f"keypoint_cov_scale: expected a finite number > 0, got {keypoint_cov_scale}")
         self.keypoint_cov_scale = float(keypoint_cov_scale)
-        if depth_range_m is not None:
-            try:
-                near, far = (float(z) for z in depth_range_m)
-            except (TypeError, ValueError):
-                raise ValueError(f"depth_range_m: expected (near, far) in metres, got {depth_range_m!r}") from None
-            if not (0 < near <= far and math.isfinite(far)):
-                raise ValueError(f"depth_range_m: expected 0 < near <= far, finite, got {depth_range_m!r}")
-            depth_range_m = (near, far)
-        self.depth_range_m = depth_range_m
-        if hull_points_3d is not None:
-            hull_points_3d = np.asarray(hull_points_3d, np.float64)
-            if hull_points_3d.ndim != 2 or hull_points_3d.shape[1] != 3 or len(hull_points_3d) < 3 \
-                    or not np.all(np.isfinite(hull_points_3d)):
-                raise ValueError(f"hull_points_3d: expected finite (M, 3) model points, M >= 3, got shape "
-                                 f"{hull_points_3d.shape}")
-        self.hull_points_3d = hull_points_3d
+        self.depth_range_m = depth_range_m = check_depth_range(depth_range_m)
+        self.hull_points_3d = check_hull_points(hull_points_3d)
         self.calibration = None if calibration is None else FrameCalibration.from_dict(calibration, "calibration")
         self.coarse_scale, self.window_px = check_two_stage(coarse_scale, window_px)
         self.device = check_device(device) if device is not None else next(net.parameters()).device
@@ -214,6 +211,9 @@ class Predictor:
                                  f"{self.device}")
             self._forward_net = onnxruntime_network(self._forward_net, threads=torch.get_num_threads())
         self.runtime = runtime
+        self.locator = None if locator is None or runtime != "torch" or not isinstance(net, PVNet) else \
+            Locator.from_dict(locator._asdict() if isinstance(locator, Locator) else locator, "locator",
+                              self.net.conv4s[0].out_channels)
         # the other cameras look only along the reference camera's ray through the object: a rig and the depths
         # the object can be at (the training depths, widened by the validity rule's margin) are needed
         self._epipolar = bool(epipolar_windows) and mode == "parallel" and depth_range_m is not None
@@ -344,7 +344,7 @@ class Predictor:
         results = self._predict_batch(xs, prep_ms, windows=True)
         # windows that gave no valid pose (the coarse pass may have found something else), or epipolar windows of
         # a reference view the pose does not rest on: the frame again, on whole images
-        retry = [b for b, p in enumerate(results) if (self.coarse_scale is not None and not p.valid)
+        retry = [b for b, p in enumerate(results) if ((self.coarse_scale or self.locator) is not None and not p.valid)
                  or (self._epipolar and not (p.valid and p.views_used[0]))]
         if retry:
             again = self._predict_batch([x_v[retry] for x_v in xs], 0.0, windows=False)
@@ -365,7 +365,11 @@ class Predictor:
             # "parallel": every camera's images in one batch (V*B, 3, H, W); "stereo": stacked channels
             x = torch.cat(xs, 1 if self.mode == "stereo" else 0)
             rig = (self.views, self.K, self.T_cam_ref, self._search_depths) if self._epipolar and windows else None
-            groups = network_groups(self._forward, x, self.coarse_scale if windows else None, self.window_px, rig)
+            if self.locator is not None and windows:
+                groups = located_groups(lambda t: self._forward(t, "encode"), lambda *t: self._forward(t, "decode"),
+                                        self.locator, x, self.window_px, rig)
+            else:
+                groups = network_groups(self._forward, x, self.coarse_scale if windows else None, self.window_px, rig)
             self._sync()
             stages = {"network": (time.perf_counter() - t0) * 1e3, "priors": 0.0, "voting": 0.0}
             Kp = self.net.num_keypoints
@@ -395,15 +399,17 @@ class Predictor:
             results.append(pred)
         return results
 
-    def _forward(self, x: torch.Tensor):
-        """The network on (n, C, h, w) inputs: (seg (n, views, 2, h, w), field (n, views, K, 2, h, w)), float."""
-        if self.optimized:
-            x = x.contiguous(memory_format=torch.channels_last)
-        if self.autocast_dtype is not None:
-            with torch.autocast(self.device.type, dtype=self.autocast_dtype):
-                out = self._forward_net(x)
-        else:
-            out = self._forward_net(x)
+    def _forward(self, x, part: str = "forward"):
+        """The network on (n, C, h, w) inputs: (seg (n, views, 2, h, w), field (n, views, K, 2, h, w)), float; or a
+        part of it: "encode" (x an input), "decode" (x its encoding) -- ``PVNet.encode`` / ``decode``."""
+        if self.optimized:  # the inference copy's weights are channels-last: so are its inputs
+            cl = torch.channels_last
+            x = tuple(t.contiguous(memory_format=cl) for t in x) if part == "decode" else x.contiguous(memory_format=cl)
+        with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.autocast_dtype is not None):
+            if part == "encode":
+                return self._forward_net.encode(x)
+            out = self._forward_net(x) if part == "forward" else \
+                self._forward_net.split_outputs(self._forward_net.decode(*x))
         return PVNetOutput(out.seg.float(), out.vector_field.float())
 
     def _votes(self, out, stages: dict):

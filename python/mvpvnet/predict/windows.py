@@ -15,11 +15,12 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["Window", "CONTEXT", "ALIGN_PX", "check_two_stage", "object_box", "object_windows", "epipolar_windows",
-           "crop_windows", "network_groups"]
+__all__ = ["Window", "CONTEXT", "ALIGN_PX", "MARGIN_PX", "check_two_stage", "object_box", "object_windows",
+           "epipolar_windows", "crop_windows", "network_groups", "located_groups"]
 
 CONTEXT = 2.0   # a window is at least this many times the object's box, on each axis
 ALIGN_PX = 16   # window corners and sizes on the network's output stride: the whole image's feature grid
+MARGIN_PX = 16  # a decoder region's outputs are the whole image's 8 px in from its sides: twice that
 
 
 class Window(NamedTuple):
@@ -154,14 +155,7 @@ def network_groups(forward, x: torch.Tensor, coarse_scale, window_px, rig=None) 
     views, K, T_cam_ref, depths = rig
     B = N // views
     groups = _stage(forward, x, list(range(B)), coarse_scale, window_px)
-    boxes = [None] * B
-    for items, wins, out in groups:
-        prob = torch.softmax(out.seg[:, 0], 1)[:, 1].cpu().numpy()
-        for n, i in enumerate(items):
-            box = object_box(prob[n])
-            if box is not None and wins is not None:
-                box = (box[0] + wins[n].x0, box[1] + wins[n].y0, box[2] + wins[n].x0, box[3] + wins[n].y0)
-            boxes[i] = box
+    boxes = _output_boxes(groups, B)
     others = list(range(B, N))
     wins = epipolar_windows([boxes[i % B] for i in others], K[0], [K[i // B] for i in others],
                             [T_cam_ref[i // B] for i in others], depths, tuple(x.shape[2:]), window_px)
@@ -189,4 +183,74 @@ def _windowed(forward, x, items: list, wins: list) -> list:
                        forward(crop_windows(x[[items[n] for n in found]], found_wins))))
     if whole:
         groups.append((whole, None, forward(x[whole])))
+    return groups
+
+
+def located_groups(encode, decode, locator, x: torch.Tensor, window_px, rig=None) -> list:
+    """Groups as :func:`network_groups` gives them, the object found by the network's own locator: ``encode`` (n, C,
+    H, W) -> (x2s, f4s, xp) runs the network up to its 1/4-resolution features over each whole image, the
+    ``locator`` (:class:`mvpvnet.nets.locator.Locator`) reads the object's box off f4s, and ``decode`` (x2s, f4s,
+    xp regions) -> PVNetOutput runs the rest of the decoder only on the window around it (``window_px`` and
+    ``CONTEXT``, as :func:`object_windows`), grown by ``MARGIN_PX``: inside the window its outputs are those of
+    the whole image. An input whose locator finds nothing is decoded whole. With a ``rig`` (as
+    :func:`network_groups`) only the reference camera's inputs are located; each other camera's are decoded on
+    the :func:`epipolar_windows` of the object the reference camera's outputs show.
+    """
+    from ..nets.locator import CELL_PX, locator_prob
+    H, W = x.shape[2:]
+    feats = encode(x)
+    prob = locator_prob(locator, feats[1].float())[:, :math.ceil(H / CELL_PX), :math.ceil(W / CELL_PX)].cpu().numpy()
+    N = x.shape[0]
+    if rig is None:
+        return _decoded(decode, feats, list(range(N)), object_windows(prob, 1.0 / CELL_PX, (H, W), window_px), (H, W))
+    views, K, T_cam_ref, depths = rig
+    B = N // views
+    groups = _decoded(decode, feats, list(range(B)), object_windows(prob[:B], 1.0 / CELL_PX, (H, W), window_px), (H, W))
+    others = list(range(B, N))
+    boxes = _output_boxes(groups, B)
+    wins = epipolar_windows([boxes[i % B] for i in others], K[0], [K[i // B] for i in others],
+                            [T_cam_ref[i // B] for i in others], depths, (H, W), window_px)
+    return groups + _decoded(decode, feats, others, wins, (H, W))
+
+
+def _output_boxes(groups, n: int) -> list:
+    """The object's box (px of the whole image) or None in the outputs of each of the inputs 0 .. n-1 of ``groups``."""
+    boxes = [None] * n
+    for items, wins, out in groups:
+        prob = torch.softmax(out.seg[:, 0], 1)[:, 1].cpu().numpy()
+        for k, i in enumerate(items):
+            box = object_box(prob[k])
+            if box is not None and wins is not None:
+                box = (box[0] + wins[k].x0, box[1] + wins[k].y0, box[2] + wins[k].x0, box[3] + wins[k].y0)
+            boxes[i] = box
+    return boxes
+
+
+def _decoded(decode, feats, items: list, wins: list, image_hw) -> list:
+    """The groups of the inputs ``items`` of the encoding ``feats`` (x2s, f4s, xp), decoded on their windows ``wins``
+    (one size; None: the whole image) each grown by ``MARGIN_PX`` inside the padded image."""
+    from ..nets.locator import CELL_PX
+    x2s, f4s, xp = feats
+    (H, W), (Hp, Wp) = image_hw, xp.shape[2:]
+    found = [(i, win) for i, win in zip(items, wins) if win is not None]
+    whole = [i for i, win in zip(items, wins) if win is None]
+    groups = []
+    if found:
+        h, w = found[0][1].h, found[0][1].w
+        rh, rw = min(h + 2 * MARGIN_PX, Hp), min(w + 2 * MARGIN_PX, Wp)
+        rh, rw = rh - rh % CELL_PX, rw - rw % CELL_PX
+        parts, cuts = ([], [], []), []
+        for i, win in found:
+            ry = CELL_PX * (min(max(win.y0 - MARGIN_PX, 0), Hp - rh) // CELL_PX)
+            rx = CELL_PX * (min(max(win.x0 - MARGIN_PX, 0), Wp - rw) // CELL_PX)
+            for part, a, s in zip(parts, (x2s, f4s, xp), (2, CELL_PX, 1)):
+                part.append(a[i, :, ry // s:(ry + rh) // s, rx // s:(rx + rw) // s])
+            cuts.append((win.y0 - ry, win.x0 - rx))
+        out = decode(*(torch.stack(p) for p in parts))
+        seg = torch.stack([out.seg[n, ..., y:y + h, x_:x_ + w] for n, (y, x_) in enumerate(cuts)])
+        vf = torch.stack([out.vector_field[n, ..., y:y + h, x_:x_ + w] for n, (y, x_) in enumerate(cuts)])
+        groups.append(([i for i, _ in found], [win for _, win in found], type(out)(seg, vf)))
+    if whole:
+        out = decode(x2s[whole], f4s[whole], xp[whole])
+        groups.append((whole, None, type(out)(out.seg[..., :H, :W], out.vector_field[..., :H, :W])))
     return groups

@@ -11,7 +11,10 @@ import numpy as np
 from ..config import ConfigError
 from ..io.files import process_running
 
-__all__ = ["run_dir_for", "check_out_dir", "remove_stale_temp_files"]
+__all__ = ["run_dir_for", "check_out_dir", "remove_stale_temp_files", "two_stage_settings", "training_depth_range",
+           "add_locator"]
+
+LOCATOR_FRAMES = 48  # training frames the object locator is fitted on
 
 
 def run_dir_for(cfg: dict, test_texture: int) -> Path:
@@ -81,3 +84,31 @@ def training_depth_range(dataset, indices, augment_cfg: dict) -> tuple[float, fl
     if augment_cfg.get("enabled") and augment_cfg.get("coarse_p", 0.0) > 0:
         s_lo *= augment_cfg.get("coarse_scale", 1.0)
     return float(z.min() / max(s_hi, 1.0)), float(z.max() / min(s_lo, 1.0))
+
+
+def add_locator(best_path, train_set, device) -> bool:
+    """Fit the network's object locator (:func:`mvpvnet.nets.locator.fit_locator`) with the weights of ``best_path``
+    on up to ``LOCATOR_FRAMES`` of ``train_set``'s whole, unaugmented images and write it into that checkpoint
+    (atomically) as ``locator``. Nothing to do when it holds one. Returns whether it holds one now."""
+    from .. import checkpoint as ckpt
+    from ..nets.locator import Locator, fit_locator
+    from ..nets.pvnet import normalize_rgb
+    ck = ckpt.load(best_path, require=ckpt.PREDICTION_KEYS)
+    if ck.get("locator") is not None:
+        return True
+    net = ckpt.build_net(ck, source=str(best_path)).to(device).eval()
+    picks = np.unique(np.linspace(0, len(train_set) - 1, min(LOCATOR_FRAMES, len(train_set))).round().astype(int))
+
+    def inputs():
+        for j in picks:
+            images = train_set.load_views(int(j))[0]  # (V, H, W, 3): one network input
+            yield normalize_rgb(images).reshape(1, -1, *images.shape[1:3]).to(device)
+
+    try:
+        locator = fit_locator(net, inputs())
+    except ValueError as exc:
+        print(f"[mvpvnet-train] {best_path}: no object locator ({exc}); images are decoded whole")
+        return False
+    ck["locator"] = Locator.to_dict(locator)
+    ckpt.save(ck, best_path)
+    return True

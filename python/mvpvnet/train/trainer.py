@@ -6,7 +6,8 @@ list of :class:`TrainResult`. Under ``torchrun`` it trains with DistributedDataP
 NCCL on CUDA); rank 0 alone logs, validates and writes checkpoints.
 
 Files in the run folder (``<train.out_dir>/<name>/``, or ``.../<name>/T<k>/`` for ``all``):
-``config.yaml``, ``last.pt`` (every ``checkpoint_every`` epochs and at a stop), ``best.pt``,
+``config.yaml``, ``last.pt`` (every ``checkpoint_every`` epochs and at a stop), ``best.pt`` (with the network's
+object locator, :func:`mvpvnet.train.runs.add_locator`, fitted when training ends),
 ``train_log.csv`` (loss per logged step), ``val_log.csv`` (metrics per validation), ``tb/``
 (TensorBoard, when the ``tensorboard`` package is installed). Checkpoints (:mod:`mvpvnet.checkpoint`)
 are written atomically and hold what :meth:`mvpvnet.Predictor.from_checkpoint` needs plus the optimiser,
@@ -35,7 +36,8 @@ from ..keypoints import hull_points
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger
-from .runs import check_out_dir, remove_stale_temp_files, run_dir_for, training_depth_range, two_stage_settings
+from .runs import (add_locator, check_out_dir, remove_stale_temp_files, run_dir_for, training_depth_range,
+                   two_stage_settings)
 
 __all__ = ["TrainResult", "Trainer", "train", "check_device_config", "MIN_IMAGE_PX"]
 
@@ -186,6 +188,8 @@ class Trainer:
                     print(f"[mvpvnet-train] {self.last_path} is already finished ({done}): nothing to do")
                 run.t0 = time.time()
                 run.epochs_done = run.start_epoch
+                if self.is_main and self.best_path.exists():  # a run killed before its locator was written
+                    add_locator(self.best_path, run.train_set, self.device)
                 return self._result(run)
         if self.is_main:
             (self.run_dir / "config.yaml").write_text(dump_config(self.cfg))
@@ -202,6 +206,8 @@ class Trainer:
             logger.close()
         if not self.best_path.exists() and self.is_main:
             raise RuntimeError(f"training of {self.run_dir} ended before any checkpoint was written")
+        if self.is_main:
+            add_locator(self.best_path, run.train_set, self.device)
         return self._result(run)
 
     def _result(self, run: "_Run") -> TrainResult:
