@@ -24,12 +24,14 @@ one run on one machine:
 
 The neighbour is another process running small PyTorch operations on 2 threads with OpenMP's default
 (spinning) waits, as a test run does; this process waits passively (``OMP_WAIT_POLICY=PASSIVE``, which
-``import mvpvnet`` sets before torch loads unless the environment already says otherwise). Each figure is
-the median of the repeats.
+``import mvpvnet`` sets before torch loads unless the environment already says otherwise). Beside it, idle and
+loaded calls alternate (the neighbour stopped with SIGSTOP for the idle ones), so that a machine whose speed
+drifts moves both alike. Each figure is the median of the repeats.
 """
 from __future__ import annotations
 
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -184,16 +186,22 @@ def _variants(net_cfg, views, onnx: bool):
     return rows
 
 
-def _measure(label, mode, net_cfg, views, H, W, repeats, onnx, only=None, device="cpu"):
+def _predictors(mode, net_cfg, views, H, W, onnx, only=None, device="cpu"):
+    """(variant, Predictor, its images) of each variant of ``_variants``, the network wrapped in the stand-in."""
     K, kp3, outs = _scene(H, W)
     images = [_coded_image(H, W, 0)] if mode == "mono" else [_coded_image(H, W, 0), _coded_image(H, W, 1)]
-    rows = []
     for vname, plain, kwargs in _variants(net_cfg, views, onnx):
         if only is not None and vname not in only:
             continue
         pred = Predictor(plain, kp3, K, BASELINE, mode=mode, device=device, **kwargs)
         # the stand-in wraps the network the predictor runs (fused, exported or as given)
         pred._forward_net = RealNetIdealOutputs(pred._forward_net, outs)
+        yield vname, pred, images
+
+
+def _measure(label, mode, net_cfg, views, H, W, repeats, onnx, only=None, device="cpu"):
+    rows = []
+    for vname, pred, images in _predictors(mode, net_cfg, views, H, W, onnx, only, device):
         stages = {k: [] for k in ("network", "priors", "voting", "pnp", "total")}
         for i in range(repeats + 2):
             p = pred.predict(*images)
@@ -205,6 +213,24 @@ def _measure(label, mode, net_cfg, views, H, W, repeats, onnx, only=None, device
     return rows
 
 
+def _idle_and_loaded(fn, neighbour, repeats, warmup=2):
+    """Median ms of ``fn`` with the ``neighbour`` process stopped (SIGSTOP) and running (SIGCONT), the two
+    interleaved in blocks of three calls (the first not timed): a machine whose speed drifts moves both alike, so
+    their ratio is the neighbour's."""
+    for _ in range(warmup):
+        fn()
+    idle, loaded = [], []
+    for _ in range(repeats):
+        for sig, out in ((signal.SIGSTOP, idle), (signal.SIGCONT, loaded)):
+            neighbour.send_signal(sig)
+            fn()  # the first call after the switch settles the caches and the thread pool: not timed
+            for _ in range(2):
+                t0 = time.perf_counter()
+                fn()
+                out.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(idle), statistics.median(loaded)
+
+
 def _print_rows(rows, unit_of):
     for label, size, vname, med in rows:
         unit = unit_of(label)
@@ -214,10 +240,10 @@ def _print_rows(rows, unit_of):
         sys.stdout.flush()
 
 
-def _checkpoint_rows(checkpoint, pair, repeats):
-    """Frames (pairs) per second of ``Predictor.from_checkpoint(checkpoint)`` -- the public defaults -- on a real
-    image pair, as Mono and Parallel, the same on whole images (no locator, no epipolar windows), and "before": whole
-    images, the network as trained, PyTorch voting."""
+def _checkpoint_predictors(checkpoint, pair):
+    """(system, variant, how it looks, Predictor, its images) of ``Predictor.from_checkpoint(checkpoint)`` -- the public
+    defaults -- on a real image pair as Mono and Parallel, the same on whole images (no locator, no epipolar
+    windows), and "before": whole images, the network as trained, PyTorch voting."""
     import cv2
     images = []
     for path in pair:
@@ -225,27 +251,30 @@ def _checkpoint_rows(checkpoint, pair, repeats):
         if img is None:
             raise SystemExit(f"--pair: cannot read {path}")
         images.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-    rows = []
     for mode in ("mono", "parallel"):
         args = images[:1] if mode == "mono" else images
         for vname, kwargs in (("defaults", {}), ("whole images", {"locator": None, "epipolar_windows": False}),
                               ("before", {"locator": None, "epipolar_windows": False, "optimize": False,
                                           "voting_kwargs": {"backend": "torch"}})):
             pred = Predictor.from_checkpoint(checkpoint, mode=mode, **kwargs)
-            ts = _times(lambda: pred.predict(*args), repeats)
-            p = pred.predict(*args)
-            stages = {k: round(v, 1) for k, v in p.timings_ms.items() if k != "total"}
             how = "located" if pred.locator is not None else "epipolar windows" if pred._epipolar else "whole images"
-            rows.append((mode, vname, how, statistics.median(ts), p.valid, stages))
+            yield mode, vname, how, pred, args
+
+
+def _checkpoint_rows(checkpoint, pair, repeats):
+    rows = []
+    for mode, vname, how, pred, args in _checkpoint_predictors(checkpoint, pair):
+        ts = _times(lambda: pred.predict(*args), repeats)
+        p = pred.predict(*args)
+        stages = {k: round(v, 1) for k, v in p.timings_ms.items() if k != "total"}
+        rows.append((mode, vname, how, statistics.median(ts), p.valid, stages))
     return rows
 
 
-def _print_checkpoint_rows(rows, idle=None):
-    for i, (mode, vname, how, ms, valid, stages) in enumerate(rows):
+def _print_checkpoint_rows(rows):
+    for mode, vname, how, ms, valid, stages in rows:
         unit = "frames/s" if mode == "mono" else "pairs/s"
-        share = "" if idle is None else f" | {idle[i][3] / ms:.2f}"
-        print(f"| {mode} | {vname} ({how}) | {ms:.1f} | {1e3 / ms:.1f} {unit} | "
-              f"{valid} | {stages}{share} |")
+        print(f"| {mode} | {vname} ({how}) | {ms:.1f} | {1e3 / ms:.1f} {unit} | {valid} | {stages} |")
 
 
 def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: str = "cpu", checkpoint=None,
@@ -278,8 +307,7 @@ def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: s
         print(f"## {checkpoint} on {pair[0]} (+ {pair[1]}), Predictor.from_checkpoint defaults, idle\n")
         print("| system | variant | ms per frame / pair | rate | valid | stages ms |")
         print("| --- | --- | ---: | ---: | --- | --- |")
-        ck_idle = _checkpoint_rows(checkpoint, pair, repeats)
-        _print_checkpoint_rows(ck_idle)
+        _print_checkpoint_rows(_checkpoint_rows(checkpoint, pair, repeats))
         print()
     print("## Idle\n\n" + header)
     idle = {}
@@ -297,26 +325,31 @@ def run(threads: int = 2, quick: bool = False, neighbour: bool = True, device: s
         proc = subprocess.Popen([sys.executable, "-c", NEIGHBOUR], env=env)
         try:
             time.sleep(2.0)
-            print(f"## Beside a busy neighbour (a process of small PyTorch operations on 2 threads, spinning waits)\n")
+            print("## Beside a busy neighbour (a process of small PyTorch operations on 2 threads, spinning waits)\n")
+            print("Idle and loaded calls interleaved, the neighbour stopped (SIGSTOP) for the idle ones.\n")
             print(machine_line(threads) + "\n")
+            rows = []
             if checkpoint is not None:
-                print("| system | variant | ms per frame / pair | rate | valid | stages ms | share of the idle rate |")
-                print("| --- | --- | ---: | ---: | --- | --- | ---: |")
-                _print_checkpoint_rows(_checkpoint_rows(checkpoint, pair, repeats), ck_idle)
-                print()
-            print("| system | size | variant | idle ms | loaded ms | loaded rate | share of the idle rate |")
-            print("| --- | --- | --- | ---: | ---: | ---: | ---: |")
+                for mode, vname, how, pred, args in _checkpoint_predictors(checkpoint, pair):
+                    if vname == "before":
+                        continue
+                    rows.append((mode, "real pair", f"{vname} ({how})",
+                                 *_idle_and_loaded(lambda: pred.predict(*args), proc, repeats)))
             for H, W in ((180, 320), (360, 640), (720, 1280)):
                 for label, mode, cfg, views in systems:
                     if label not in ("Mono-18/cpu", "Parallel-18/cpu") and not (label == "Parallel-18" and W == 640):
                         continue
-                    for row in _measure(label, mode, cfg, views, H, W, repeats, onnx, only=("one stage", "located")):
-                        base = idle[(row[0], row[1], row[2])]
-                        loaded = row[3]["total"]
-                        print(f"| {row[0]} | {row[1]} | {row[2]} | {base:.1f} | {loaded:.1f} | "
-                              f"{1e3 / loaded:.1f} {unit_of(label)} | {base / loaded:.2f} |")
-                        sys.stdout.flush()
+                    for vname, pred, images in _predictors(mode, cfg, views, H, W, onnx, ("one stage", "located"), device):
+                        rows.append((label, f"{W}x{H}", vname,
+                                     *_idle_and_loaded(lambda: pred.predict(*images), proc, repeats)))
+            print("| system | size | variant | idle ms | loaded ms | loaded rate | share of the idle rate |")
+            print("| --- | --- | --- | ---: | ---: | ---: | ---: |")
+            for label, size, vname, base, loaded in rows:
+                unit = "frames/s" if label.lower().startswith("mono") else "pairs/s"
+                print(f"| {label} | {size} | {vname} | {base:.1f} | {loaded:.1f} | {1e3 / loaded:.1f} {unit} | "
+                      f"{base / loaded:.2f} |")
         finally:
+            proc.send_signal(signal.SIGCONT)
             proc.kill()
             proc.wait()
         print()

@@ -136,10 +136,12 @@ def test_predictor_applies_the_calibration(trained_run):
     from mvpvnet.predict.predictor import Predictor
     ckpt, root = trained_run
     ds = TODDataset(root, "bottle_0", textures=[1, 2])
-    plain = Predictor.from_checkpoint(ckpt, mode="parallel")
+    # whole images: a refused pose is predicted again on them, which is then the pose kept for inspection
+    whole = dict(mode="parallel", locator=None, epipolar_windows=False)
+    plain = Predictor.from_checkpoint(ckpt, **whole)
     assert plain.calibration is None
-    passing = Predictor.from_checkpoint(ckpt, mode="parallel", calibration=_gate(0.0, scale=3.0))
-    refusing = Predictor.from_checkpoint(ckpt, mode="parallel", calibration=_gate(0.99))
+    passing = Predictor.from_checkpoint(ckpt, calibration=_gate(0.0, scale=3.0), **whole)
+    refusing = Predictor.from_checkpoint(ckpt, calibration=_gate(0.99), **whole)
     n_valid = 0
     for i in range(len(ds)):
         s = ds[i]
