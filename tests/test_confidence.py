@@ -163,7 +163,7 @@ def test_garbage_is_never_valid_with_a_calibration(trained_run):
     from mvpvnet.predict.predictor import Predictor
     ckpt, _ = trained_run
     p = Predictor.from_checkpoint(ckpt, mode="parallel", calibration=_gate(0.0))
-    W, H = p._k_image_size
+    W, H = p.image_size
     rng = np.random.default_rng(0)
     for img in (np.zeros((H, W, 3), np.uint8), rng.integers(0, 256, (H, W, 3), dtype=np.uint8)):
         q = p.predict(img, img)

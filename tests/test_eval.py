@@ -234,3 +234,62 @@ def test_whitened_keypoint_errors_of_an_evaluation(trained, monkeypatch):
                             image_scale=1.0)
     assert ev.whitened_keypoint_errors.shape == (3 * 2 * 9,)
     np.testing.assert_allclose(ev.whitened_keypoint_errors, 25.0 / 4.0, rtol=1e-3)
+
+
+class _CropOracle(_Oracle):
+    """The ground truth of the ground-truth crop it is shown: masks and keypoints in the crop's pixels."""
+
+    def __init__(self, dataset, views, keypoints_3d, crop):
+        from mvpvnet.eval.crops import gt_crops
+        super().__init__(dataset, views)
+        self.crops = {}
+        for s in self.truth.values():
+            images, _, offsets = gt_crops(s, keypoints_3d, crop, views)
+            self.crops[images[0].tobytes()] = (s, offsets)
+        self.crop = crop
+
+    def predict(self, left, right=None):
+        s, offsets = self.crops[np.ascontiguousarray(left).tobytes()]
+        W, H = self.crop
+        masks = np.stack([m[y0:y0 + H, x0:x0 + W] for m, (x0, y0) in zip([s.mask_left, s.mask_right], offsets)])
+        kp = np.stack([k - (x0, y0) for k, (x0, y0) in zip([s.keypoints_left, s.keypoints_right], offsets)])
+        cov = np.tile(4.0 * np.eye(2), kp.shape[:2] + (1, 1))
+        return SimpleNamespace(R=s.R, t=s.t, valid=True, keypoints_px=kp, masks=masks, keypoint_cov_px2=cov)
+
+
+def test_ground_truth_crop_scores_in_the_whole_image(trained, tmp_path, monkeypatch):
+    """The oracle protocol: an oracle of the crops scores exactly (masks and keypoints put back where the crop
+    was cut), its labels say so, and the predictor gets the crop's intrinsics and size."""
+    root, res = trained
+    from mvpvnet.data.tod import TODDataset
+    ds = TODDataset(root, "mug_0")
+    seen = []
+
+    def oracle(net, ck_, K, mode, priors, device, T_cam_ref=None, image_size=None, **_):
+        seen.append((np.asarray(K).shape, image_size))
+        return _CropOracle(ds, 2, ck_["keypoints_3d"], (64, 48))
+
+    monkeypatch.setattr(E, "dataset_predictor", oracle)
+    rep = E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "c", overlays=0, progress=False,
+                                dataset=ds, modes=["parallel"], crop="64x48")
+    a = rep.summaries["parallel"]["average"]
+    assert a["mask_ap70_left"] == 1.0 and a["mask_ap70_right"] == 1.0 and a["mae_m"] == pytest.approx(0.0, abs=1e-9)
+    assert a["kp_px_median_left"] == pytest.approx(0.0, abs=1e-3) and a["kp_px_p90_right"] == pytest.approx(0.0, abs=1e-3)
+    assert rep.labels["parallel"].endswith("(GT crop 64x48, oracle)")
+    assert seen and all(shape == (2, 3, 3) and size == (64, 48) for shape, size in seen)
+    with pytest.raises(ValueError, match="crop: 4000x48 px is larger than"):
+        E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / "d", overlays=0, progress=False,
+                              dataset=ds, modes=["parallel"], crop="4000x48")
+
+
+def test_ground_truth_crop_of_the_whole_image_is_the_whole_image(trained, tmp_path):
+    """A real (2-step) network: the crop the size of the image evaluates as no crop does."""
+    root, res = trained
+    from mvpvnet.data.tod import TODDataset
+    s = TODDataset(root, "mug_0")[0]
+    h, w = s.left.shape[:2]
+    a, b = (E.evaluate_checkpoint(res.best_checkpoint, root, out_dir=tmp_path / n, overlays=0, progress=False,
+                                  modes=["mono"], crop=c).summaries["mono"]["average"]
+            for n, c in (("whole", None), ("crop", f"{w}x{h}")))
+    for key in ("n", "n_failed", "mask_ap70_left", "p2d", "mae_m", "kp_px_median_left"):
+        assert a[key] == b[key] or a[key] == pytest.approx(b[key]), key

@@ -35,6 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="RANSAC voting in plain PyTorch (any device) or by the extension's CPU kernels (cpp: "
                         "several times faster on a CPU; CPU only); auto: cpp on the CPU, torch elsewhere "
                         "(default: auto)")
+    p.add_argument("--crop", nargs=2, metavar=("gt", "WxH"), default=None,
+                   help="oracle protocol: crop every view to WxH stored px around its projected ground-truth object "
+                        "centre first, as KeyPose (180x120 at its scale) and KVN (224x126) evaluate; labelled so")
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p
 
@@ -67,13 +70,20 @@ def _main(args) -> int:
         raise ValueError(f"--max-samples: expected >= 1, got {args.max_samples}")
     if args.overlays < 0:
         raise ValueError(f"--overlays: expected >= 0, got {args.overlays}")
+    crop = None
+    if args.crop is not None:
+        if args.crop[0] != "gt":
+            raise ValueError(f"--crop: the only crop is 'gt' (around the ground-truth centre), got {args.crop[0]!r}")
+        from ..eval.crops import parse_crop
+        crop = parse_crop(args.crop[1])
     if args.device is not None:
         from ..devices import check_device
         check_device(args.device, "--device")
     rep = evaluate_checkpoint(args.checkpoint, args.data, object_name=args.object, textures=textures,
                               modes=args.mode, out_dir=args.out, priors=not args.no_priors,
                               max_samples=args.max_samples, overlays=args.overlays, device=args.device,
-                              model_path=args.model_path, cameras=args.cameras, voting_backend=args.voting_backend)
+                              model_path=args.model_path, cameras=args.cameras, voting_backend=args.voting_backend,
+                              crop=crop)
     print(rep.files["summary_md"].read_text())
     print(f"outputs in {rep.out_dir}: summary.json, summary.md, report.md, summary.csv, per_sample.csv, bop/, "
           f"accuracy_curve.png, overlays/ ({len(rep.files.get('overlays', []))} PNGs)")

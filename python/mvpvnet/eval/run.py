@@ -36,7 +36,9 @@ from ..checkpoint import ImageRescale
 from ..geometry import project, stereo_right_transform
 from .calibration import scale_from_whitened, whitened_keypoint_errors
 from .errors import mask_iou
-from ..systems import SYSTEM_LABELS, image_views, network_variant, require_system, system_label, systems_for
+from ..systems import (SYSTEM_LABELS, image_views, network_variant, network_views, require_system, system_label,
+                       systems_for)
+from .crops import crop_label, gt_crops, parse_crop
 from .scoring import evaluate_pose, is_failed, summarize, summary_values
 from .tables import average_row
 
@@ -107,13 +109,13 @@ CAMERAS = ("pair", "all")  # evaluate_*(cameras=...): the rectified pair, or eve
 
 
 def dataset_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bool, device, T_cam_ref=None,
-                   voting_backend: str = "auto"):
+                   voting_backend: str = "auto", image_size=None):
     """Predictor of ``net`` as system ``mode`` for images of intrinsics ``K_scaled`` ((3, 3), or one per
     camera) (the checkpoint's keypoints, baseline and detection-prior N_min); ``T_cam_ref``: a rig's
     camera <- left transforms ("parallel" on more than the pair); ``voting_backend``: ``ransac_voting``'s
-    ``backend``."""
+    ``backend``; ``image_size``: (W, H) of the images K belongs to (a crop's)."""
     from ..predict.predictor import Predictor
-    kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref,
+    kwargs = dict(mode=mode, priors=priors, device=device, T_cam_ref=T_cam_ref, image_size=image_size,
                   voting_kwargs={"backend": voting_backend}, **ckpt.predictor_kwargs(ck, mode))
     return Predictor(net, np.asarray(ck["keypoints_3d"], np.float64), K_scaled, float(ck["baseline"]), **kwargs)
 
@@ -121,7 +123,7 @@ def dataset_predictor(net, ck: dict, K_scaled: np.ndarray, mode: str, priors: bo
 def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
                      image_scale: float | None = None, device=None, progress: bool = True,
                      keep_predictions: Sequence[int] = (), desc: str | None = None,
-                     cameras: str = "pair", voting_backend: str = "auto") -> IndexEvaluation:
+                     cameras: str = "pair", voting_backend: str = "auto", crop=None) -> IndexEvaluation:
     """Run ``net`` (weights of checkpoint dict ``ck``) as system ``mode`` over dataset frames ``indices``.
 
     Images are resized by ``image_scale`` (default: the checkpoint's) before the network; metrics use the
@@ -130,7 +132,9 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
     ``cameras="all"`` (mode "parallel"): every camera of the frame's rig (``StereoSample.extra_views``)
     joins the solve; the pose metrics stay on the left camera, and the masks of the cameras beyond the
     pair are scored into ``PoseRecord.mask_iou_extra``. ``voting_backend``: ``ransac_voting``'s ``backend``
-    ("torch" or "cpp"). Damaged frames (SampleError) are skipped and counted.
+    ("torch" or "cpp"). ``crop`` (W, H): every view cropped around its projected ground-truth object centre first
+    (:mod:`mvpvnet.eval.crops`, an oracle protocol); masks and keypoints are scored in the whole image.
+    Damaged frames (SampleError) are skipped and counted.
     """
     from tqdm.auto import tqdm
     from ..data.tod_labels import SampleError
@@ -139,6 +143,8 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
         raise ValueError(f"cameras: expected one of {CAMERAS}, got {cameras!r}")
     if cameras == "all" and mode != "parallel":
         raise ValueError(f"cameras: 'all' needs mode 'parallel' (one network per camera), got mode {mode!r}")
+    if cameras == "all" and crop is not None:
+        raise ValueError("crop: the ground-truth crop is of the pair; it does not take cameras='all'")
     if device is None:
         device = next(net.parameters()).device
     scale = ckpt.image_scale(ck, image_scale)
@@ -161,8 +167,15 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                 skipped += 1
                 continue
             K = np.asarray(s.K, np.float64)
+            views, offsets = [s.left, s.right], np.zeros((2, 2))
             rescale = ImageRescale.of(s.left.shape, scale)
             Ks = rescale.intrinsics(K)
+            if crop is not None:
+                views, K_crops, offs = gt_crops(s, points, crop, image_views(mode), shared=network_views(mode) == 2)
+                offsets[:len(offs)] = offs
+                rescale = ImageRescale.of(views[0].shape, scale)
+                Ks = np.stack([rescale.intrinsics(k) for k in K_crops]) if len(K_crops) > 1 else rescale.intrinsics(K_crops[0])
+                predictors.clear()  # one K per frame
             extra = tuple(s.extra_views) if cameras == "all" else ()
             rig = None
             if extra:
@@ -171,23 +184,28 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             key = Ks.tobytes() + np.float64(s.baseline).tobytes() + b"".join(T.tobytes() for T in rig or ())
             if key not in predictors:
                 ck_view = dict(ck, baseline=float(s.baseline))
+                size = None if crop is None else rescale.image(views[0]).shape[1::-1]
                 predictors[key] = dataset_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig,
-                                                 voting_backend=voting_backend)
+                                                 voting_backend=voting_backend, image_size=size)
             pred = predictors[key]
-            images = [rescale.image(s.left)]
+            images = [rescale.image(views[0])]
             if image_views(mode) == 2:
-                images += [rescale.image(s.right)] + [rescale.image(c.image) for c in extra]
+                images += [rescale.image(views[1])] + [rescale.image(c.image) for c in extra]
             t0 = time.perf_counter()
             p = pred.predict(*images)
             ms = (time.perf_counter() - t0) * 1e3
             ok = bool(p.valid) and p.R is not None and np.all(np.isfinite(p.R)) and np.all(np.isfinite(p.t))
             R_est, t_est = (np.asarray(p.R, np.float64), np.asarray(p.t, np.float64).reshape(3)) if ok else (None, None)
             masks = np.asarray(p.masks) if p.masks is not None else None
-            m_left = rescale.stored_mask(masks[0]) if masks is not None else None
-            m_right = rescale.stored_mask(masks[1]) if masks is not None and len(masks) > 1 else None
+            if masks is not None:  # in the stored image's pixels (a crop's pasted where it was cut)
+                masks = np.stack([_pasted(rescale.stored_mask(m), offsets[v], s.left.shape) if v < 2
+                                  else rescale.stored_mask(m) for v, m in enumerate(masks)])
+            m_left = masks[0] if masks is not None else None
+            m_right = masks[1] if masks is not None and len(masks) > 1 else None
             kp_pred = [None, None]
             if p.keypoints_px is not None:
                 kp_all = np.array(rescale.stored_px(p.keypoints_px), np.float64)
+                kp_all[:2] += offsets[:len(kp_all[:2]), None]
                 voted = getattr(p, "keypoint_valid", None)
                 if voted is not None:
                     kp_all[~np.asarray(voted, bool)] = np.nan
@@ -199,7 +217,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                 n = min(len(p.keypoints_px), 2)
                 voted = getattr(p, "keypoint_valid", None)
                 whitened.append(whitened_keypoint_errors(
-                    p.keypoints_px[:n], kp_cov[:n], np.stack([rescale.network_px(k) for k in kp_true[:n]]),
+                    p.keypoints_px[:n], kp_cov[:n], np.stack([rescale.network_px(k - offsets[v]) for v, k in enumerate(kp_true[:n])]),
                     None if voted is None else np.asarray(voted)[:n]))
             rec = evaluate_pose(
                 R_est, t_est, s.R, s.t, points=points, K=K, diameter_m=diameter, symmetric=symmetric,
@@ -211,21 +229,30 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                 mask_pred_left=m_left, mask_gt_left=s.mask_left if m_left is not None else None,
                 mask_pred_right=m_right, mask_gt_right=s.mask_right if m_right is not None else None)
             if extra and masks is not None:
-                rec = replace(rec, mask_iou_extra=tuple(mask_iou(rescale.stored_mask(masks[2 + c]), cam.mask)
+                rec = replace(rec, mask_iou_extra=tuple(mask_iou(masks[2 + c], cam.mask)
                                                         for c, cam in enumerate(extra)))
             records.append(rec)
             kp = None
             if i in keep and p.keypoints_px is not None:
-                kp = rescale.stored_px(p.keypoints_px)
-            kept_masks = None
-            if i in keep and masks is not None:
-                kept_masks = np.stack([rescale.stored_mask(m) for m in masks])
+                kp = np.array(rescale.stored_px(p.keypoints_px), np.float64)
+                kp[:2] += offsets[:len(kp[:2]), None]
+            kept_masks = masks if i in keep else None
             used = tuple(np.asarray(getattr(p, "views_used", ()), bool).tolist()) if p.valid else ()
             samples.append(SampleOutcome(int(i), int(s.texture), int(s.pose), int(s.frame), rec, R_est, t_est,
                                          kp, kept_masks, ms, used))
     bar.close()
     return IndexEvaluation(records, samples, skipped,
                            np.concatenate(whitened) if whitened else np.zeros(0))
+
+
+def _pasted(mask: np.ndarray, offset, image_shape) -> np.ndarray:
+    """``mask`` of a crop at ``offset`` (x0, y0) in an image of ``image_shape``; the whole image's mask as it is."""
+    if mask.shape == tuple(image_shape[:2]):
+        return mask
+    out = np.zeros(image_shape[:2], bool)
+    x0, y0 = (int(v) for v in offset)
+    out[y0:y0 + mask.shape[0], x0:x0 + mask.shape[1]] = mask
+    return out
 
 
 def keypoint_cov_scale(net, ck: dict, dataset, indices: Sequence[int], *, mode: str, priors: bool = True,
@@ -307,7 +334,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
                         textures: Sequence[int] | None = None, modes: Sequence[str] | None = None,
                         out_dir: str | Path | None = None, priors: bool = True, max_samples: int | None = None,
                         overlays: int = 4, device=None, model_path=None, progress: bool = True,
-                        dataset=None, cameras: str = "pair", voting_backend: str = "auto") -> EvaluationReport:
+                        dataset=None, cameras: str = "pair", voting_backend: str = "auto", crop=None) -> EvaluationReport:
     """Evaluate ``checkpoint`` on ``textures`` (default: the checkpoint's held-out texture) of
     ``object_name`` (default: the checkpoint's) under ``data_root`` (default: the training root).
 
@@ -315,9 +342,12 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     a stereo net). max_samples: cap per texture (evenly spaced frames). cameras: "pair", or "all" to run
     "parallel" on every camera of the data's rig (``rig.json``; its label then says how many cameras).
     voting_backend: ``ransac_voting``'s ``backend``: "auto" (the default: "cpp" on the CPU, else "torch"),
-    "torch" (plain PyTorch) or "cpp" (the extension's CPU kernels, several times faster on a CPU). Returns the numbers and writes the files listed in the module docstring into ``out_dir`` (default
-    ``<checkpoint dir>/eval``).
+    "torch" (plain PyTorch) or "cpp" (the extension's CPU kernels, several times faster on a CPU). crop: (W, H) or
+    "WxH" in the stored images' pixels, the ground-truth crop (:mod:`mvpvnet.eval.crops`, an oracle protocol: every
+    label says so). Returns the numbers and writes the files listed in the module docstring into ``out_dir``
+    (default ``<checkpoint dir>/eval``).
     """
+    crop = None if crop is None else parse_crop(crop, "crop")
     if cameras not in CAMERAS:
         raise ValueError(f"cameras: expected one of {CAMERAS}, got {cameras!r}")
     from ..voting.stages import BACKENDS
@@ -360,7 +390,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
     samples: dict = {}
     skipped = 0
     variant = network_variant(ck["model_config"])
-    labels = {m: system_label(m, ck["model_config"].get("backbone", "resnet18")) + variant for m in modes}
+    labels = {m: system_label(m, ck["model_config"].get("backbone", "resnet18")) + variant
+              + ("" if crop is None else crop_label(crop)) for m in modes}
     if cameras == "all" and "parallel" in modes:
         first = next((per_tex_idx[t][0] for t in textures if per_tex_idx[t]), None)
         n_cams = 2 + (len(dataset.rig_cameras(first)) if first is not None else 0)
@@ -373,7 +404,7 @@ def evaluate_checkpoint(checkpoint: str | Path, data_root: str | Path | None = N
             res = evaluate_indices(net, ck, dataset, per_tex_idx[t], mode=mode, priors=priors, device=device,
                                    progress=progress, keep_predictions=overlay_idx,
                                    desc=f"{labels[mode]} T{t}", cameras=cameras if mode == "parallel" else "pair",
-                                   voting_backend=voting_backend)
+                                   voting_backend=voting_backend, crop=crop)
             per_texture[t] = summary_objs[(object_name, labels[mode], t)] = summarize(res.records)
             samples[mode] += res.samples
             skipped += res.skipped

@@ -10,7 +10,7 @@ from ..geometry import check_rigid_transform
 from ..nets.pvnet import normalize_rgb
 
 __all__ = ["PRIORS", "check_priors", "check_keypoints_3d", "check_rig", "as_image_batch", "check_image_size",
-           "check_depth_range", "check_hull_points"]
+           "check_depth_range", "check_hull_points", "check_size"]
 
 PRIORS = ("detection", "unimodal")
 
@@ -83,12 +83,14 @@ PRINCIPAL_POINT_RANGE = (0.3, 0.7)  # (cx + 0.5) / W and (cy + 0.5) / H of an im
 
 def check_image_size(K: np.ndarray, H: int, W: int, k_source: str = "K", k_image_size=None) -> None:
     """ValueError when H x W images cannot be the images the (V, 3, 3) intrinsics ``K`` belong to: not the
-    ``k_image_size`` (W, H) they were stored with, or the principal point outside the central part of the
-    image (another resolution, a crop). ``k_source`` names where K came from."""
-    if k_image_size is not None and (W, H) != tuple(k_image_size):
-        raise ValueError(f"left: images of {W}x{H} px, but the intrinsics of {k_source} are those of "
-                         f"{k_image_size[0]}x{k_image_size[1]} images (resize the images to that size, or pass the K "
-                         "of yours; mvpvnet-predict rescales for you)")
+    ``k_image_size`` (W, H) they were stored with, or, where that size is not known, the principal point outside
+    the central part of the image (another resolution, a crop). ``k_source`` names where K came from."""
+    if k_image_size is not None:
+        if (W, H) != tuple(k_image_size):
+            raise ValueError(f"left: images of {W}x{H} px, but the intrinsics of {k_source} are those of "
+                             f"{k_image_size[0]}x{k_image_size[1]} images (resize the images to that size, or pass "
+                             "the K of yours; mvpvnet-predict rescales for you)")
+        return
     lo, hi = PRINCIPAL_POINT_RANGE
     for Kv in K:
         fu, fv = (Kv[0, 2] + 0.5) / max(W, 1), (Kv[1, 2] + 0.5) / max(H, 1)
@@ -124,3 +126,17 @@ def check_hull_points(hull_points_3d):
         raise ValueError(f"hull_points_3d: expected finite (M, 3) model points, M >= 3, got shape "
                          f"{hull_points_3d.shape}")
     return hull_points_3d
+
+
+def check_size(size, name: str) -> tuple[int, int] | None:
+    """None, or (width, height) of an image: two positive integers."""
+    if size is None:
+        return None
+    try:
+        w, h = size
+        ok = all(float(v) == int(v) and int(v) >= 1 for v in (w, h))
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name}: expected (width, height), positive integers, got {size!r}")
+    return int(w), int(h)

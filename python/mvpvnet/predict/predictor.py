@@ -22,7 +22,7 @@ from ..voting.options import OPTIONS as VOTING_OPTIONS, check_options, integer
 from ..voting.priors import enforce_detection, unimodal_mask
 from ..systems import SYSTEMS, default_system, image_views, network_views
 from .checks import (as_image_batch, check_depth_range, check_hull_points, check_image_size, check_keypoints_3d,
-                     check_priors, check_rig)
+                     check_priors, check_rig, check_size)
 from .confidence import FrameCalibration, apply_calibration, frame_features
 from .frame_pose import FrameSetup, PosePrediction, solve_frame
 from .export import RUNTIMES, onnxruntime_network
@@ -106,6 +106,8 @@ class Predictor:
             again on whole images. It replaces the coarse pass; with epipolar windows it finds the reference
             camera's object, the other cameras are decoded on their epipolar windows. None, or a runtime
             other than "torch": every image decoded whole.
+        image_size: (width, height) of the images ``K`` belongs to: images of another size are refused, and the principal
+            point is not tested (a crop's lies anywhere). None: it must lie in the central part of the image.
         runtime: what runs the network: "torch", or "onnxruntime" (the optional ``onnxruntime`` package, CPU only:
             the inference copy exported in memory, on as many threads as PyTorch has now, waiting without spinning).
         optimize: run a ``PVNet`` as an inference copy (``mvpvnet.nets.fuse.inference_copy``: batch norms
@@ -157,6 +159,7 @@ class Predictor:
         runtime: str = "torch",
         epipolar_windows: bool = True,
         locator=None,
+        image_size=None,
     ):
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
@@ -211,6 +214,7 @@ class Predictor:
                                  f"{self.device}")
             self._forward_net = onnxruntime_network(self._forward_net, threads=torch.get_num_threads())
         self.runtime = runtime
+        self.image_size = check_size(image_size, "image_size")
         self.locator = None if locator is None or runtime != "torch" or not isinstance(net, PVNet) else \
             Locator.from_dict(locator._asdict() if isinstance(locator, Locator) else locator, "locator",
                               self.net.conv4s[0].out_channels)
@@ -292,10 +296,9 @@ class Predictor:
         if mode is None:
             mode = default_system(net.views)
         kwargs = {**ckpt.predictor_kwargs(ck, mode), **kwargs}
-        pred = cls(net, keypoints_3d, K, baseline, mode=mode, **kwargs)
-        pred._k_source = f"the checkpoint {path}" if k_from_checkpoint else "K"
         size = ck.get("image_size") if k_from_checkpoint else None
-        pred._k_image_size = None if size is None else (int(size[0]), int(size[1]))
+        pred = cls(net, keypoints_3d, K, baseline, mode=mode, **{"image_size": size, **kwargs})
+        pred._k_source = f"the checkpoint {path}" if k_from_checkpoint else "K"
         return pred
 
     # -- input handling -------------------------------------------------------------------------
@@ -337,7 +340,7 @@ class Predictor:
             xs.append(x_v)
             batched = b_v
         B, _, H, W = xs[0].shape
-        check_image_size(self.K, H, W, getattr(self, "_k_source", "K"), getattr(self, "_k_image_size", None))
+        check_image_size(self.K, H, W, getattr(self, "_k_source", "K"), self.image_size)
         if B == 0:
             return []
         prep_ms = (time.perf_counter() - t_start) * 1e3 / B
