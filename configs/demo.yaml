@@ -4,13 +4,14 @@
 # instance per pose sequence), placement and light; the held-out texture 0 (wood) is never seen in
 # training. bottle_0 because its pose is fixed by its silhouette and refraction; mug_0, whose azimuth
 # only its glass handle shows, is the harder case (benchmarks/RESULTS.md: the same recipe leaves its
-# keypoints ~20 px off). Trains the MONO network -- the CPU-sized variant of PVNet-ResNet18 (width 0.25,
-# output stride 16, the light head; labelled "/cpu" in every table) -- for a fixed number of optimiser
-# steps, then evaluates the same weights on the held-out texture twice: as Mono-18/cpu (left view + PnP) and as Parallel-18/cpu (each
-# view through the network, then the joint stereo PnP). fp32 throughout, so the numbers are the same
-# on CPUs with and without bf16.
+# keypoints ~20 px off). Trains the single-view network -- the CPU-sized variant of PVNet-ResNet18 (width
+# 0.25, output stride 16, the light head; labelled "/cpu" in every table) -- on the images of both cameras,
+# each alone (system parallel, as the thesis trains Parallel's network; `system=mono` trains on the left
+# images only), for a fixed number of optimiser steps, then evaluates the same weights on the held-out
+# texture twice: as Mono-18/cpu (left view + PnP) and as Parallel-18/cpu (each view through the network,
+# then the joint stereo PnP). fp32 throughout, so the numbers are the same on CPUs with and without bf16.
 name: demo
-system: mono
+system: parallel        # both cameras' images: the right view as strong as the left (benchmarks/RESULTS.md)
 seed: 0                 # 0 .. 2**32-1 (every numeric key's range: docs/training.md, Ranges)
 model:
   backbone: resnet18

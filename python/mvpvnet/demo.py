@@ -3,7 +3,8 @@
 ``python -m mvpvnet.demo [key=value ...]`` (overrides of ``configs/demo.yaml``, e.g. ``train.epochs=4``):
 
 1. synthesises (and caches) a small TOD-layout stereo set with :func:`mvpvnet.data.synth.generate`;
-2. trains the monocular PVNet on the training textures (leave-one-texture-out);
+2. trains the single-view PVNet on both cameras' images of the training textures, each alone (leave-one-texture-out;
+   ``system=mono``: the left images only);
 3. calibrates the confidence, the validity gate and the pose covariance of both systems on fresh scenes of
    the held-out texture rendered with another seed (``synth.calibration_*``; ``mvpvnet-calibrate``), written
    to ``calibrated.pt`` beside ``best.pt``;
@@ -85,16 +86,24 @@ def calibrate(cfg: dict, result, progress: bool = True) -> Path:
     return out
 
 
+def _check_system(cfg: dict) -> None:
+    """The demo trains a single-view network (on the left images, or on both cameras' as Parallel's) and reports it
+    as Mono-18 and Parallel-18: another system is an override it cannot honour, refused."""
+    if cfg["system"] not in ("mono", "parallel"):
+        raise ConfigError(f"config key 'system': the demo trains the single-view network (mono or parallel) and "
+                          f"reports it as Mono-18 and Parallel-18; got {cfg['system']!r} (train it with mvpvnet-train "
+                          f"--config configs/stereo18.yaml or configs/stereo34.yaml)")
+
+
 def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
-    """Synthesise, train the mono net, evaluate it as Mono-18 and Parallel-18; returns the numbers."""
+    """Synthesise, train the single-view net, evaluate it as Mono-18 and Parallel-18; returns the numbers."""
     from .eval.run import evaluate_checkpoint
     from .train.trainer import train
     times = {}
     t0 = time.time()
     synthesize(cfg)
     times["synthesis_s"] = time.time() - t0
-    if cfg["system"] != "mono":
-        raise ConfigError(f"config key 'system': the demo trains the mono network, got {cfg['system']!r}")
+    _check_system(cfg)
     t0 = time.time()
     result = train(cfg, resume=False)[0]
     times["training_s"] = time.time() - t0
@@ -123,10 +132,7 @@ def main(argv=None) -> int:
         return 0
     try:
         cfg = load_config(_demo_config_path(), argv)
-        if cfg["system"] != "mono":  # run_demo trains the mono network: an override it cannot honour is refused
-            raise ConfigError(f"config key 'system': the demo trains the mono network and reports it as Mono-18 and "
-                              f"Parallel-18; got {cfg['system']!r} (train it with mvpvnet-train --config "
-                              f"configs/{ {'parallel': 'parallel18'}.get(cfg['system'], 'stereo18')}.yaml)")
+        _check_system(cfg)
     except (ConfigError, FileNotFoundError) as exc:
         print(f"mvpvnet.demo: {exc}", file=sys.stderr)
         return 2
