@@ -181,16 +181,16 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
             if extra:
                 rig = [np.eye(4), stereo_right_transform(float(s.baseline))] + [np.asarray(c.T_cam_left) for c in extra]
                 Ks = np.stack([Ks, Ks] + [rescale.intrinsics(np.asarray(c.K, np.float64)) for c in extra])
-            key = Ks.tobytes() + np.float64(s.baseline).tobytes() + b"".join(T.tobytes() for T in rig or ())
-            if key not in predictors:
-                ck_view = dict(ck, baseline=float(s.baseline))
-                size = None if crop is None else rescale.image(views[0]).shape[1::-1]
-                predictors[key] = dataset_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig,
-                                                 voting_backend=voting_backend, image_size=size)
-            pred = predictors[key]
             images = [rescale.image(views[0])]
             if image_views(mode) == 2:
                 images += [rescale.image(views[1])] + [rescale.image(c.image) for c in extra]
+            key = Ks.tobytes() + np.float64(s.baseline).tobytes() + b"".join(T.tobytes() for T in rig or ())
+            if key not in predictors:
+                ck_view = dict(ck, baseline=float(s.baseline))
+                size = None if crop is None else images[0].shape[1::-1]
+                predictors[key] = dataset_predictor(net, ck_view, Ks, mode, priors, device, T_cam_ref=rig,
+                                                 voting_backend=voting_backend, image_size=size)
+            pred = predictors[key]
             t0 = time.perf_counter()
             p = pred.predict(*images)
             ms = (time.perf_counter() - t0) * 1e3
@@ -202,10 +202,11 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                                   else rescale.stored_mask(m) for v, m in enumerate(masks)])
             m_left = masks[0] if masks is not None else None
             m_right = masks[1] if masks is not None and len(masks) > 1 else None
-            kp_pred = [None, None]
-            if p.keypoints_px is not None:
-                kp_all = np.array(rescale.stored_px(p.keypoints_px), np.float64)
-                kp_all[:2] += offsets[:len(kp_all[:2]), None]
+            kp_pred, kp_stored = [None, None], None
+            if p.keypoints_px is not None:  # in the stored image's pixels (a crop's moved by its offset)
+                kp_stored = np.array(rescale.stored_px(p.keypoints_px), np.float64)
+                kp_stored[:2] += offsets[:len(kp_stored[:2]), None]
+                kp_all = kp_stored.copy()
                 voted = getattr(p, "keypoint_valid", None)
                 if voted is not None:
                     kp_all[~np.asarray(voted, bool)] = np.nan
@@ -232,10 +233,7 @@ def evaluate_indices(net, ck: dict, dataset, indices: Sequence[int], *, mode: st
                 rec = replace(rec, mask_iou_extra=tuple(mask_iou(masks[2 + c], cam.mask)
                                                         for c, cam in enumerate(extra)))
             records.append(rec)
-            kp = None
-            if i in keep and p.keypoints_px is not None:
-                kp = np.array(rescale.stored_px(p.keypoints_px), np.float64)
-                kp[:2] += offsets[:len(kp[:2]), None]
+            kp = kp_stored if i in keep else None
             kept_masks = masks if i in keep else None
             used = tuple(np.asarray(getattr(p, "views_used", ()), bool).tolist()) if p.valid else ()
             samples.append(SampleOutcome(int(i), int(s.texture), int(s.pose), int(s.frame), rec, R_est, t_est,

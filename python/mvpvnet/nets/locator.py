@@ -31,7 +31,9 @@ class Locator(NamedTuple):
 
     @classmethod
     def from_dict(cls, value, name: str = "locator", channels: int | None = None) -> "Locator":
-        """Check and read a ``to_dict`` form (``channels``: the network's d4, when known)."""
+        """Check and read a ``to_dict`` form, or a Locator (``channels``: the network's d4, when known)."""
+        if isinstance(value, cls):
+            value = value.to_dict()
         try:
             weight = np.asarray(value["weight"], np.float64)
             bias = float(value["bias"])
@@ -51,7 +53,7 @@ def locator_prob(locator: Locator, f4s: torch.Tensor) -> torch.Tensor:
     return torch.sigmoid(torch.einsum("bchw,c->bhw", f4s, w) + locator.bias)
 
 
-def _network_prob(net, x2s, f4s, xp, views: int) -> torch.Tensor:
+def _network_prob(net, x2s, f4s, xp) -> torch.Tensor:
     """(B, h, w): the network's object probability averaged over each cell (over its views: the largest)."""
     out = net.split_outputs(net.decode(x2s, f4s, xp))
     prob = torch.softmax(out.seg.float(), 2)[:, :, 1].amax(1)
@@ -68,7 +70,7 @@ def fit_locator(net, inputs: Iterable[torch.Tensor], seed: int = 0, steps: int =
     with torch.inference_mode():
         for x in inputs:
             x2s, f4s, xp = net.encode(x)
-            target = _network_prob(net, x2s, f4s, xp, net.views)
+            target = _network_prob(net, x2s, f4s, xp)
             f = f4s.float().permute(0, 2, 3, 1).reshape(-1, f4s.shape[1]).cpu().numpy()
             t = target.reshape(-1).cpu().numpy()
             pos = np.flatnonzero(t > 0.5)

@@ -216,8 +216,7 @@ class Predictor:
         self.runtime = runtime
         self.image_size = check_size(image_size, "image_size")
         self.locator = None if locator is None or runtime != "torch" or not isinstance(net, PVNet) else \
-            Locator.from_dict(locator._asdict() if isinstance(locator, Locator) else locator, "locator",
-                              self.net.conv4s[0].out_channels)
+            Locator.from_dict(locator, "locator", self.net.conv4s[0].out_channels)
         # the other cameras look only along the reference camera's ray through the object: a rig and the depths
         # the object can be at (the training depths, widened by the validity rule's margin) are needed
         self._epipolar = bool(epipolar_windows) and mode == "parallel" and depth_range_m is not None
@@ -347,7 +346,8 @@ class Predictor:
         results = self._predict_batch(xs, prep_ms, windows=True)
         # windows that gave no valid pose (the coarse pass may have found something else), or epipolar windows of
         # a reference view the pose does not rest on: the frame again, on whole images
-        retry = [b for b, p in enumerate(results) if ((self.coarse_scale or self.locator) is not None and not p.valid)
+        windowed = self.coarse_scale is not None or self.locator is not None
+        retry = [b for b, p in enumerate(results) if (windowed and not p.valid)
                  or (self._epipolar and not (p.valid and p.views_used[0]))]
         if retry:
             again = self._predict_batch([x_v[retry] for x_v in xs], 0.0, windows=False)

@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 import torch
 
+from ..nets.locator import CELL_PX, locator_prob
+
 __all__ = ["Window", "CONTEXT", "ALIGN_PX", "MARGIN_PX", "check_two_stage", "object_box", "object_windows",
            "epipolar_windows", "crop_windows", "network_groups", "located_groups"]
 
@@ -149,17 +151,25 @@ def network_groups(forward, x: torch.Tensor, coarse_scale, window_px, rig=None) 
     (near, far) m) for inputs ordered camera-major (input i: camera i // B, frame i % B): the reference
     camera's inputs first (one or two stages), then each other camera's :func:`epipolar_windows`.
     """
-    N = x.shape[0]
+    return _with_rig(lambda items: _stage(forward, x, items, coarse_scale, window_px),
+                     lambda items, wins: _windowed(forward, x, items, wins), x.shape[0], rig, tuple(x.shape[2:]),
+                     window_px)
+
+
+def _with_rig(reference, on_windows, N: int, rig, image_hw, window_px) -> list:
+    """The groups of all N inputs: ``reference(items)`` gives those of the reference camera's inputs (all of them
+    without a ``rig``), ``on_windows(items, windows)`` those of each other camera's inputs on the
+    :func:`epipolar_windows` of the object the reference camera's outputs show."""
     if rig is None:
-        return _stage(forward, x, list(range(N)), coarse_scale, window_px)
+        return reference(list(range(N)))
     views, K, T_cam_ref, depths = rig
     B = N // views
-    groups = _stage(forward, x, list(range(B)), coarse_scale, window_px)
+    groups = reference(list(range(B)))
     boxes = _output_boxes(groups, B)
     others = list(range(B, N))
     wins = epipolar_windows([boxes[i % B] for i in others], K[0], [K[i // B] for i in others],
-                            [T_cam_ref[i // B] for i in others], depths, tuple(x.shape[2:]), window_px)
-    return groups + _windowed(forward, x, others, wins)
+                            [T_cam_ref[i // B] for i in others], depths, image_hw, window_px)
+    return groups + on_windows(others, wins)
 
 
 def _stage(forward, x, items: list, coarse_scale, window_px) -> list:
@@ -196,21 +206,13 @@ def located_groups(encode, decode, locator, x: torch.Tensor, window_px, rig=None
     :func:`network_groups`) only the reference camera's inputs are located; each other camera's are decoded on
     the :func:`epipolar_windows` of the object the reference camera's outputs show.
     """
-    from ..nets.locator import CELL_PX, locator_prob
     H, W = x.shape[2:]
     feats = encode(x)
     prob = locator_prob(locator, feats[1].float())[:, :math.ceil(H / CELL_PX), :math.ceil(W / CELL_PX)].cpu().numpy()
-    N = x.shape[0]
-    if rig is None:
-        return _decoded(decode, feats, list(range(N)), object_windows(prob, 1.0 / CELL_PX, (H, W), window_px), (H, W))
-    views, K, T_cam_ref, depths = rig
-    B = N // views
-    groups = _decoded(decode, feats, list(range(B)), object_windows(prob[:B], 1.0 / CELL_PX, (H, W), window_px), (H, W))
-    others = list(range(B, N))
-    boxes = _output_boxes(groups, B)
-    wins = epipolar_windows([boxes[i % B] for i in others], K[0], [K[i // B] for i in others],
-                            [T_cam_ref[i // B] for i in others], depths, (H, W), window_px)
-    return groups + _decoded(decode, feats, others, wins, (H, W))
+    return _with_rig(lambda items: _decoded(decode, feats, items, object_windows(prob[items], 1.0 / CELL_PX, (H, W),
+                                                                                 window_px), (H, W)),
+                     lambda items, wins: _decoded(decode, feats, items, wins, (H, W)), x.shape[0], rig, (H, W),
+                     window_px)
 
 
 def _output_boxes(groups, n: int) -> list:
@@ -229,7 +231,6 @@ def _output_boxes(groups, n: int) -> list:
 def _decoded(decode, feats, items: list, wins: list, image_hw) -> list:
     """The groups of the inputs ``items`` of the encoding ``feats`` (x2s, f4s, xp), decoded on their windows ``wins``
     (one size; None: the whole image) each grown by ``MARGIN_PX`` inside the padded image."""
-    from ..nets.locator import CELL_PX
     x2s, f4s, xp = feats
     (H, W), (Hp, Wp) = image_hw, xp.shape[2:]
     found = [(i, win) for i, win in zip(items, wins) if win is not None]

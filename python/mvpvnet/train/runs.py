@@ -91,7 +91,7 @@ def add_locator(best_path, train_set, device) -> bool:
     on up to ``LOCATOR_FRAMES`` of ``train_set``'s whole, unaugmented images and write it into that checkpoint
     (atomically) as ``locator``. Nothing to do when it holds one. Returns whether it holds one now."""
     from .. import checkpoint as ckpt
-    from ..nets.locator import Locator, fit_locator
+    from ..nets.locator import fit_locator
     from ..nets.pvnet import normalize_rgb
     ck = ckpt.load(best_path, require=ckpt.PREDICTION_KEYS)
     if ck.get("locator") is not None:
@@ -109,6 +109,6 @@ def add_locator(best_path, train_set, device) -> bool:
     except ValueError as exc:
         print(f"[mvpvnet-train] {best_path}: no object locator ({exc}); images are decoded whole")
         return False
-    ck["locator"] = Locator.to_dict(locator)
+    ck["locator"] = locator.to_dict()
     ckpt.save(ck, best_path)
     return True
