@@ -25,8 +25,9 @@ install: system $(BIN)/python
 test: install
 	$(BIN)/python -m pytest -q tests
 
+# make demo SYSTEM=stereo18 OBJECT=mug_0: another system (parallel mono stereo18 stereo34) or object (bottle_0 mug_0)
 demo: install
-	$(BIN)/python -m mvpvnet.demo
+	$(BIN)/python -m mvpvnet.demo $(if $(SYSTEM),--system $(SYSTEM)) $(if $(OBJECT),--object $(OBJECT))
 
 bench: install
 	$(BIN)/python -m pip install -q ".[bench]"

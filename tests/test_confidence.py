@@ -46,6 +46,21 @@ def test_cov_scale_recovers_a_known_scale():
     assert coverage(d2)["k"] == pytest.approx(math.sqrt(true_scale), rel=0.05)
 
 
+def test_cov_scale_shares_the_miss_of_heavy_tailed_errors():
+    # a mixture of tight and loose errors: no one factor gives both quantiles; the fit lands both
+    # coverages inside their tolerances where the geometric mean of the two asks does not
+    rng = np.random.default_rng(3)
+    d2 = rng.chisquare(6, 4000) * np.where(rng.random(4000) < 0.85, 1.0, 3.0)
+    s = fit_cov_scale(d2)
+    cov = coverage(d2 / s)
+    assert abs(cov["in50"] - 0.5) <= 0.10 and abs(cov["in95"] - 0.95) <= 0.04, cov
+    asks = [np.quantile(d2, q) / CHI2_6[q] for q in (0.5, 0.95)]
+    assert min(asks) < s < max(asks)
+    geometric = coverage(d2 / math.sqrt(asks[0] * asks[1]))
+    assert max(abs(geometric["in50"] - 0.5) / 0.10, abs(geometric["in95"] - 0.95) / 0.04) > \
+        max(abs(cov["in50"] - 0.5) / 0.10, abs(cov["in95"] - 0.95) / 0.04)
+
+
 def test_chi2_quantiles():
     # chi-square(6) has a closed-form CDF
     for q, x in CHI2_6.items():

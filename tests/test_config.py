@@ -75,4 +75,26 @@ def test_the_demo_refuses_a_system_it_does_not_train(capsys):
     from mvpvnet.demo import main
     assert main(["system=stereo", "data.root=/nonexistent/never/made"]) == 2
     err = capsys.readouterr().err
-    assert "'system'" in err and "stereo" in err and "configs/stereo18.yaml" in err
+    assert "'system'" in err and "--system" in err and "stereo18" in err
+    for argv, named in ((["--system", "stereo"], "--system"), (["--object", "cup_9"], "--object"),
+                        (["--sytem", "mono"], "--sytem"), (["model.pretrained=x.pt"], "model.pretrained")):
+        assert main(argv) == 2, argv
+        assert named in capsys.readouterr().err
+
+
+def test_the_demo_stages_of_each_system():
+    from mvpvnet.demo import _stage_config, demo_stages
+    (default,) = demo_stages([])
+    cfg = _stage_config(default)
+    assert (cfg["name"], cfg["system"], cfg["data"]["object"], cfg["data"]["root"]) == \
+        ("demo", "parallel", "bottle_0", "data/demo")
+    (mono,) = demo_stages(["train.max_steps=10"], "mono", "mug_0")
+    cfg = _stage_config(mono)
+    assert (cfg["system"], cfg["data"]["object"], cfg["synth"]["objects"], cfg["train"]["max_steps"]) == \
+        ("mono", "mug_0", ["mug_0"], 10)
+    assert cfg["data"]["root"] != "data/demo" and cfg["name"] != "demo"  # never the default run's files
+    for system, backbone in (("stereo18", "resnet18"), ("stereo34", "resnet34")):
+        views, pair = (_stage_config(s) for s in demo_stages(["train.max_steps=10"], system))
+        assert (views["system"], pair["system"]) == ("parallel", "stereo")
+        assert views["model"]["backbone"] == pair["model"]["backbone"] == backbone
+        assert views["name"] != pair["name"] and pair["train"]["max_steps"] == 10  # the user's override wins

@@ -79,6 +79,35 @@ def test_loads_torchvision_layout_state_dict(tmp_path):
         PVNet(pretrained=tmp_path / "missing.pth")
 
 
+@pytest.mark.parametrize("head_stride", [1, 2])
+def test_a_stereo_network_starts_from_a_trained_mono_checkpoint(tmp_path, head_stride):
+    from mvpvnet import checkpoint
+    torch.manual_seed(0)
+    kw = dict(width=0.25, output_stride=16, head_stride=head_stride)
+    mono = PVNet(views=1, **kw)
+    for m in mono.modules():  # trained-looking batch-norm statistics, so eval mode is not the identity
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    path = tmp_path / "best.pt"
+    checkpoint.save({"model_config": mono.config, "model_state": mono.state_dict(), "K": np.eye(3)}, path)
+    stereo = PVNet(views=2, pretrained=path, **kw).eval()
+    mono.eval()
+    img, other = torch.randn(1, 3, 48, 64), torch.randn(1, 3, 48, 64)
+    with torch.no_grad():
+        a, b = mono(img), stereo(torch.cat([img, img], 1))
+        for v in range(2):  # both views' outputs are the mono network's on the image
+            assert torch.allclose(b.seg[:, v], a.seg[:, 0], atol=1e-4)
+            assert torch.allclose(b.vector_field[:, v], a.vector_field[:, 0], atol=1e-4)
+        assert not torch.allclose(stereo(torch.cat([img, other], 1)).seg[:, 0], a.seg[:, 0], atol=1e-2)
+    same = PVNet(views=1, pretrained=path, **kw).eval()  # mono from mono: the very weights
+    assert all(torch.equal(x, y) for x, y in zip(same.state_dict().values(), mono.state_dict().values()))
+    with pytest.raises(ValueError, match="width"):
+        PVNet(views=2, pretrained=path, width=0.5, output_stride=16, head_stride=head_stride)
+    with pytest.raises(ValueError, match="backbone"):
+        PVNet(views=2, backbone="resnet34", pretrained=path, **kw)
+
+
 def test_normalize_rgb_layouts():
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (2, 5, 7, 3), dtype=np.uint8)

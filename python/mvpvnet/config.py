@@ -40,8 +40,8 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     # network
     "model.backbone": ((str,), "resnet18", "resnet18 | resnet34"),
     "model.num_keypoints": ((int,), 9, "keypoints voted for (8 FPS + centre)"),
-    "model.pretrained": ((str, _NONE), None, "imagenet (torchvision's weights, downloaded once), the path of a "
-                                             "torchvision-layout ResNet state_dict, or null (from scratch)"),
+    "model.pretrained": ((str, _NONE), None, "imagenet (torchvision's weights, downloaded once), a torchvision-layout "
+                                             "ResNet state_dict, an mvpvnet checkpoint, or null (from scratch)"),
     "model.width": (_NUM, 1.0, "channel multiplier (1 = the thesis network; < 1 = the CPU-sized variant)"),
     "model.output_stride": ((int,), 8, "8 (the thesis network) | 16 (the CPU-sized variant)"),
     "model.head_stride": ((int,), 1, "1 (the thesis network: the last 3x3 convolution at full resolution) | 2 "

@@ -1,6 +1,11 @@
 """The ``make demo`` job: the thesis's central claim on a CPU in minutes.
 
-``python -m mvpvnet.demo [key=value ...]`` (overrides of ``configs/demo.yaml``, e.g. ``train.epochs=4``):
+``python -m mvpvnet.demo [--system SYSTEM] [--object OBJECT] [key=value ...]`` (overrides of ``configs/demo.yaml``,
+e.g. ``train.max_steps=400``; ``make demo SYSTEM=stereo18 OBJECT=mug_0``). SYSTEM: ``parallel`` (the default: the
+single-view network trained on both cameras' images, reported as Mono-18 and Parallel-18), ``mono`` (the same on
+the left images only), ``stereo18`` / ``stereo34`` (the network on the stacked pair, ResNet18 / ResNet34 layers:
+first the single-view network of that backbone, then the stereo network initialised from it and trained on the
+pairs; reported as Stereo-18 / Stereo-34). OBJECT: ``bottle_0`` (the default) or ``mug_0``.
 
 1. synthesises (and caches) a small TOD-layout stereo set with :func:`mvpvnet.data.synth.generate`;
 2. trains the single-view PVNet on both cameras' images of the training textures, each alone (leave-one-texture-out;
@@ -27,16 +32,22 @@ from pathlib import Path
 
 from .config import ConfigError, load_config
 
-__all__ = ["DemoResult", "run_demo", "main", "DEFAULT_CONFIG"]
+__all__ = ["DemoResult", "run_demo", "demo_stages", "main", "DEFAULT_CONFIG", "DEMO_SYSTEMS", "DEMO_OBJECTS"]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo.yaml"
+
+
+DEMO_SYSTEMS = ("parallel", "mono", "stereo18", "stereo34")
+DEMO_OBJECTS = ("bottle_0", "mug_0")
+# the stereo network's second stage: initialised from the single-view network, trained on pair windows wide
+# enough for the rig's disparity at the demo's scale (51-89 px on bottle_0's test pairs; benchmarks/RESULTS.md)
+STEREO_STAGE = ["train.max_steps=1600", "train.lr=1e-3", "augment.crop_px=[96,160]"]
 
 
 @dataclass
 class DemoResult:
     table: str
-    mae_mono_m: float
-    mae_parallel_m: float
+    mae_m: dict  # mode -> MAE of the frames it did not fail, m (nan: every frame failed)
     eval_dir: Path
     seconds: dict
     labels: dict  # system -> the label every table uses (e.g. "Pr-18/cpu")
@@ -67,9 +78,9 @@ def synthesize(cfg: dict) -> Path:
     return root
 
 
-def calibrate(cfg: dict, result, progress: bool = True) -> Path:
+def calibrate(cfg: dict, result, modes=("mono", "parallel"), progress: bool = True) -> Path:
     """Render (once, cached) the calibration scenes -- fresh sequences of the held-out texture, another seed --
-    and write ``calibrated.pt`` (the best weights with the calibration of Mono and Parallel) into the run folder."""
+    and write ``calibrated.pt`` (the best weights with the calibration of ``modes``) into the run folder."""
     from .data.synth import generate
     from .eval.calibrate import calibrate_checkpoint
     s = cfg["synth"]
@@ -81,48 +92,95 @@ def calibrate(cfg: dict, result, progress: bool = True) -> Path:
              poses=int(s["calibration_poses"]), frames=int(s["calibration_frames"]), scale=float(s["scale"]),
              seed=int(s["calibration_seed"]), texture_per_pose=True, workers=int(s["workers"]), progress=progress)
     out = Path(result.run_dir) / "calibrated.pt"
-    calibrate_checkpoint(result.best_checkpoint, root, out=out, modes=["mono", "parallel"], overwrite=True,
+    calibrate_checkpoint(result.best_checkpoint, root, out=out, modes=list(modes), overwrite=True,
                          progress=progress)
     return out
 
 
 def _check_system(cfg: dict) -> None:
-    """The demo trains a single-view network (on the left images, or on both cameras' as Parallel's) and reports it
-    as Mono-18 and Parallel-18: another system is an override it cannot honour, refused."""
-    if cfg["system"] not in ("mono", "parallel"):
-        raise ConfigError(f"config key 'system': the demo trains the single-view network (mono or parallel) and "
-                          f"reports it as Mono-18 and Parallel-18; got {cfg['system']!r} (train it with mvpvnet-train "
-                          f"--config configs/stereo18.yaml or configs/stereo34.yaml)")
+    """A stage trains the single-view network (on the left images, or on both cameras' as Parallel's) or the stereo
+    one initialised from it; ``system=`` as an override is refused (it is ``--system``'s)."""
+    if cfg["system"] not in ("mono", "parallel", "stereo"):
+        raise ConfigError(f"config key 'system': the demo trains mono, parallel or stereo networks; got "
+                          f"{cfg['system']!r}")
 
 
-def run_demo(cfg: dict, *, progress: bool = True) -> DemoResult:
-    """Synthesise, train the single-view net, evaluate it as Mono-18 and Parallel-18; returns the numbers."""
+def demo_stages(argv, system: str = "parallel", object_name: str = "bottle_0") -> list[list[str]]:
+    """The override lists (of ``configs/demo.yaml``) of the runs the demo of ``system`` on ``object_name`` trains,
+    in order: one for mono / parallel; two for stereo18 / stereo34, the single-view network of that backbone and
+    then the stereo network initialised from its ``best.pt``. ``argv``: the user's key=value overrides, applied
+    to every stage; ``system`` and ``model.pretrained`` are the recipe's (ConfigError)."""
+    if system not in DEMO_SYSTEMS:
+        raise ConfigError(f"--system: expected one of {', '.join(DEMO_SYSTEMS)}, got {system!r}")
+    if object_name not in DEMO_OBJECTS:
+        raise ConfigError(f"--object: expected one of {', '.join(DEMO_OBJECTS)}, got {object_name!r}")
+    for arg in argv:
+        key = str(arg).split("=", 1)[0].strip()
+        if key in ("system", "model.pretrained"):
+            raise ConfigError(f"config key {key!r}: the demo's recipe sets it; pick the system with --system "
+                              f"{{{','.join(DEMO_SYSTEMS)}}} (got the override {arg!r})")
+    name = "demo" if (system, object_name) == ("parallel", "bottle_0") else f"demo_{system}_{object_name}"
+    root = "data/demo" if object_name == "bottle_0" else f"data/demo_{object_name}"
+    base = [f"name={name}", f"data.root={root}", f"data.object={object_name}", f"synth.objects=[{object_name}]"]
+    if not system.startswith("stereo"):
+        return [base + (["system=mono"] if system == "mono" else []) + list(argv)]
+    backbone = f"model.backbone={'resnet34' if system == 'stereo34' else 'resnet18'}"
+    return [base + [f"name={name}_views", backbone] + list(argv),
+            base + ["system=stereo", backbone] + STEREO_STAGE + list(argv)]
+
+
+def _stage_config(overrides: list[str], pretrained: Path | None = None) -> dict:
+    extra = [] if pretrained is None else [f"model.pretrained={pretrained}"]
+    cfg = load_config(_demo_config_path(), overrides + extra)
+    _check_system(cfg)
+    return cfg
+
+
+def run_demo(stages: list[list[str]], *, progress: bool = True) -> DemoResult:
+    """Synthesise, train the stages of :func:`demo_stages` (each from the one before's ``best.pt``), calibrate and
+    evaluate the last one on the held-out texture (Mono-18 and Parallel-18, or Stereo); returns the numbers."""
     from .eval.run import evaluate_checkpoint
     from .train.trainer import train
-    times = {}
-    t0 = time.time()
-    synthesize(cfg)
-    times["synthesis_s"] = time.time() - t0
-    _check_system(cfg)
-    t0 = time.time()
-    result = train(cfg, resume=False)[0]
-    times["training_s"] = time.time() - t0
+    times = {"synthesis_s": 0.0, "training_s": 0.0}
+    best = None
+    for overrides in stages:
+        cfg = _stage_config(overrides, best)
+        t0 = time.time()
+        synthesize(cfg)
+        times["synthesis_s"] += time.time() - t0
+        t0 = time.time()
+        result = train(cfg, resume=False)[0]
+        times["training_s"] += time.time() - t0
+        best = result.best_checkpoint
+    modes = ["stereo"] if cfg["system"] == "stereo" else ["mono", "parallel"]
     checkpoint = result.best_checkpoint
     if int(cfg["synth"]["calibration_poses"]) > 0:
         t0 = time.time()
-        checkpoint = calibrate(cfg, result, progress)
+        checkpoint = calibrate(cfg, result, modes, progress)
         times["calibration_s"] = time.time() - t0
     t0 = time.time()
     eval_dir = Path(result.run_dir) / "eval"
     rep = evaluate_checkpoint(checkpoint, cfg["data"]["root"], object_name=cfg["data"]["object"],
-                              textures=[result.test_texture], modes=["mono", "parallel"], out_dir=eval_dir,
+                              textures=[result.test_texture], modes=modes, out_dir=eval_dir,
                               priors=cfg["eval"]["priors"], max_samples=cfg["data"]["max_test_samples"],
                               overlays=cfg["eval"]["overlays"], progress=progress)
     times["evaluation_s"] = time.time() - t0
     table = rep.files["summary_md"].read_text()
-    mae = {m: rep.summaries[m]["average"]["mae_m"] for m in ("mono", "parallel")}  # None: every frame failed
-    return DemoResult(table, *(float("nan") if mae[m] is None else float(mae[m]) for m in ("mono", "parallel")),
-                      rep.out_dir, times, dict(rep.labels))
+    mae = {m: rep.summaries[m]["average"]["mae_m"] for m in modes}  # None: every frame failed
+    return DemoResult(table, {m: float("nan") if v is None else float(v) for m, v in mae.items()}, rep.out_dir,
+                      times, dict(rep.labels))
+
+
+def _parse(argv: list[str]):
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m mvpvnet.demo", add_help=False)
+    ap.add_argument("--system", default="parallel")
+    ap.add_argument("--object", default="bottle_0")
+    args, rest = ap.parse_known_args(argv)
+    flags = [a for a in rest if a.startswith("-")]
+    if flags:
+        raise ConfigError(f"unknown option {flags[0]!r}: the demo takes --system, --object and key=value overrides")
+    return args.system, args.object, rest
 
 
 def main(argv=None) -> int:
@@ -131,21 +189,28 @@ def main(argv=None) -> int:
         print(__doc__)
         return 0
     try:
-        cfg = load_config(_demo_config_path(), argv)
-        _check_system(cfg)
+        system, object_name, overrides = _parse(argv)
+        stages = demo_stages(overrides, system, object_name)
+        for overrides in stages:  # every stage's keys checked before anything runs
+            _stage_config(overrides)
     except (ConfigError, FileNotFoundError) as exc:
         print(f"mvpvnet.demo: {exc}", file=sys.stderr)
         return 2
     start = time.time()
-    res = run_demo(cfg)
+    res = run_demo(stages)
     print()
     print(res.table)
-    ratio = res.mae_mono_m / res.mae_parallel_m if res.mae_parallel_m else float("nan")
-    claim = "holds" if res.mae_parallel_m < res.mae_mono_m else "does not hold"
-    print(f"MAE {res.labels['mono']} {1000 * res.mae_mono_m:.1f} mm -> {res.labels['parallel']} "
-          f"{1000 * res.mae_parallel_m:.1f} mm ({ratio:.1f}x): the thesis's claim (both views beat one) {claim} "
-          f"on this run; MAE averages only the frames each system did not fail (see the failed counts)")
-    print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, blue Mono, magenta Parallel; mask yellow) "
+    if "parallel" in res.mae_m:
+        mono, par = res.mae_m["mono"], res.mae_m["parallel"]
+        ratio = mono / par if par else float("nan")
+        claim = "holds" if par < mono else "does not hold"
+        print(f"MAE {res.labels['mono']} {1000 * mono:.1f} mm -> {res.labels['parallel']} {1000 * par:.1f} mm "
+              f"({ratio:.1f}x): the thesis's claim (both views beat one) {claim} on this run; MAE averages only the "
+              f"frames each system did not fail (see the failed counts)")
+    else:
+        print(f"MAE {res.labels['stereo']} {1000 * res.mae_m['stereo']:.1f} mm, over the frames it did not fail "
+              f"(see the failed count)")
+    print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, estimates in colour; mask yellow) "
           f"and {res.eval_dir / 'accuracy_curve.png'}")
     print(f"numbers: {res.eval_dir / 'summary.json'}, {res.eval_dir / 'per_sample.csv'}")
     print("time: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in res.seconds.items()) +

@@ -8,6 +8,7 @@ a file loads with ``pretrained=path``.
 from __future__ import annotations
 
 import os
+import pickle
 from typing import NamedTuple
 
 import numpy as np
@@ -180,7 +181,8 @@ class PVNet(nn.Module):
         return cfg
 
     def load_backbone(self, path) -> None:
-        """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored).
+        """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored), or every
+        layer from an mvpvnet checkpoint of a PVNet (:meth:`load_pvnet`).
 
         ``path="imagenet"``: torchvision's published ImageNet weights of this backbone, fetched once into
         the torch hub cache (see :func:`imagenet_weights_path`).
@@ -191,7 +193,13 @@ class PVNet(nn.Module):
             path = imagenet_weights_path(self.backbone_name)
         if not isinstance(path, (str, os.PathLike)) or not os.path.isfile(path):
             raise ValueError(f"pretrained: no such file {path!r}")
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError:  # an mvpvnet checkpoint holds numpy arrays beside the weights
+            from ..checkpoint import PREDICTION_KEYS, load
+            ck = load(path, require=PREDICTION_KEYS)
+            self.load_pvnet(ck["model_state"], ck["model_config"], source=str(path))
+            return
         if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
             state = state["state_dict"]
         if not isinstance(state, dict):
@@ -213,6 +221,40 @@ class PVNet(nn.Module):
             if v.shape != own[k].shape:
                 raise ValueError(f"pretrained: {path}: {k} has shape {tuple(v.shape)}, expected {tuple(own[k].shape)}")
         self.backbone.load_state_dict(state)
+
+    def load_pvnet(self, state: dict, config: dict, source: str = "pretrained") -> None:
+        """Every layer from a trained PVNet (an mvpvnet checkpoint's ``model_state`` and ``model_config``) of the
+        same backbone, width, strides and keypoints, with 1 view or this network's number.
+
+        From a mono network into a stereo one, the layers that see the input image take its 3-channel kernels
+        repeated per view and divided by the views, and the output layer repeats its rows per view: on a pair
+        of identical images both views' outputs are the mono network's on that image. What the stereo network
+        then learns is which view an object is in, not what the object looks like.
+        """
+        mine = {k: v for k, v in self.config.items() if k != "views"}
+        theirs = {k: v for k, v in dict(config).items() if k != "views"}
+        if mine != theirs or config.get("views", 1) not in (1, self.views):
+            raise ValueError(f"pretrained: {source} holds a PVNet {dict(config)}, this network is {self.config}: "
+                             f"backbone, width, strides and keypoints must agree, views be 1 or {self.views}")
+        V, own = self.views, self.state_dict()
+        state = dict(state)
+        if config.get("views", 1) != V:
+            w = state["backbone.conv1.weight"]
+            state["backbone.conv1.weight"] = w.repeat(1, V, 1, 1) / V
+            w = state["convraw.0.0.weight"]
+            d2 = w.shape[1] - 3
+            state["convraw.0.0.weight"] = torch.cat([w[:, :d2], w[:, d2:].repeat(1, V, 1, 1) / V], 1)
+            for key in ("convraw.1.weight", "convraw.1.bias"):  # rows: seg (2) per view, then 2K per view
+                w = state[key]
+                state[key] = torch.cat([w[:2]] * V + [w[2:]] * V, 0)
+        for k, v in state.items():
+            if k in own and v.shape != own[k].shape:
+                raise ValueError(f"pretrained: {source}: {k} has shape {tuple(v.shape)}, expected {tuple(own[k].shape)}")
+        missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        if missing or unexpected:
+            raise ValueError(f"pretrained: {source}: not this network's layers (missing {missing[:4]}, "
+                             f"unexpected {unexpected[:4]})")
+        self.load_state_dict(state)
 
     # TorchScript compiles forward (mvpvnet.predict.export); the config dict stays Python-only
     __jit_unused_properties__ = ["config"]

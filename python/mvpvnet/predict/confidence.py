@@ -37,6 +37,9 @@ FEATURES = ("outline_iou_max", "outline_iou_min", "inlier_ratio", "log_chi2_per_
             "views_used", "log_depth_outside", "mask_score_min")
 CHI2_6 = {0.5: 5.348120627447122, 0.95: 12.591587243743977}  # quantiles of chi-square with 6 dof (pose errors)
 COV_SCALE_RANGE = (1e-2, 1e6)
+# the ellipsoids pose_cov is fitted to (level, tolerance): half of the errors inside the 50 % one within 10
+# points, 95 % inside the 95 % one within 4
+COVERAGE_LEVELS = ((0.5, 0.10), (0.95, 0.04))
 MIN_FRAMES_PER_BUCKET = 5  # fewer calibration poses with a number of views: that number takes the pooled scale
 
 
@@ -211,15 +214,21 @@ def choose_min_confidence(confidence: np.ndarray, error_m: np.ndarray, wrong_m: 
 
 
 def fit_cov_scale(d2: np.ndarray) -> float:
-    """The factor s on a covariance that makes squared Mahalanobis errors ``d2`` (M,) (6 dof) fit chi-square(6):
-    the geometric mean of what the 50 % and the 95 % quantiles ask (median(d2) / chi2_50, q95(d2) / chi2_95),
-    clipped to ``COV_SCALE_RANGE``; the errors then divide by s."""
+    """The factor s on a covariance that makes squared Mahalanobis errors ``d2`` (M,) (6 dof) fit chi-square(6) at
+    the levels of ``COVERAGE_LEVELS``: of the factors between what the 50 % and the 95 % quantiles ask alone
+    (median(d2) / chi2_50, q95(d2) / chi2_95), the one whose worst miss of a level, in units of its tolerance,
+    is least (the middle one of a tie), clipped to ``COV_SCALE_RANGE``; the errors then divide by s. Errors
+    heavier-tailed than a Gaussian's cannot meet both quantiles with one factor: this shares the miss."""
     d2 = np.asarray(d2, np.float64)
     d2 = d2[np.isfinite(d2)]
     if d2.size == 0:
         raise ValueError("d2: no finite squared errors to calibrate from")
-    s = math.sqrt(float(np.quantile(d2, 0.5)) / CHI2_6[0.5] * float(np.quantile(d2, 0.95)) / CHI2_6[0.95])
-    return float(np.clip(s, *COV_SCALE_RANGE))
+    asks = [max(float(np.quantile(d2, q)), 1e-300) / CHI2_6[q] for q, _ in COVERAGE_LEVELS]
+    grid = np.geomspace(min(asks), max(asks), 129)
+    miss = np.array([max(abs(float(np.mean(d2 <= CHI2_6[q] * s)) - q) / tol for q, tol in COVERAGE_LEVELS)
+                     for s in grid])
+    best = np.flatnonzero(miss <= miss.min() + 1e-12)
+    return float(np.clip(grid[best[len(best) // 2]], *COV_SCALE_RANGE))
 
 
 def _cross_validated(X: np.ndarray, y: np.ndarray, whole: tuple, folds: int, l2: float, seed: int) -> np.ndarray:
