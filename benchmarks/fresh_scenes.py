@@ -35,6 +35,8 @@ def parse_args(argv=None):
     p.add_argument("--mode", action="append", default=None, help="systems (default: all the network supports)")
     p.add_argument("--voting-backend", default="auto", choices=["auto", "torch", "cpp"])
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--scene", default="plain", choices=["plain", "tod"],
+                   help="the generator's scenes (docs/synthetic.md; default plain)")
     p.add_argument("--out", default=None, help="evaluation folder (default: <data>/eval_<checkpoint stem>)")
     return p.parse_args(argv)
 
@@ -44,7 +46,7 @@ def _fmt(x, scale=1.0, digits=1):
 
 
 def render_fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=None, texture=None, workers=2,
-                        progress=True) -> dict:
+                        progress=True, scene: str = "plain") -> dict:
     """Render (once, cached) the fresh held-out scenes of ``checkpoint``: dict of object, texture, scale, data
     folder, synthesis seconds."""
     from mvpvnet.checkpoint import load
@@ -56,31 +58,42 @@ def render_fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, d
     obj = ck.get("object_name") or cfg.get("data", {}).get("object")
     tex = int(ck["test_texture"]) if texture is None else int(texture)
     scale = float(cfg.get("synth", {}).get("scale", 0.5))
-    data = Path(data or f"data/fresh_{obj}_s{seed}")
+    data = Path(data or f"data/fresh_{obj}_s{seed}" + ("" if scene == "plain" else f"_{scene}"))
     t0 = time.time()
     generate(data, objects=[obj], textures=[tex], poses=sequences, frames=frames, scale=scale, seed=seed,
-             texture_per_pose=True, workers=workers, progress=progress)
+             texture_per_pose=True, workers=workers, progress=progress, scene=scene)
     return dict(object=obj, texture=tex, scale=scale, data=data, synth_s=time.time() - t0)
 
 
 def fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=None, texture=None, modes=None,
-                 voting_backend="auto", workers=2, out=None, progress=True) -> tuple[list, dict]:
+                 voting_backend="auto", workers=2, out=None, progress=True, scene="plain") -> tuple[list, dict]:
     """Render the fresh scenes and evaluate; returns (rows, info): one dict per system."""
     from mvpvnet.eval.run import evaluate_checkpoint
     scenes = render_fresh_scenes(checkpoint, seed=seed, sequences=sequences, frames=frames, data=data,
-                                 texture=texture, workers=workers, progress=progress)
+                                 texture=texture, workers=workers, progress=progress, scene=scene)
     obj, tex, scale, data, synth_s = (scenes[k] for k in ("object", "texture", "scale", "data", "synth_s"))
     rep = evaluate_checkpoint(checkpoint, data, object_name=obj, textures=[tex], modes=modes, overlays=4,
                               out_dir=Path(out or data / f"eval_{Path(checkpoint).stem}"), progress=progress,
                               voting_backend=voting_backend)
+    info = dict(object=obj, texture=tex, scale=scale, synth_s=synth_s, data=str(data), out=str(rep.out_dir))
+    return report_rows(rep), info
+
+
+def report_rows(rep) -> list:
+    """One dict per system of an evaluation report (``evaluate_checkpoint``): frames with a pose, AUC, < 2 cm,
+    MAE, Mask AP70 and mean mask IoU per view, voted keypoint error, valid poses far off, and the views used."""
     posed = {m: {(s.texture, s.pose, s.frame) for s in rep.samples[m] if s.record.detected} for m in rep.samples}
     rows = []
     for m, per in rep.summaries.items():
         a = per["average"]
         recs = [s.record for s in rep.samples[m]]
         valid_off = [r.mae_m for r in recs if r.detected]
+        ious = [[getattr(r, f"mask_iou_{v}") for r in recs if getattr(r, f"mask_iou_{v}") is not None]
+                for v in ("left", "right")]
         row = dict(system=m, label=rep.labels[m], n=a["n"], with_pose=len(posed[m]), auc=a["auc"], lt_2cm=a["lt_2cm"],
                    mae_m=a["mae_m"], ap70_left=a.get("mask_ap70_left"), ap70_right=a.get("mask_ap70_right"),
+                   iou_left=float(np.mean(ious[0])) if ious[0] else None,
+                   iou_right=float(np.mean(ious[1])) if ious[1] else None,
                    kp_left=a.get("kp_px_median_left"), kp_right=a.get("kp_px_median_right"),
                    valid_gt50=sum(e > 0.05 for e in valid_off), valid_gt100=sum(e > 0.10 for e in valid_off),
                    mono_only=len(posed["mono"] - posed[m]) if "mono" in posed and m != "mono" else None)
@@ -90,20 +103,26 @@ def fresh_scenes(checkpoint, *, seed: int, sequences: int, frames: int, data=Non
                 by_views.setdefault(s.views_used, []).append(s.record.mae_m)
         row["by_views"] = {k: (len(v), float(np.median(v)), sum(e > 0.05 for e in v)) for k, v in by_views.items()}
         rows.append(row)
-    info = dict(object=obj, texture=tex, scale=scale, synth_s=synth_s, data=str(data), out=str(rep.out_dir))
-    return rows, info
+    return rows
 
 
 def print_table(rows, info, args) -> None:
     print(machine_line())
     print(f"# {info['object']}, held-out texture {info['texture']}: {args.sequences} fresh sequences x {args.frames} "
           f"frames, seed {args.seed}, scale {info['scale']}; synthesis {info['synth_s']:.0f} s; {args.checkpoint}")
-    print("| system | frames with a pose | AUC % | <2cm % | MAE mm | Mask AP70 L / R | kp px median L / R | "
-          "valid > 50 / > 100 mm | Mono solves, it does not |")
-    print("|---|---:|---:|---:|---:|---|---|---:|---:|")
+    print_rows(rows)
+    print(f"files: {info['out']}")
+
+
+def print_rows(rows) -> None:
+    """The table of :func:`report_rows`, then the views each system's poses rest on."""
+    print("| system | frames with a pose | AUC % | <2cm % | MAE mm | Mask AP70 L / R | mask IoU L / R (mean) | "
+          "kp px median L / R | valid > 50 / > 100 mm | Mono solves, it does not |")
+    print("|---|---:|---:|---:|---:|---|---|---|---:|---:|")
     for r in rows:
         print(f"| {r['label']} | {r['with_pose']} of {r['n']} | {_fmt(r['auc'], 100)} | {_fmt(r['lt_2cm'], 100)} | "
               f"{_fmt(r['mae_m'], 1000)} | {_fmt(r['ap70_left'], 1, 2)} / {_fmt(r['ap70_right'], 1, 2)} | "
+              f"{_fmt(r['iou_left'], 1, 2)} / {_fmt(r['iou_right'], 1, 2)} | "
               f"{_fmt(r['kp_left'])} / {_fmt(r['kp_right'])} | {r['valid_gt50']} / {r['valid_gt100']} | "
               f"{'-' if r['mono_only'] is None else r['mono_only']} |")
     for r in rows:
@@ -113,14 +132,14 @@ def print_table(rows, info, args) -> None:
             for k, (n, med, far) in sorted(r["by_views"].items(), reverse=True):
                 names = " + ".join(("left", "right", *(f"camera {v}" for v in range(2, len(k))))[v] for v in range(len(k)) if k[v])
                 print(f"| {names} | {n} | {1000 * med:.0f} | {far} |")
-    print(f"files: {info['out']}")
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     rows, info = fresh_scenes(args.checkpoint, seed=args.seed, sequences=args.sequences, frames=args.frames,
                               data=args.data, texture=args.texture, modes=args.mode,
-                              voting_backend=args.voting_backend, workers=args.workers, out=args.out)
+                              voting_backend=args.voting_backend, workers=args.workers, out=args.out,
+                              scene=args.scene)
     print_table(rows, info, args)
     return 0
 

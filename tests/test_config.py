@@ -93,6 +93,9 @@ def test_the_demo_stages_of_each_system():
     assert (cfg["system"], cfg["data"]["object"], cfg["synth"]["objects"], cfg["train"]["max_steps"]) == \
         ("mono", "mug_0", ["mug_0"], 10)
     assert cfg["data"]["root"] != "data/demo" and cfg["name"] != "demo"  # never the default run's files
+    (tod,) = demo_stages(["synth.scene=tod"])
+    cfg = _stage_config(tod)
+    assert cfg["synth"]["scene"] == "tod" and cfg["data"]["root"] == "data/demo_tod"  # never mixed with plain frames
     for system, backbone in (("stereo18", "resnet18"), ("stereo34", "resnet34")):
         views, pair = (_stage_config(s) for s in demo_stages(["train.max_steps=10"], system))
         assert (views["system"], pair["system"]) == ("parallel", "stereo")

@@ -91,7 +91,13 @@ def test_a_stereo_network_starts_from_a_trained_mono_checkpoint(tmp_path, head_s
             m.running_var.uniform_(0.5, 2.0)
     path = tmp_path / "best.pt"
     checkpoint.save({"model_config": mono.config, "model_state": mono.state_dict(), "K": np.eye(3)}, path)
-    stereo = PVNet(views=2, pretrained=path, **kw).eval()
+    from mvpvnet.train.runs import pretrained_checkpoint
+    start = pretrained_checkpoint(path)
+    with pytest.raises(ValueError, match="load_pvnet"):  # the network reads torchvision files only
+        PVNet(views=2, pretrained=path, **kw)
+    stereo = PVNet(views=2, **kw)
+    stereo.load_pvnet(start["model_state"], start["model_config"])
+    stereo.eval()
     mono.eval()
     img, other = torch.randn(1, 3, 48, 64), torch.randn(1, 3, 48, 64)
     with torch.no_grad():
@@ -100,12 +106,15 @@ def test_a_stereo_network_starts_from_a_trained_mono_checkpoint(tmp_path, head_s
             assert torch.allclose(b.seg[:, v], a.seg[:, 0], atol=1e-4)
             assert torch.allclose(b.vector_field[:, v], a.vector_field[:, 0], atol=1e-4)
         assert not torch.allclose(stereo(torch.cat([img, other], 1)).seg[:, 0], a.seg[:, 0], atol=1e-2)
-    same = PVNet(views=1, pretrained=path, **kw).eval()  # mono from mono: the very weights
+    same = PVNet(views=1, **kw)  # mono from mono: the very weights
+    same.load_pvnet(start["model_state"], start["model_config"])
     assert all(torch.equal(x, y) for x, y in zip(same.state_dict().values(), mono.state_dict().values()))
     with pytest.raises(ValueError, match="width"):
-        PVNet(views=2, pretrained=path, width=0.5, output_stride=16, head_stride=head_stride)
+        PVNet(views=2, width=0.5, output_stride=16, head_stride=head_stride).load_pvnet(
+            start["model_state"], start["model_config"])
     with pytest.raises(ValueError, match="backbone"):
-        PVNet(views=2, backbone="resnet34", pretrained=path, **kw)
+        PVNet(views=2, backbone="resnet34", **kw).load_pvnet(start["model_state"], start["model_config"])
+    assert pretrained_checkpoint(None) is None and pretrained_checkpoint("imagenet") is None
 
 
 def test_normalize_rgb_layouts():

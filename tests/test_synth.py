@@ -377,3 +377,134 @@ def test_photo_texture_family_is_seamless_and_seeded():
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     # mirror tiling: the wrapped edges match, so the table shows no seam
     assert np.allclose(a[:, 0], a[:, -1], atol=1e-5) and np.allclose(a[0], a[-1], atol=1e-5)
+
+
+# ------------------------------------------------------------------ TOD-like capture scenes
+
+# sha256 of render_stereo_frame("mug_0", 0, 0, 0, scale=0.1) (images, masks, depths, R, t) as rendered before
+# capture scenes existed, on the development machine with embree: scene="plain" must stay byte for byte
+PLAIN_MUG_SHA256 = "828f70daddd4628473482a4e9773e73b3505ea0c64a3721a39536b40ffaf4057"
+
+
+def _frame_sha256(f):
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in (f.left, f.right, f.mask_left, f.mask_right, f.depth_opaque_m, f.depth_transparent_m, f.R, f.t):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def test_plain_scene_is_unchanged():
+    from mvpvnet.data.synth import SCENE_PARTS, SceneOptions
+    from mvpvnet.data.synth.raycast import has_embree
+
+    f = render_stereo_frame("mug_0", 0, 0, 0, scale=0.1, scene="plain")
+    if has_embree():
+        assert _frame_sha256(f) == PLAIN_MUG_SHA256, "scene='plain' no longer renders what it rendered before"
+    all_off = SceneOptions(**{p: False for p in SCENE_PARTS})
+    for other in (render_stereo_frame("mug_0", 0, 0, 0, scale=0.1),
+                  render_stereo_frame("mug_0", 0, 0, 0, scale=0.1, scene=all_off)):
+        assert _frame_sha256(other) == _frame_sha256(f)
+
+
+@pytest.mark.parametrize("name,texture,pose,frame,rig", [("mug_0", 1, 0, 0, "trinocular"),
+                                                         ("heart_0", 2, 0, 1, "stereo"), ("cup_0", 3, 2, 40, "stereo")])
+def test_tod_scene_keeps_the_labels_exact(name, texture, pose, frame, rig):
+    plain = render_stereo_frame(name, texture, pose, frame, scale=0.25, rig=rig)
+    tod = render_stereo_frame(name, texture, pose, frame, scale=0.25, rig=rig, scene="tod")
+    assert not np.array_equal(plain.left, tod.left)
+    np.testing.assert_array_equal(plain.R, tod.R)
+    np.testing.assert_array_equal(plain.t, tod.t)
+    views = [(plain.mask_left, tod.mask_left), (plain.mask_right, tod.mask_right)]
+    views += [(a.mask, b.mask) for a, b in zip(plain.extra, tod.extra)]
+    for a, b in views:
+        assert a.any() and np.array_equal(a, b)
+    targets = list(zip(plain.targets, tod.targets)) + [(a.target, b.target) for a, b in zip(plain.extra, tod.extra)]
+    for a, b in targets:
+        np.testing.assert_array_equal(a.transform, b.transform)
+        assert a.keypoints == b.keypoints
+    np.testing.assert_array_equal(plain.depth_opaque_m[plain.mask_left], tod.depth_opaque_m[tod.mask_left])
+
+
+def test_tod_scene_puts_nothing_in_front_of_the_object():
+    """Along every ray that meets the object, no wall, clutter or distractor comes before it (so the mask is
+    where the object is seen), for the views of many frames."""
+    from mvpvnet.data.synth import SceneOptions
+    from mvpvnet.data.synth.camera import pixel_rays
+    from mvpvnet.data.synth.generate import _scene
+    from mvpvnet.data.synth.scenes import camera_for_frame, rng_for
+
+    cam = rig_camera(0.1)
+    W, H = int(cam.resx), int(cam.resy)
+    vv, uu = np.mgrid[0:H, 0:W]
+    n_prims = 0
+    for name, texture, pose in (("heart_0", 2, 0), ("cup_0", 3, 2), ("bottle_0", 0, 1)):
+        obj, seq, world = _scene(name, texture, pose, 0, False, SceneOptions())
+        n_prims += len(world.prims)
+        for frame in range(0, 80, 4):
+            T = camera_for_frame(seq, obj, frame, cam.baseline, rng_for(0, "frame", name, texture, pose, frame))
+            views = [T, stereo_right_transform(cam.baseline) @ T]
+            seen = world.for_views(cam.K, views, W, H)
+            for Tv in views:
+                o, d, _ = pixel_rays(cam.K, Tv, uu.ravel().astype(float), vv.ravel().astype(float))
+                tri, t_obj, _ = seen.hit.first_hit(o, d)
+                hit = tri >= 0
+                t_bg, code = seen._first_surface(o[hit], d[hit])
+                assert np.all(t_bg > t_obj[hit]), (name, frame)
+    assert n_prims >= 6  # the check had primitives to hide
+
+
+def test_each_scene_part_changes_the_image():
+    from dataclasses import replace
+
+    from mvpvnet.data.synth import SCENE_PARTS, SceneOptions
+
+    tod = render_stereo_frame("heart_0", 2, 0, 1, scale=0.25, scene="tod").left.astype(int)
+    for part in SCENE_PARTS:
+        img = render_stereo_frame("heart_0", 2, 0, 1, scale=0.25, scene=replace(SceneOptions(), **{part: False}))
+        changed = (np.abs(img.left.astype(int) - tod).max(2) > 30).sum()
+        assert changed > (20 if part != "camera_effects" else 0), part
+
+
+def test_tod_scene_is_deterministic_and_keeps_the_layout(tmp_path):
+    from mvpvnet.data.synth.generate import _scene
+
+    a = generate(tmp_path / "a", ["bottle_0"], [0], poses=1, frames=2, scale=0.1, seed=5, progress=False, scene="tod")
+    _scene.cache_clear()
+    b = generate(tmp_path / "b", ["bottle_0"], [0], poses=1, frames=2, scale=0.1, seed=5, progress=False, scene="tod",
+                 workers=2)
+    c = generate(tmp_path / "c", ["bottle_0"], [0], poses=1, frames=2, scale=0.1, seed=5, progress=False)
+    assert a.written == b.written == c.written == 2
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(tmp_path / "c") for p in (tmp_path / "c").rglob("*") if p.is_file())
+    for p in files:
+        assert (tmp_path / "a" / p).read_bytes() == (tmp_path / "b" / p).read_bytes(), p
+        if p.suffix == ".pbtxt" or p.name.startswith(("000000_mask", "000001_mask")) or p.suffix == ".obj":
+            assert (tmp_path / "a" / p).read_bytes() == (tmp_path / "c" / p).read_bytes(), p
+    seq = Path("bottle_0/texture_0_pose_0/000000_L.png")
+    assert (tmp_path / "a" / seq).read_bytes() != (tmp_path / "c" / seq).read_bytes()
+    d = generate(tmp_path / "d", ["bottle_0"], [0], poses=1, frames=1, scale=0.1, seed=6, progress=False, scene="tod")
+    assert d.written == 1 and (tmp_path / "d" / seq).read_bytes() != (tmp_path / "a" / seq).read_bytes()
+
+
+def test_scene_arguments_and_cli(tmp_path, capsys):
+    from mvpvnet.cli.synth import main
+    from mvpvnet.data.synth import SceneOptions, scene_options
+
+    assert scene_options("tod", ["lamp", "clutter"]) == SceneOptions(lamp=False, clutter=False)
+    assert scene_options("plain").plain and not scene_options("tod").plain
+    with pytest.raises(ValueError, match="^scene: expected 'plain', 'tod'"):
+        render_stereo_frame("mug_0", 0, 0, 0, scene="fancy")
+    with pytest.raises(ValueError, match="^scene: expected"):
+        generate(tmp_path / "x", ["mug_0"], [0], poses=1, frames=1, progress=False, scene=3)
+    with pytest.raises(ValueError, match="^scene_off: unknown part"):
+        scene_options("tod", ["windows"])
+    assert main([str(tmp_path / "cli"), "--objects", "mug_0", "--textures", "1", "--poses", "1", "--frames", "1",
+                 "--scale", "0.1", "--quiet", "--scene", "tod", "--scene-off", "clutter", "distractors"]) == 0
+    assert (tmp_path / "cli/mug_0/texture_1_pose_0/000000_L.png").is_file()
+    capsys.readouterr()
+    assert main([str(tmp_path / "cli"), "--scene-off", "lamp", "--quiet"]) == 2
+    assert "--scene-off applies to --scene tod only" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "cli"), "--scene", "fancy"])

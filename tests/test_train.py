@@ -71,6 +71,24 @@ def test_two_steps_write_a_usable_checkpoint(tiny_root, tmp_path):
     assert (again.train, again.val, again.test) == (used.train, used.val, used.test) and again.val and again.test
 
 
+def test_a_stereo_run_starts_from_a_mono_checkpoint(tiny_root, tmp_path):
+    mono = train(tiny_cfg(tiny_root, tmp_path, "train.max_steps=2", "name=views"))[0]
+    before = torch.load(mono.best_checkpoint, weights_only=False)["model_state"]
+    cfg = tiny_cfg(tiny_root, tmp_path, "train.max_steps=1", "name=pair", "system=stereo", "train.lr=1e-12",
+                   f"model.pretrained={mono.best_checkpoint}")
+    ck = torch.load(train(cfg)[0].last_checkpoint, weights_only=False)
+    assert ck["model_config"]["views"] == 2
+    w, w0 = ck["model_state"]["backbone.conv1.weight"], before["backbone.conv1.weight"]
+    # one step at a vanishing rate: still the mono kernels, spread over the views (batch-norm statistics move)
+    from mvpvnet.nets.pvnet import VIEW_SHARES
+    assert torch.allclose(w, torch.cat([w0 * f for f in VIEW_SHARES[2]], 1), atol=1e-6)
+    assert torch.allclose(ck["model_state"]["backbone.layer4.0.conv1.weight"],
+                          before["backbone.layer4.0.conv1.weight"], atol=1e-6)
+    with pytest.raises(Exception, match="model.pretrained"):
+        train(tiny_cfg(tiny_root, tmp_path, "name=bad", "system=stereo", "model.width=0.5",
+                       f"model.pretrained={mono.best_checkpoint}"))
+
+
 def test_a_second_run_of_the_same_name_does_not_overwrite(tiny_root, tmp_path):
     first = train(tiny_cfg(tiny_root, tmp_path, "train.max_steps=1", "name=keep", "train.overwrite=false"))[0]
     before = first.last_checkpoint.read_bytes()

@@ -112,7 +112,7 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "synth.texture_per_pose": ((bool,), False, "a new instance of each texture family for every pose sequence"),
     "synth.test_poses": ((int, _NONE), None, "pose sequences of the held-out texture (null = synth.poses)"),
     "synth.test_frames": ((int, _NONE), None, "frames per pose of the held-out texture (null = synth.frames)"),
-    "synth.workers": ((int,), 2, "rendering processes"),
+    "synth.workers": ((int,), 2, "rendering processes"), "synth.scene": ((str,), "plain", "plain | tod (docs/synthetic.md)"),
     "synth.calibration_poses": ((int,), 0, "fresh held-out-texture sequences to calibrate on (0: none)"),
     "synth.calibration_frames": ((int,), 2, "frames per sequence"), "synth.calibration_seed": ((int,), 7, "their seed"),
 }
@@ -234,7 +234,7 @@ _CHOICES = {
     "train.lr_schedule": ("step", "onecycle"),
     "model.output_stride": (8, 16),
     "model.head_stride": (1, 2),
-    "data.keypoints": ("fps9", "tod"),
+    "data.keypoints": ("fps9", "tod"), "synth.scene": ("plain", "tod"),
 }
 
 _DEVICE_RE = re.compile(r"auto|cpu|cuda(:\d+)?")

@@ -68,7 +68,7 @@ def synthesize(cfg: dict) -> Path:
     root = Path(cfg["data"]["root"])
     test = cfg["data"]["test_texture"]
     common = dict(objects=list(s["objects"]), scale=float(s["scale"]), seed=int(cfg["seed"]),
-                  texture_per_pose=bool(s["texture_per_pose"]), workers=int(s["workers"]))
+                  texture_per_pose=bool(s["texture_per_pose"]), workers=int(s["workers"]), scene=s["scene"])
     train_textures = [int(t) for t in s["textures"] if t != test]
     if train_textures:  # many short sequences: every pose is a new table, placement and light
         generate(root, textures=train_textures, poses=int(s["poses"]), frames=int(s["frames"]), **common)
@@ -90,7 +90,8 @@ def calibrate(cfg: dict, result, modes=("mono", "parallel"), progress: bool = Tr
     root = Path(f"{cfg['data']['root']}_calibration")
     generate(root, objects=[cfg["data"]["object"]], textures=[int(result.test_texture)],
              poses=int(s["calibration_poses"]), frames=int(s["calibration_frames"]), scale=float(s["scale"]),
-             seed=int(s["calibration_seed"]), texture_per_pose=True, workers=int(s["workers"]), progress=progress)
+             seed=int(s["calibration_seed"]), texture_per_pose=True, workers=int(s["workers"]), progress=progress,
+             scene=s["scene"])
     out = Path(result.run_dir) / "calibrated.pt"
     calibrate_checkpoint(result.best_checkpoint, root, out=out, modes=list(modes), overwrite=True,
                          progress=progress)
@@ -121,6 +122,9 @@ def demo_stages(argv, system: str = "parallel", object_name: str = "bottle_0") -
                               f"{{{','.join(DEMO_SYSTEMS)}}} (got the override {arg!r})")
     name = "demo" if (system, object_name) == ("parallel", "bottle_0") else f"demo_{system}_{object_name}"
     root = "data/demo" if object_name == "bottle_0" else f"data/demo_{object_name}"
+    scenes = [str(a).split("=", 1)[1].strip() for a in argv if str(a).split("=", 1)[0].strip() == "synth.scene"]
+    if scenes and scenes[-1] != "plain":  # its own folder: the generator keeps frames that exist
+        root += f"_{scenes[-1]}"
     base = [f"name={name}", f"data.root={root}", f"data.object={object_name}", f"synth.objects=[{object_name}]"]
     if not system.startswith("stereo"):
         return [base + (["system=mono"] if system == "mono" else []) + list(argv)]
@@ -156,7 +160,11 @@ def run_demo(stages: list[list[str]], *, progress: bool = True) -> DemoResult:
     checkpoint = result.best_checkpoint
     if int(cfg["synth"]["calibration_poses"]) > 0:
         t0 = time.time()
-        checkpoint = calibrate(cfg, result, modes, progress)
+        try:
+            checkpoint = calibrate(cfg, result, modes, progress)
+        except ValueError as exc:  # e.g. a network that poses (almost) no calibration frame right
+            print(f"mvpvnet.demo: no calibration ({exc}); evaluating {checkpoint} with the validity rule alone",
+                  file=sys.stderr)
         times["calibration_s"] = time.time() - t0
     t0 = time.time()
     eval_dir = Path(result.run_dir) / "eval"

@@ -6,7 +6,7 @@ import sys
 
 import warnings
 
-from ..data.synth import MATERIALS, RIGS, SYMMETRIES, TEXTURE_NAMES, generate
+from ..data.synth import MATERIALS, RIGS, SCENE_PARTS, SCENES, SYMMETRIES, TEXTURE_NAMES, generate, scene_options
 from ..data.tod_objects import OBJECT_NAMES
 from ._errors import run
 
@@ -32,6 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", choices=RIGS, default="stereo",
                    help="stereo (TOD's pair, default) or trinocular (adds NNNNNN_T.png/.pbtxt/_mask_T.png: a "
                         "camera 0.08 m above the left one, transforms in rig.json)")
+    p.add_argument("--scene", choices=SCENES, default="plain",
+                   help="plain (a textured table under an environment, default) or tod (TOD-like capture: room "
+                        "corner, white board with fiducial tags, lamp, clutter, distractors, camera effects)")
+    p.add_argument("--scene-off", nargs="+", default=[], choices=SCENE_PARTS, metavar="PART",
+                   help="with --scene tod, parts to leave out: " + ", ".join(SCENE_PARTS))
     p.add_argument("--textures", nargs="+", type=int, default=list(range(10)), choices=range(len(TEXTURE_NAMES)),
                    metavar="T", help="table textures (" + ", ".join(f"{i} {n}" for i, n in enumerate(TEXTURE_NAMES))
                    + "); default TOD's ten, 0..9")
@@ -53,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     return run("mvpvnet-synth", lambda: _main(args), args.debug, {"name": "--name", "model": "--model", "scale": "--scale",
-                                                                 "seed": "--seed"})
+                                                                 "seed": "--seed", "scene": "--scene"})
 
 
 def _main(args) -> int:
@@ -63,6 +68,9 @@ def _main(args) -> int:
         raise ValueError(f"--workers: expected >= 1, got {args.workers}")
     if args.antialias < 1:
         raise ValueError(f"--antialias: expected >= 1, got {args.antialias}")
+    if args.scene_off and args.scene != "tod":
+        raise ValueError("--scene-off applies to --scene tod only")
+    scene = scene_options(args.scene, args.scene_off)
     if args.model is None and (args.name is not None or args.symmetry != "none" or args.units != "m"):
         raise ValueError("--name, --symmetry and --units apply to --model only")
     with warnings.catch_warnings():  # unit and repair warnings as one line each
@@ -71,7 +79,7 @@ def _main(args) -> int:
                           seed=args.seed, depth=args.depth, antialias=args.antialias, progress=not args.quiet,
                           workers=args.workers, texture_per_pose=args.texture_per_pose, model=args.model,
                           units=args.units, symmetry=args.symmetry, material=args.material, name=args.name,
-                          rig=args.rig)
+                          rig=args.rig, scene=scene)
     print(f"mvpvnet-synth: wrote {report.written} frames, skipped {report.skipped} existing, "
           f"{report.seconds:.1f} s ({report.frames_per_s:.1f} stereo frames/s) -> {args.out}")
     return 0

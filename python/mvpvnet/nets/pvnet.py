@@ -26,6 +26,10 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 _FLOAT_IMAGE_MAX = 1.5  # a float image above this holds 0-255 values, not [0, 1]
 
 
+# a mono network's input kernels per view when it starts a stereo one (load_pvnet)
+VIEW_SHARES = {2: (0.75, 0.25)}
+
+
 def _check_unit_range(peak: float) -> None:
     if peak > _FLOAT_IMAGE_MAX:
         raise ValueError(f"images: float values must lie in [0, 1], got a maximum of {peak:g} (a 0-255 image: "
@@ -181,8 +185,8 @@ class PVNet(nn.Module):
         return cfg
 
     def load_backbone(self, path) -> None:
-        """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored), or every
-        layer from an mvpvnet checkpoint of a PVNet (:meth:`load_pvnet`).
+        """Load a torchvision-layout ResNet ``state_dict`` file into the backbone (``fc.*`` is ignored); an mvpvnet
+        checkpoint's network goes in with :meth:`load_pvnet` instead.
 
         ``path="imagenet"``: torchvision's published ImageNet weights of this backbone, fetched once into
         the torch hub cache (see :func:`imagenet_weights_path`).
@@ -196,10 +200,8 @@ class PVNet(nn.Module):
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except pickle.UnpicklingError:  # an mvpvnet checkpoint holds numpy arrays beside the weights
-            from ..checkpoint import PREDICTION_KEYS, load
-            ck = load(path, require=PREDICTION_KEYS)
-            self.load_pvnet(ck["model_state"], ck["model_config"], source=str(path))
-            return
+            raise ValueError(f"pretrained: {path} is not a torchvision state_dict (an mvpvnet checkpoint? "
+                             f"its weights go in with load_pvnet)") from None
         if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
             state = state["state_dict"]
         if not isinstance(state, dict):
@@ -227,9 +229,11 @@ class PVNet(nn.Module):
         same backbone, width, strides and keypoints, with 1 view or this network's number.
 
         From a mono network into a stereo one, the layers that see the input image take its 3-channel kernels
-        repeated per view and divided by the views, and the output layer repeats its rows per view: on a pair
-        of identical images both views' outputs are the mono network's on that image. What the stereo network
-        then learns is which view an object is in, not what the object looks like.
+        once per view, weighed by ``VIEW_SHARES`` (summing to 1), and the output layer repeats its rows per
+        view: on a pair of identical images both views' outputs are the mono network's on that image. Unequal
+        shares let the network tell from the start which view an object is in (equal ones make every feature
+        symmetric in the views, a symmetry training breaks only slowly); what it then learns is that, not
+        what the object looks like.
         """
         mine = {k: v for k, v in self.config.items() if k != "views"}
         theirs = {k: v for k, v in dict(config).items() if k != "views"}
@@ -239,11 +243,12 @@ class PVNet(nn.Module):
         V, own = self.views, self.state_dict()
         state = dict(state)
         if config.get("views", 1) != V:
+            share = VIEW_SHARES[V]
             w = state["backbone.conv1.weight"]
-            state["backbone.conv1.weight"] = w.repeat(1, V, 1, 1) / V
+            state["backbone.conv1.weight"] = torch.cat([w * f for f in share], 1)
             w = state["convraw.0.0.weight"]
             d2 = w.shape[1] - 3
-            state["convraw.0.0.weight"] = torch.cat([w[:, :d2], w[:, d2:].repeat(1, V, 1, 1) / V], 1)
+            state["convraw.0.0.weight"] = torch.cat([w[:, :d2]] + [w[:, d2:] * f for f in share], 1)
             for key in ("convraw.1.weight", "convraw.1.bias"):  # rows: seg (2) per view, then 2K per view
                 w = state[key]
                 state[key] = torch.cat([w[:2]] * V + [w[2:]] * V, 0)

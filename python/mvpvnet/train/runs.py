@@ -12,7 +12,7 @@ from ..config import ConfigError
 from ..io.files import process_running
 
 __all__ = ["run_dir_for", "check_out_dir", "remove_stale_temp_files", "two_stage_settings", "training_depth_range",
-           "add_locator"]
+           "add_locator", "pretrained_checkpoint"]
 
 LOCATOR_FRAMES = 48  # training frames the object locator is fitted on
 
@@ -112,3 +112,17 @@ def add_locator(best_path, train_set, device) -> bool:
     ck["locator"] = locator.to_dict()
     ckpt.save(ck, best_path)
     return True
+
+
+def pretrained_checkpoint(path) -> dict | None:
+    """``model.pretrained`` when it names an mvpvnet checkpoint (a trained network to start from): the loaded
+    checkpoint; None for ``imagenet``, None, or a torchvision-layout state_dict file (the network loads those)."""
+    if path is None or path == "imagenet":
+        return None
+    from .. import checkpoint as ckpt
+    try:
+        return ckpt.load(path, require=ckpt.PREDICTION_KEYS)
+    except ValueError as exc:
+        if "checkpoint lacks" in str(exc):  # weights only (torchvision's layout): the network reads or refuses it
+            return None
+        raise ConfigError(f"config key 'model.pretrained': {exc}") from None

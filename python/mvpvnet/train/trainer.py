@@ -36,8 +36,8 @@ from ..keypoints import hull_points
 from ..systems import network_views
 from .dist import all_reduce_min, dist_info, init_distributed
 from .logs import TrainLogger
-from .runs import (add_locator, check_out_dir, remove_stale_temp_files, run_dir_for, training_depth_range,
-                   two_stage_settings)
+from .runs import (add_locator, check_out_dir, pretrained_checkpoint, remove_stale_temp_files, run_dir_for,
+                   training_depth_range, two_stage_settings)
 
 __all__ = ["TrainResult", "Trainer", "train", "check_device_config", "MIN_IMAGE_PX"]
 
@@ -118,9 +118,12 @@ class Trainer:
         cfg, m = self.cfg, self.cfg["model"]
         torch.manual_seed(cfg["seed"])
         views = network_views(cfg["system"])
-        net = PVNet(num_keypoints=m["num_keypoints"], backbone=m["backbone"], views=views, pretrained=m["pretrained"],
-                    width=m["width"], output_stride=m["output_stride"],
+        start = pretrained_checkpoint(m["pretrained"])
+        net = PVNet(num_keypoints=m["num_keypoints"], backbone=m["backbone"], views=views,
+                    pretrained=None if start else m["pretrained"], width=m["width"], output_stride=m["output_stride"],
                     head_stride=m["head_stride"])
+        if start:  # a trained mvpvnet network of the same shape: every layer (a mono one spread over the views)
+            net.load_pvnet(start["model_state"], start["model_config"], source=f"model.pretrained {m['pretrained']}")
         net.to(self.device)
         if cfg["train"]["channels_last"]:
             net.to(memory_format=torch.channels_last)

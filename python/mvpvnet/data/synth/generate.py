@@ -8,6 +8,10 @@
 files of every frame, NNNNNN_T.png, NNNNNN_T.pbtxt, NNNNNN_mask_T.png, and its camera <- left
 transform in the sequence folder's ``rig.json``; the TOD files of the pair do not change.
 
+``scene="tod"`` (or a :class:`SceneOptions`) renders TOD-like capture scenes (:mod:`.capture`: walls, board
+with tags, lamp, clutter, distractors, a real rig's camera effects) with the same files and the same labels
+as the default ``scene="plain"``.
+
 Labels: ``transform`` = camera <- world (world = table frame, z up), right = left shifted by -b along
 x; keypoints u, v (px), x = u/resx, y = v/resy, z (camera depth, m), visible (1 inside the image).
 The object's pose (R, t) (model -> left camera) equals Kabsch of the model keypoints onto the
@@ -32,12 +36,14 @@ from ...io.files import atomic_write_bytes
 from .io import encode_exr_depth, encode_png
 from ..tod_objects import OBJECT_NAMES
 from .objects import ObjectSource, load_object, object_for, sidecar_json, tod_obj_text
-from .camera import add_sensor_noise
+from .camera import add_sensor_noise, apply_camera_effects, draw_camera_effects
+from .capture import SceneOptions, capture_layout, scene_options
+from .capture_scene import CaptureScene
 from .render import GlassScene, render_view
 from .scenes import NUM_TEXTURES, camera_for_frame, rng_for, sequence_params, texture_pyramid
 
 __all__ = ["TOD_CAMERA", "rig_camera", "texture_seed", "StereoFrame", "ExtraView", "render_stereo_frame", "frame_files",
-           "generate", "GenerateReport", "RIGS", "TRINOCULAR_OFFSET_M", "rig_transforms", "rig_json"]
+           "generate", "GenerateReport", "RIGS", "TRINOCULAR_OFFSET_M", "rig_transforms", "rig_json", "SceneOptions"]
 
 # TOD's rectified rig at full resolution (1280 x 720)
 TOD_CAMERA = Camera(fx=675.617, fy=675.617, cx=632.118, cy=338.285, baseline=0.120, resx=1280.0, resy=720.0)
@@ -118,11 +124,15 @@ def texture_seed(texture: int, pose: int, seed: int, texture_per_pose: bool) -> 
 
 
 @lru_cache(maxsize=4)
-def _scene(source, texture: int, pose: int, seed: int, texture_per_pose: bool = False):
+def _scene(source, texture: int, pose: int, seed: int, texture_per_pose: bool = False,
+           options: SceneOptions | None = None):
     obj = object_for(source)
     seq = sequence_params(obj, texture, pose, seed)
-    return obj, seq, GlassScene(obj.mesh, seq, texture, texture_seed(texture, pose, seed, texture_per_pose),
-                                material=obj.material, albedo=obj.albedo)
+    tex_seed = texture_seed(texture, pose, seed, texture_per_pose)
+    if options is None or options.plain:
+        return obj, seq, GlassScene(obj.mesh, seq, texture, tex_seed, material=obj.material, albedo=obj.albedo)
+    layout = capture_layout(obj, seq, texture, pose, seed, options)
+    return obj, seq, CaptureScene(obj.mesh, seq, texture, tex_seed, layout, material=obj.material, albedo=obj.albedo)
 
 
 def _target(obj, cam: Camera, T_cam_world: np.ndarray, T_world_model: np.ndarray) -> Target:
@@ -139,7 +149,7 @@ def _target(obj, cam: Camera, T_cam_world: np.ndarray, T_world_model: np.ndarray
 
 def render_stereo_frame(obj_name, texture: int, pose: int, frame: int, scale: float = 0.25, seed: int = 0,
                         antialias: int = 2, texture_per_pose: bool = False, rig: str = "stereo",
-                        with_object: bool = True) -> StereoFrame:
+                        with_object: bool = True, scene="plain") -> StereoFrame:
     """Render frame ``frame`` of sequence (object, texture, pose) (deterministic for the arguments).
 
     obj_name: a TOD object name, or an :class:`ObjectSource` (a mesh of one's own, or another material).
@@ -147,7 +157,11 @@ def render_stereo_frame(obj_name, texture: int, pose: int, frame: int, scale: fl
     rig: "stereo", or "trinocular" (also renders the camera above the left one into ``extra``; the
     pair's images and labels are the same as with "stereo"). with_object: False renders the same frame with
     the object taken away (empty masks; the labels still say where it would be): background-only images.
+    scene: "plain" (a textured table under an environment), "tod" (TOD-like capture scenes: walls, board
+    with tags, lamp, clutter, distractors, camera effects) or a :class:`SceneOptions` choosing the parts; the
+    object's pose, masks and labels are the same for every scene.
     """
+    opts = scene_options(scene)
     if isinstance(obj_name, str) and obj_name not in OBJECT_NAMES:
         raise ValueError(f"obj_name: unknown object {obj_name!r}; expected one of {', '.join(OBJECT_NAMES)}")
     if isinstance(obj_name, ObjectSource) and obj_name.model is None and obj_name.name not in OBJECT_NAMES:
@@ -158,15 +172,23 @@ def render_stereo_frame(obj_name, texture: int, pose: int, frame: int, scale: fl
     if int(pose) < 0 or int(frame) < 0:
         raise ValueError(f"pose and frame must be >= 0, got {pose}, {frame}")
     cam = rig_camera(scale)
-    obj, seq, scene = _scene(obj_name, int(texture), int(pose), int(seed), bool(texture_per_pose))
+    obj, seq, world = _scene(obj_name, int(texture), int(pose), int(seed), bool(texture_per_pose),
+                             None if opts.plain else opts)
     rng = rng_for(seed, "frame", obj.name, texture, pose, frame)
     T_left = camera_for_frame(seq, obj, int(frame), cam.baseline, rng)
     T_right = stereo_right_transform(cam.baseline) @ T_left
     W, H = int(cam.resx), int(cam.resy)
-    views = [render_view(scene, cam.K, T, W, H, antialias, with_object) for T in (T_left, T_right)]
+    sensor = add_sensor_noise
+    if not opts.plain:
+        # no clutter or distractor in front of the object in any view of the frame: the labels stay exact
+        world = world.for_views(cam.K, [T_cl @ T_left for T_cl in views_T.values()], W, H)
+        if opts.camera_effects:
+            fx = draw_camera_effects(rng_for(seed, "capture-camera", obj.name, texture, pose, frame), W)
+            sensor = lambda img, rng_, g, s: apply_camera_effects(img, fx, rng_, g, s)  # noqa: E731
+    views = [render_view(world, cam.K, T, W, H, antialias, with_object) for T in (T_left, T_right)]
     gain = float(rng.uniform(0.85, 1.15))
     sigma = float(rng.uniform(0.006, 0.016))
-    imgs = [add_sensor_noise(v.image, rng, gain, sigma) for v in views]
+    imgs = [sensor(v.image, rng, gain, sigma) for v in views]
     T_cm = T_left @ seq.world_from_model
     targets = (_target(obj, cam, T_left, seq.world_from_model), _target(obj, cam, T_right, seq.world_from_model))
     extra = []
@@ -174,9 +196,9 @@ def render_stereo_frame(obj_name, texture: int, pose: int, frame: int, scale: fl
         if name in ("L", "R"):
             continue
         T_view = T_cl @ T_left
-        vr = render_view(scene, cam.K, T_view, W, H, antialias, with_object)
+        vr = render_view(world, cam.K, T_view, W, H, antialias, with_object)
         # its noise is drawn after the pair's, so the pair is the same as without this view
-        extra.append(ExtraView(name, add_sensor_noise(vr.image, rng, gain, sigma), vr.mask,
+        extra.append(ExtraView(name, sensor(vr.image, rng, gain, sigma), vr.mask,
                                _target(obj, cam, T_view, seq.world_from_model), T_cl.copy()))
     return StereoFrame(imgs[0], imgs[1], views[0].mask, views[1].mask, targets, T_cm[:3, :3].copy(),
                        T_cm[:3, 3].copy(), views[0].depth_opaque_m, views[0].depth_transparent_m, tuple(extra))
@@ -201,12 +223,12 @@ def frame_files(seq_dir, frame: int, depth: bool = False, rig: str = "stereo") -
 
 def _write_frame(job) -> bool:
     """Render and write one frame unless all its files exist. Returns True when it wrote."""
-    out, source, obj_name, texture, pose, frame, scale, seed, depth, antialias, per_pose, rig = job
+    out, source, obj_name, texture, pose, frame, scale, seed, depth, antialias, per_pose, rig, scene = job
     seq_dir = Path(out) / obj_name / f"texture_{texture}_pose_{pose}"
     files = frame_files(seq_dir, frame, depth, rig)
     if all(p.exists() for p in files.values()):
         return False
-    f = render_stereo_frame(source, texture, pose, frame, scale, seed, antialias, per_pose, rig)
+    f = render_stereo_frame(source, texture, pose, frame, scale, seed, antialias, per_pose, rig, scene=scene)
     blobs = {"L": encode_png(f.left), "R": encode_png(f.right),
              "L_pbtxt": format_key_targets(f.targets[0]).encode(), "R_pbtxt": format_key_targets(f.targets[1]).encode(),
              "mask": encode_png(f.mask_left.astype(np.uint8) * 255),
@@ -238,7 +260,7 @@ def generate(out, objects=None, textures=tuple(range(10)), poses=4, frames=80, s
              seed: int = 0, depth: bool = False, antialias: int = 2, progress: bool = True,
              workers: int = 1, texture_per_pose: bool = False, *, model=None, units: str = "m",
              symmetry: str = "none", material: str = "glass", name: str | None = None,
-             rig: str = "stereo") -> GenerateReport:
+             rig: str = "stereo", scene="plain") -> GenerateReport:
     """Write a synthetic TOD-layout dataset under ``out`` (see the module docstring); resumable.
 
     objects: TOD object names (default mug_0). model: instead, a mesh file of one's own (see
@@ -250,11 +272,13 @@ def generate(out, objects=None, textures=tuple(range(10)), poses=4, frames=80, s
     scale of TOD's 1280 x 720 rig. antialias: n x n samples per pixel on the object (1 = off).
     workers: processes rendering frames in parallel (the output does not depend on it).
     texture_per_pose: a new instance of each texture family for every pose sequence (more variety for
-    training sets; TOD itself has one table per texture id).
+    training sets; TOD itself has one table per texture id). scene: "plain", "tod" or a
+    :class:`SceneOptions` (see :func:`render_stereo_frame`); the files and labels are the same for every scene.
     Frames whose files all exist are skipped; every file is written atomically.
     """
     if rig not in RIGS:
         raise ValueError(f"rig: expected one of {', '.join(RIGS)}, got {rig!r}")
+    scene = scene_options(scene)
     if model is not None:
         if objects is not None:
             raise ValueError("objects: give TOD objects or a model of one's own, not both")
@@ -307,7 +331,7 @@ def generate(out, objects=None, textures=tuple(range(10)), poses=4, frames=80, s
                 if rig != "stereo" and not (seq_dir / "rig.json").exists():
                     atomic_write_bytes(seq_dir / "rig.json", rig_json(rig, cam).encode())
                 jobs += [(os.fspath(out), source, name, t, p, f, float(scale), int(seed), bool(depth), int(antialias),
-                          bool(texture_per_pose), rig) for f in range(int(frames))]
+                          bool(texture_per_pose), rig, scene) for f in range(int(frames))]
     start = time.perf_counter()
     written = skipped = 0
     bar = tqdm(total=len(jobs), desc="mvpvnet-synth", unit="frame", disable=not progress)

@@ -9,6 +9,8 @@ Shells of one object may overlap (mug handle in the wall): a nesting counter mak
 boundary of their union refract.
 
 Units: metres, pixels; colours linear RGB in about [0, 1] (the environment's windows are brighter).
+A scene with more than the table (:class:`.capture_scene.CaptureScene`) overrides ``surfaces``,
+``background``, ``background_distance`` and ``extra_highlights``; the glass tracing stays the same.
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ from .optics import refract
 from .raycast import Intersector
 from .scenes import TEXTURE_TILE_M, SequenceParams, texture_pyramid
 
-__all__ = ["GlassScene", "ViewRender", "render_view"]
+__all__ = ["GlassScene", "ViewRender", "render_view", "object_image_box"]
 
 _EPS_M = 2e-5  # ray origin offset past a surface
 
@@ -114,10 +116,11 @@ class GlassScene:
         return out
 
     def background(self, o: np.ndarray, d: np.ndarray, path_m: np.ndarray, pixel_rad: float,
-                   shadows: bool = True) -> np.ndarray:
+                   shadows: bool = True, surfaces=None) -> np.ndarray:
         """Colour (N,3) of rays that leave the glass (or never met it): table or environment.
 
-        path_m: distance already travelled from the camera (for the texture footprint).
+        path_m: distance already travelled from the camera (for the texture footprint). surfaces: what
+        :meth:`surfaces` gave for these rays (scenes with more than a table reuse it; ignored here).
         """
         col = np.zeros((len(o), 3))
         down = d[:, 2] < -1e-6
@@ -139,6 +142,20 @@ class GlassScene:
             shade = np.float32(lt.ambient) + diffuse[:, None] * lt.color[None].astype(np.float32)
             col[down] = albedo * shade
         return col
+
+    def surfaces(self, o: np.ndarray, d: np.ndarray):
+        """The first non-object surfaces along rays (N,3), for :meth:`background` and
+        :meth:`background_distance` to share, or None (the table needs no search)."""
+        return None
+
+    def background_distance(self, o: np.ndarray, d: np.ndarray, surfaces=None) -> np.ndarray:
+        """Distance (N,) along rays (N,3) to the first surface that is not the object (the table; 0 where none)."""
+        return np.where(d[:, 2] < -1e-6, -o[:, 2] / np.minimum(d[:, 2], -1e-6), 0.0)
+
+    def extra_highlights(self, p: np.ndarray, d: np.ndarray, n: np.ndarray):
+        """Highlights (N,3) of lights beyond the scene's own at glass points p (N,3) seen along d with normals n,
+        or None (the plain scene has none)."""
+        return None
 
     # --------------------------------------------------------------- glass
 
@@ -206,6 +223,9 @@ class GlassScene:
                 spec = 2.5 * np.maximum(np.einsum("ij,ij->i", h, n_s[outer]), 0) ** 400
                 np.add.at(colour, own[outer], w[outer] * (F[outer, None] * refl_col
                                                            + spec[:, None] * lt.color[None]))
+                more = self.extra_highlights(p[outer], d[outer], n_s[outer])
+                if more is not None:
+                    np.add.at(colour, own[outer], w[outer] * more)
             # inner surface: strong internal reflections get their own ray
             inner = boundary & ~entering & ~tir & (F > 0.25)
             spawn = (own[inner], p[inner] + _EPS_M * refl[inner], refl[inner], w[inner] * F[inner, None],
@@ -271,6 +291,18 @@ class ViewRender:
     depth_transparent_m: np.ndarray
 
 
+def object_image_box(mesh: trimesh.Trimesh, K: np.ndarray, T_cam_world: np.ndarray, W: int, H: int) -> tuple:
+    """The object's image rectangle (u0, v0, u1, v1) px, inclusive: its bounding box's corners projected, 2 px
+    margin, clipped to the image (the whole image when a corner is behind the camera)."""
+    corners = trimesh.bounds.corners(mesh.bounds)
+    Xc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+    if (Xc[:, 2] <= 1e-3).any():
+        return (0, 0, W - 1, H - 1)
+    uvp = Xc[:, :2] / Xc[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+    return (max(int(np.floor(uvp[:, 0].min())) - 2, 0), max(int(np.floor(uvp[:, 1].min())) - 2, 0),
+            min(int(np.ceil(uvp[:, 0].max())) + 2, W - 1), min(int(np.ceil(uvp[:, 1].max())) + 2, H - 1))
+
+
 def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int,
                 antialias: int = 2, with_object: bool = True) -> ViewRender:
     """Render one pinhole view (pixel centres at integer u, v) of ``scene``.
@@ -289,24 +321,21 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
     vv, uu = np.mgrid[0:H, 0:W]
     u, v = uu.reshape(-1).astype(np.float64), vv.reshape(-1).astype(np.float64)
     o, d, dz = pixel_rays(K, T_cam_world, u, v)
-    # the object's image rectangle (bounding box corners projected, 2 px margin)
-    corners = trimesh.bounds.corners(scene.mesh.bounds)
-    Xc = corners @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    if (Xc[:, 2] <= 1e-3).any():
-        box = (0, 0, W - 1, H - 1)
-    else:
-        uvp = Xc[:, :2] / Xc[:, 2:] * np.diag(K)[:2] + K[:2, 2]
-        box = (max(int(np.floor(uvp[:, 0].min())) - 2, 0), max(int(np.floor(uvp[:, 1].min())) - 2, 0),
-               min(int(np.ceil(uvp[:, 0].max())) + 2, W - 1), min(int(np.ceil(uvp[:, 1].max())) + 2, H - 1))
+    box = object_image_box(scene.mesh, K, T_cam_world, W, H)
     in_box = (u >= box[0]) & (u <= box[2]) & (v >= box[1]) & (v <= box[3]) & bool(with_object)
     image = np.zeros((H * W, 3))
     mask = np.zeros(H * W, bool)
     depth_o = np.zeros(H * W)
     out = ~in_box
-    image[out] = scene.background(o[out], d[out], np.zeros(out.sum()), pixel_rad, shadows=bool(with_object))
+    surf = scene.surfaces(o, d)
+
+    def part(sel):  # the shared surface search of some of the rays
+        return None if surf is None else tuple(a[sel] for a in surf)
+
+    image[out] = scene.background(o[out], d[out], np.zeros(out.sum()), pixel_rad, shadows=bool(with_object),
+                                  surfaces=part(out))
     # table depth along every primary ray (what a depth sensor sees through glass)
-    t_tab = np.where(d[:, 2] < -1e-6, -o[:, 2] / np.minimum(d[:, 2], -1e-6), 0.0)
-    depth_t = t_tab * dz
+    depth_t = scene.background_distance(o, d, surf) * dz
     idx = np.nonzero(in_box)[0]
     n_aa = int(antialias)
     if len(idx):
@@ -324,7 +353,7 @@ def render_view(scene: GlassScene, K: np.ndarray, T_cam_world: np.ndarray, width
             near = cv2.dilate(m2, np.ones((3, 3), np.uint8)).reshape(-1).astype(bool)
             sel = np.nonzero(near)[0]
             rest = idx[~near[idx]]
-            image[rest] = scene.background(o[rest], d[rest], np.zeros(len(rest)), pixel_rad)
+            image[rest] = scene.background(o[rest], d[rest], np.zeros(len(rest)), pixel_rad, surfaces=part(rest))
             offs = (np.arange(n_aa) + 0.5) / n_aa - 0.5
             du, dv = (a.reshape(-1) for a in np.meshgrid(offs, offs))
             oo, ddd, _ = pixel_rays(K, T_cam_world, (u[sel][None] + du[:, None]).reshape(-1),
