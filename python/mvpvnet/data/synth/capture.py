@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from .objects import SynthObject
+from .render import sample_bilinear
 from .scenes import SequenceParams, rng_for
 
 __all__ = ["SceneOptions", "SCENES", "SCENE_PARTS", "scene_options", "Room", "Board", "Lamp", "Primitive",
@@ -125,20 +126,8 @@ class MipImage:
             h, w = self.sizes[lv, 0], self.sizes[lv, 1]
             x = np.clip((col + 0.5) * s - 0.5, 0, w - 1) + self.offsets[lv]
             y = np.clip((row + 0.5) * s - 0.5, 0, h - 1)
-            out = out + wgt * _remap(self.atlas, x, y)
+            out = out + wgt * sample_bilinear(self.atlas, x, y)
         return out
-
-
-def _remap(img, x, y):
-    n = len(x)
-    cols = 1024
-    rows = max(1, -(-n // cols))
-    mx = np.zeros(rows * cols, np.float32)
-    my = np.zeros(rows * cols, np.float32)
-    mx[:n], my[:n] = x, y
-    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(rows * cols, -1)[:n]
 
 
 @dataclass(frozen=True, eq=False)

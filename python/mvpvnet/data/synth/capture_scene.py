@@ -140,21 +140,6 @@ class CaptureScene(GlassScene):
             out.append((self.lamp.position_w, self.lamp.color, self.lamp.intensity))
         return out
 
-    def _glass_shadow(self, p: np.ndarray, light: np.ndarray) -> np.ndarray:
-        """Light from ``light`` (3,) reaching points p (N,3) past the glass object: 1, or its shadow's factor."""
-        L = light.astype(p.dtype) - p
-        dist = np.linalg.norm(L, axis=1)
-        L = L / dist[:, None]
-        oc = self.sphere_c.astype(p.dtype) - p
-        tc = np.einsum("ij,ij->i", oc, L)
-        near = (tc > 0) & (np.einsum("ij,ij->i", oc, oc) - tc ** 2 < self.sphere_r ** 2)
-        out = np.ones(len(p))
-        if near.any():
-            idx = np.nonzero(near)[0]
-            tri, t, _ = self.hit.first_hit(p[idx] + _EPS_M * L[idx], L[idx])
-            out[idx[(tri >= 0) & (t < dist[idx])]] = 0.2 if self.opaque else 0.6
-        return out
-
     def _contact(self, p: np.ndarray) -> np.ndarray:
         """Contact shadow (N,) at table points p (N,3) around the primitives' feet (1 = none)."""
         out = np.ones(len(p), np.float32)
@@ -187,7 +172,7 @@ class CaptureScene(GlassScene):
             cos_r = L[:, 2] if n is None else np.einsum("ij,ij->i", L, n)
             e = intensity * np.maximum(cos_r, 0) / (np.sqrt(r2) * r2)
             if shadows and n is None:
-                e = e * self._glass_shadow(p, pos)
+                e = e * self._shadow_from(p, pos)
             out += e[:, None] * colour[None].astype(p.dtype)
         return out
 

@@ -30,6 +30,19 @@ __all__ = ["GlassScene", "ViewRender", "render_view", "object_image_box"]
 _EPS_M = 2e-5  # ray origin offset past a surface
 
 
+def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap: bool = False) -> np.ndarray:
+    """Bilinear lookup of img at float pixel coordinates x, y (N,) -> (N, C); edges wrap or replicate."""
+    n = len(x)
+    cols = 1024
+    rows = max(1, -(-n // cols))
+    mx = np.zeros(rows * cols, np.float32)
+    my = np.zeros(rows * cols, np.float32)
+    mx[:n], my[:n] = x, y
+    border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
+    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
+    return out.reshape(rows * cols, -1)[:n]
+
+
 class GlassScene:
     """One static scene: the glass object placed in the world, the table texture, light and environment."""
 
@@ -63,16 +76,7 @@ class GlassScene:
     # --------------------------------------------------------------- background
 
     def _sample(self, img: np.ndarray, x: np.ndarray, y: np.ndarray, wrap: bool) -> np.ndarray:
-        """Bilinear lookup of img at float pixel coordinates (N,) -> (N, C)."""
-        n = len(x)
-        cols = 1024
-        rows = max(1, -(-n // cols))
-        mx = np.zeros(rows * cols, np.float32)
-        my = np.zeros(rows * cols, np.float32)
-        mx[:n], my[:n] = x, y
-        border = cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE
-        out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
-        return out.reshape(rows * cols, -1)[:n]
+        return sample_bilinear(img, x, y, wrap)
 
     def environment(self, d: np.ndarray) -> np.ndarray:
         h, w = self.env.shape[:2]
@@ -100,7 +104,10 @@ class GlassScene:
 
     def _shadow(self, p: np.ndarray) -> np.ndarray:
         """Light reaching table points p (N,3) past the glass: 1, or about 0.6 in the object's shadow."""
-        light = self.seq.lighting.position_w
+        return self._shadow_from(p, self.seq.lighting.position_w)
+
+    def _shadow_from(self, p: np.ndarray, light: np.ndarray) -> np.ndarray:
+        """Light from ``light`` (3,) reaching points p (N,3) past the object: 1, or its shadow's factor."""
         L = light - p
         dist = np.linalg.norm(L, axis=1)
         L = L / dist[:, None]
