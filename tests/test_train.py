@@ -80,8 +80,7 @@ def test_a_stereo_run_starts_from_a_mono_checkpoint(tiny_root, tmp_path):
     assert ck["model_config"]["views"] == 2
     w, w0 = ck["model_state"]["backbone.conv1.weight"], before["backbone.conv1.weight"]
     # one step at a vanishing rate: still the mono kernels, spread over the views (batch-norm statistics move)
-    from mvpvnet.nets.pvnet import VIEW_SHARES
-    assert torch.allclose(w, torch.cat([w0 * f for f in VIEW_SHARES[2]], 1), atol=1e-6)
+    assert torch.allclose(w, torch.cat([w0, w0], 1) / 2, atol=1e-6)
     assert torch.allclose(ck["model_state"]["backbone.layer4.0.conv1.weight"],
                           before["backbone.layer4.0.conv1.weight"], atol=1e-6)
     with pytest.raises(Exception, match="model.pretrained"):

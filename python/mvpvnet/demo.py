@@ -216,8 +216,9 @@ def main(argv=None) -> int:
               f"({ratio:.1f}x): the thesis's claim (both views beat one) {claim} on this run; MAE averages only the "
               f"frames each system did not fail (see the failed counts)")
     else:
-        print(f"MAE {res.labels['stereo']} {1000 * res.mae_m['stereo']:.1f} mm, over the frames it did not fail "
-              f"(see the failed count)")
+        mae = res.mae_m["stereo"]
+        print(f"MAE {res.labels['stereo']} " + ("-: every frame failed" if mae != mae else
+                                                f"{1000 * mae:.1f} mm, over the frames it did not fail (see the failed count)"))
     print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, estimates in colour; mask yellow) "
           f"and {res.eval_dir / 'accuracy_curve.png'}")
     print(f"numbers: {res.eval_dir / 'summary.json'}, {res.eval_dir / 'per_sample.csv'}")

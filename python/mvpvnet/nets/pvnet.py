@@ -26,10 +26,6 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 _FLOAT_IMAGE_MAX = 1.5  # a float image above this holds 0-255 values, not [0, 1]
 
 
-# a mono network's input kernels per view when it starts a stereo one (load_pvnet)
-VIEW_SHARES = {2: (0.75, 0.25)}
-
-
 def _check_unit_range(peak: float) -> None:
     if peak > _FLOAT_IMAGE_MAX:
         raise ValueError(f"images: float values must lie in [0, 1], got a maximum of {peak:g} (a 0-255 image: "
@@ -229,11 +225,10 @@ class PVNet(nn.Module):
         same backbone, width, strides and keypoints, with 1 view or this network's number.
 
         From a mono network into a stereo one, the layers that see the input image take its 3-channel kernels
-        once per view, weighed by ``VIEW_SHARES`` (summing to 1), and the output layer repeats its rows per
-        view: on a pair of identical images both views' outputs are the mono network's on that image. Unequal
-        shares let the network tell from the start which view an object is in (equal ones make every feature
-        symmetric in the views, a symmetry training breaks only slowly); what it then learns is that, not
-        what the object looks like.
+        repeated per view and divided by the views, and the output layer repeats its rows per view: on a pair
+        of identical images both views' outputs are the mono network's on that image. What the stereo network
+        then learns is which view an object is in, not what the object looks like. (Unequal shares per view,
+        3/4 and 1/4, trained no better: benchmarks/RESULTS.md, "Stereo from a mono network".)
         """
         mine = {k: v for k, v in self.config.items() if k != "views"}
         theirs = {k: v for k, v in dict(config).items() if k != "views"}
@@ -243,12 +238,11 @@ class PVNet(nn.Module):
         V, own = self.views, self.state_dict()
         state = dict(state)
         if config.get("views", 1) != V:
-            share = VIEW_SHARES[V]
             w = state["backbone.conv1.weight"]
-            state["backbone.conv1.weight"] = torch.cat([w * f for f in share], 1)
+            state["backbone.conv1.weight"] = w.repeat(1, V, 1, 1) / V
             w = state["convraw.0.0.weight"]
             d2 = w.shape[1] - 3
-            state["convraw.0.0.weight"] = torch.cat([w[:, :d2]] + [w[:, d2:] * f for f in share], 1)
+            state["convraw.0.0.weight"] = torch.cat([w[:, :d2], w[:, d2:].repeat(1, V, 1, 1) / V], 1)
             for key in ("convraw.1.weight", "convraw.1.bias"):  # rows: seg (2) per view, then 2K per view
                 w = state[key]
                 state[key] = torch.cat([w[:2]] * V + [w[2:]] * V, 0)
