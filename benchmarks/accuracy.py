@@ -5,7 +5,9 @@ training frame its own table, placement and light; the held-out texture in two 1
 trained on), trains Mono-18 (whose network Parallel-18 runs on left and right views; ``--parallel-weights own``
 trains Parallel-18 its own on both views instead), Stereo-18 and
 Stereo-34 with the demo's recipe -- the CPU-sized variants (width 0.25, output stride 16; ResNet34 layers
-for St-34), the same optimiser steps, crops and augmentation for all four, so the comparison is fair --
+for St-34), the same optimiser steps, crops and augmentation for all four, so the comparison is fair; the stereo
+networks start from a single-view network of their backbone trained on both cameras' images and then train
+``mvpvnet.demo.STEREO_STAGE`` on the pairs, as ``python -m mvpvnet.demo --system stereo18`` does --
 evaluates each on the held-out texture and prints the thesis's summary layout beside the published rows.
 The full tables go to ``<out>/report.md`` and the raw numbers to ``<out>/accuracy.json``.
 
@@ -139,7 +141,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from machine import machine_line
     from mvpvnet.config import load_config
-    from mvpvnet.demo import synthesize
+    from mvpvnet.demo import STEREO_STAGE, synthesize
     from mvpvnet.eval.run import evaluate_checkpoint
     from mvpvnet.eval.tables import summary_table, write_report
     from mvpvnet.train.trainer import train
@@ -157,18 +159,28 @@ def main(argv=None) -> int:
             synthesize(load_config(ROOT / "configs" / "demo.yaml", base))
             print(f"{obj} T{tex}: data in {time.time() - t0:.0f} s", flush=True)
             trained = {}  # label -> (TrainResult, seconds): Pr-18 may reuse Mono's network
+
+            def fit(source, overrides, start=None):
+                """Train ``source``'s network once (the stereo ones from their single-view start)."""
+                if source not in trained:
+                    name = f"{source.replace('-', '').lower()}_{obj}_T{tex}"
+                    extra = [] if start is None else [f"model.pretrained={trained[start][0].best_checkpoint}"]
+                    cfg = load_config(ROOT / "configs" / "demo.yaml", base + overrides + extra + [f"name={name}"])
+                    t0 = time.time()
+                    res = train(cfg)[0]
+                    trained[source] = (res, time.time() - t0 + (trained[start][1] if start else 0.0))
+                return trained[source]
+
             for label in args.systems:
                 _, system, backbone, modes = SYSTEMS[label]
                 reuse = label == "Pr-18" and args.parallel_weights == "mono"
                 source = "Mono" if reuse else label
-                if source not in trained:
-                    sys_name = "mono" if reuse else system
-                    name = f"{source.replace('-', '').lower()}_{obj}_T{tex}"
-                    cfg = load_config(ROOT / "configs" / "demo.yaml",
-                                      base + [f"system={sys_name}", f"model.backbone={backbone}", f"name={name}"])
-                    t0 = time.time()
-                    trained[source] = (train(cfg)[0], time.time() - t0)
-                res, train_s = trained[source]
+                if system == "stereo":  # the demo's recipe: the single-view network first, then the pairs
+                    start = f"views-{backbone}"
+                    fit(start, ["system=parallel", f"model.backbone={backbone}"])
+                    res, train_s = fit(source, ["system=stereo", f"model.backbone={backbone}", *STEREO_STAGE], start)
+                else:
+                    res, train_s = fit(source, [f"system={'mono' if reuse else system}", f"model.backbone={backbone}"])
                 rep = evaluate_checkpoint(res.best_checkpoint, root, object_name=obj, textures=[tex], modes=modes,
                                           out_dir=res.run_dir / f"eval_{modes[0]}", max_samples=args.test_samples,
                                           overlays=2, progress=False)
