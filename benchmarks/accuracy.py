@@ -15,7 +15,8 @@ The full tables go to ``<out>/report.md`` and the raw numbers to ``<out>/accurac
     python benchmarks/accuracy.py --gpu-timing     # s/epoch of the thesis networks at 1280x720
     python benchmarks/accuracy.py --collect runs/bench_a runs/bench_b   # one table from runs made in pieces
 
-Budgets are in optimiser steps, so the numbers do not depend on the machine's speed.
+Budgets are in optimiser steps, so the numbers do not depend on the machine's speed (``--steps N``: N for each
+single-view network, N / 2 for a stereo network's second stage, the demo's 3200 : 1600).
 """
 from __future__ import annotations
 
@@ -178,7 +179,9 @@ def main(argv=None) -> int:
                 if system == "stereo":  # the demo's recipe: the single-view network first, then the pairs
                     start = f"views-{backbone}"
                     fit(start, ["system=parallel", f"model.backbone={backbone}"])
-                    res, train_s = fit(source, ["system=stereo", f"model.backbone={backbone}", *STEREO_STAGE], start)
+                    steps = [f"train.max_steps={max(1, args.steps // 2)}"] if args.steps else []  # the recipe's 2 : 1
+                    res, train_s = fit(source, ["system=stereo", f"model.backbone={backbone}", *STEREO_STAGE, *steps],
+                                       start)
                 else:
                     res, train_s = fit(source, [f"system={'mono' if reuse else system}", f"model.backbone={backbone}"])
                 rep = evaluate_checkpoint(res.best_checkpoint, root, object_name=obj, textures=[tex], modes=modes,

@@ -101,3 +101,5 @@ def test_the_demo_stages_of_each_system():
         assert (views["system"], pair["system"]) == ("parallel", "stereo")
         assert views["model"]["backbone"] == pair["model"]["backbone"] == backbone
         assert views["name"] != pair["name"] and pair["train"]["max_steps"] == 10  # the user's override wins
+    views, pair = (_stage_config(s) for s in demo_stages(["name=mine"], "stereo18"))
+    assert (views["name"], pair["name"]) == ("mine_views", "mine")  # a user's name, and still two run folders

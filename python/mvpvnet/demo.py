@@ -120,17 +120,22 @@ def demo_stages(argv, system: str = "parallel", object_name: str = "bottle_0") -
         if key in ("system", "model.pretrained"):
             raise ConfigError(f"config key {key!r}: the demo's recipe sets it; pick the system with --system "
                               f"{{{','.join(DEMO_SYSTEMS)}}} (got the override {arg!r})")
-    name = "demo" if (system, object_name) == ("parallel", "bottle_0") else f"demo_{system}_{object_name}"
+    def given(key):  # the user's last value of ``key``, or None
+        values = [str(a).split("=", 1)[1].strip() for a in argv if str(a).split("=", 1)[0].strip() == key]
+        return values[-1] if values else None
+
+    name = given("name") or ("demo" if (system, object_name) == ("parallel", "bottle_0")
+                             else f"demo_{system}_{object_name}")
+    argv = [a for a in argv if str(a).split("=", 1)[0].strip() != "name"]  # each stage gets its own run folder
     root = "data/demo" if object_name == "bottle_0" else f"data/demo_{object_name}"
-    scenes = [str(a).split("=", 1)[1].strip() for a in argv if str(a).split("=", 1)[0].strip() == "synth.scene"]
-    if scenes and scenes[-1] != "plain":  # its own folder: the generator keeps frames that exist
-        root += f"_{scenes[-1]}"
-    base = [f"name={name}", f"data.root={root}", f"data.object={object_name}", f"synth.objects=[{object_name}]"]
+    if given("synth.scene") not in (None, "plain"):  # its own folder: the generator keeps frames that exist
+        root += f"_{given('synth.scene')}"
+    base = [f"data.root={root}", f"data.object={object_name}", f"synth.objects=[{object_name}]"]
     if not system.startswith("stereo"):
-        return [base + (["system=mono"] if system == "mono" else []) + list(argv)]
+        return [base + [f"name={name}"] + (["system=mono"] if system == "mono" else []) + list(argv)]
     backbone = f"model.backbone={'resnet34' if system == 'stereo34' else 'resnet18'}"
     return [base + [f"name={name}_views", backbone] + list(argv),
-            base + ["system=stereo", backbone] + STEREO_STAGE + list(argv)]
+            base + [f"name={name}", "system=stereo", backbone] + STEREO_STAGE + list(argv)]
 
 
 def _stage_config(overrides: list[str], pretrained: Path | None = None) -> dict:
