@@ -103,3 +103,16 @@ def test_the_demo_stages_of_each_system():
         assert views["name"] != pair["name"] and pair["train"]["max_steps"] == 10  # the user's override wins
     views, pair = (_stage_config(s) for s in demo_stages(["name=mine"], "stereo18"))
     assert (views["name"], pair["name"]) == ("mine_views", "mine")  # a user's name, and still two run folders
+
+
+def test_the_demo_reports_a_system_that_failed_every_frame(capsys, tmp_path):
+    from unittest import mock
+    import mvpvnet.demo as demo
+    labels = {"mono": "Mono/cpu", "parallel": "Pr-18/cpu", "stereo": "St-18/cpu"}
+    for mae, expected in (({"mono": float("nan"), "parallel": 0.0867}, "Mono/cpu -: every frame failed, Pr-18/cpu 86.7 mm"),
+                          ({"mono": 0.04, "parallel": 0.01}, "(4.0x)"),
+                          ({"stereo": float("nan")}, "St-18/cpu -: every frame failed")):
+        res = demo.DemoResult("TABLE", mae, tmp_path, {"training_s": 1.0}, labels)
+        with mock.patch.object(demo, "run_demo", return_value=res):
+            assert demo.main(["--system", "stereo18" if "stereo" in mae else "parallel"]) == 0
+        assert expected in capsys.readouterr().out

@@ -215,11 +215,14 @@ def main(argv=None) -> int:
     print(res.table)
     if "parallel" in res.mae_m:
         mono, par = res.mae_m["mono"], res.mae_m["parallel"]
-        ratio = mono / par if par else float("nan")
-        claim = "holds" if par < mono else "does not hold"
-        print(f"MAE {res.labels['mono']} {1000 * mono:.1f} mm -> {res.labels['parallel']} {1000 * par:.1f} mm "
-              f"({ratio:.1f}x): the thesis's claim (both views beat one) {claim} on this run; MAE averages only the "
-              f"frames each system did not fail (see the failed counts)")
+        if mono != mono or par != par:  # nan: a system failed every frame
+            print("MAE " + ", ".join(f"{res.labels[m]} " + ("-: every frame failed" if v != v else f"{1000 * v:.1f} mm")
+                                     for m, v in (("mono", mono), ("parallel", par))))
+        else:
+            claim = "holds" if par < mono else "does not hold"
+            print(f"MAE {res.labels['mono']} {1000 * mono:.1f} mm -> {res.labels['parallel']} {1000 * par:.1f} mm "
+                  f"({mono / par:.1f}x): the thesis's claim (both views beat one) {claim} on this run; MAE averages "
+                  f"only the frames each system did not fail (see the failed counts)")
     else:
         mae = res.mae_m["stereo"]
         print(f"MAE {res.labels['stereo']} " + ("-: every frame failed" if mae != mae else
