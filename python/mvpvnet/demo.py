@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import ConfigError, load_config
+from .config import ConfigError, load_config, parse_override
 
 __all__ = ["DemoResult", "run_demo", "demo_stages", "main", "DEFAULT_CONFIG", "DEMO_SYSTEMS", "DEMO_OBJECTS"]
 
@@ -115,21 +115,19 @@ def demo_stages(argv, system: str = "parallel", object_name: str = "bottle_0") -
         raise ConfigError(f"--system: expected one of {', '.join(DEMO_SYSTEMS)}, got {system!r}")
     if object_name not in DEMO_OBJECTS:
         raise ConfigError(f"--object: expected one of {', '.join(DEMO_OBJECTS)}, got {object_name!r}")
+    given = {}  # the user's last value of each key
     for arg in argv:
-        key = str(arg).split("=", 1)[0].strip()
+        key, value = parse_override(str(arg))
         if key in ("system", "model.pretrained"):
             raise ConfigError(f"config key {key!r}: the demo's recipe sets it; pick the system with --system "
                               f"{{{','.join(DEMO_SYSTEMS)}}} (got the override {arg!r})")
-    def given(key):  # the user's last value of ``key``, or None
-        values = [str(a).split("=", 1)[1].strip() for a in argv if str(a).split("=", 1)[0].strip() == key]
-        return values[-1] if values else None
-
-    name = given("name") or ("demo" if (system, object_name) == ("parallel", "bottle_0")
-                             else f"demo_{system}_{object_name}")
-    argv = [a for a in argv if str(a).split("=", 1)[0].strip() != "name"]  # each stage gets its own run folder
+        given[key] = value
+    name = given.get("name") or ("demo" if (system, object_name) == ("parallel", "bottle_0")
+                                 else f"demo_{system}_{object_name}")
+    argv = [a for a in argv if parse_override(str(a))[0] != "name"]  # each stage gets its own run folder
     root = "data/demo" if object_name == "bottle_0" else f"data/demo_{object_name}"
-    if given("synth.scene") not in (None, "plain"):  # its own folder: the generator keeps frames that exist
-        root += f"_{given('synth.scene')}"
+    if given.get("synth.scene") not in (None, "plain"):  # its own folder: the generator keeps frames that exist
+        root += f"_{given['synth.scene']}"
     base = [f"data.root={root}", f"data.object={object_name}", f"synth.objects=[{object_name}]"]
     if not system.startswith("stereo"):
         return [base + [f"name={name}"] + (["system=mono"] if system == "mono" else []) + list(argv)]
@@ -213,20 +211,16 @@ def main(argv=None) -> int:
     res = run_demo(stages)
     print()
     print(res.table)
-    if "parallel" in res.mae_m:
-        mono, par = res.mae_m["mono"], res.mae_m["parallel"]
-        if mono != mono or par != par:  # nan: a system failed every frame
-            print("MAE " + ", ".join(f"{res.labels[m]} " + ("-: every frame failed" if v != v else f"{1000 * v:.1f} mm")
-                                     for m, v in (("mono", mono), ("parallel", par))))
-        else:
-            claim = "holds" if par < mono else "does not hold"
-            print(f"MAE {res.labels['mono']} {1000 * mono:.1f} mm -> {res.labels['parallel']} {1000 * par:.1f} mm "
-                  f"({mono / par:.1f}x): the thesis's claim (both views beat one) {claim} on this run; MAE averages "
-                  f"only the frames each system did not fail (see the failed counts)")
+    mae = {m: f"{res.labels[m]} " + ("-: every frame failed" if v != v else f"{1000 * v:.1f} mm")  # nan != nan
+           for m, v in res.mae_m.items()}
+    mono, par = res.mae_m.get("mono"), res.mae_m.get("parallel")
+    if par is not None and mono == mono and par == par:
+        claim = "holds" if par < mono else "does not hold"
+        print(f"MAE {mae['mono']} -> {mae['parallel']} ({mono / par:.1f}x): the thesis's claim (both views beat one) "
+              f"{claim} on this run; MAE averages only the frames each system did not fail (see the failed counts)")
     else:
-        mae = res.mae_m["stereo"]
-        print(f"MAE {res.labels['stereo']} " + ("-: every frame failed" if mae != mae else
-                                                f"{1000 * mae:.1f} mm, over the frames it did not fail (see the failed count)"))
+        failed = any(v != v for v in res.mae_m.values())
+        print("MAE " + ", ".join(mae.values()) + ("" if failed else ", over the frames it did not fail (see the failed count)"))
     print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, estimates in colour; mask yellow) "
           f"and {res.eval_dir / 'accuracy_curve.png'}")
     print(f"numbers: {res.eval_dir / 'summary.json'}, {res.eval_dir / 'per_sample.csv'}")

@@ -121,8 +121,10 @@ def pretrained_checkpoint(path) -> dict | None:
         return None
     from .. import checkpoint as ckpt
     try:
-        return ckpt.load(path, require=ckpt.PREDICTION_KEYS)
-    except ValueError as exc:
-        if "checkpoint lacks" in str(exc):  # weights only (torchvision's layout): the network reads or refuses it
+        ck = ckpt.load(path, require=())
+        if not all(key in ck for key in ckpt.PREDICTION_KEYS):  # weights only (torchvision's): the network's to read
             return None
+        ckpt.check_fields(ck, str(path), ckpt.PREDICTION_KEYS)
+        return ck
+    except ValueError as exc:
         raise ConfigError(f"config key 'model.pretrained': {exc}") from None

@@ -48,17 +48,17 @@ class CaptureScene(GlassScene):
         room = self.layout.room
         eyes = np.array([-T[:3, :3].T @ T[:3, 3] for T in T_cam_worlds])  # camera centres (V,3)
         inside = ((eyes[:, :2] - room.centre) @ room.normals.T < room.dist - 0.02).all(0)  # (4,)
+        boxes = [object_image_box(self.mesh, K, T, width, height) for T in T_cam_worlds]
         keep = []
         for prim in self.prims:
             corners = primitive_corners(prim)
             ok = True
-            for T in T_cam_worlds:
+            for T, (u0, v0, u1, v1) in zip(T_cam_worlds, boxes):
                 X = corners @ T[:3, :3].T + T[:3, 3]
                 if (X[:, 2] <= 1e-2).any():
                     ok = False
                     break
                 uv = X[:, :2] / X[:, 2:] * np.diag(K)[:2] + K[:2, 2]
-                u0, v0, u1, v1 = object_image_box(self.mesh, K, T, width, height)
                 if uv[:, 0].max() >= u0 - 2 and uv[:, 0].min() <= u1 + 2 and uv[:, 1].max() >= v0 - 2 \
                         and uv[:, 1].min() <= v1 + 2:
                     ok = False
