@@ -41,8 +41,14 @@ def test_each_test_refuses_what_it_should():
     f = _frame()
     small = f["masks"].copy()
     small[1] = False
+    small[1, :3, :3] = True
+    assert _error(masks=small).startswith("view right: mask of 9 px, fewer than the 13 a view used beside another "
+                                               "needs")
+    # beside a view that holds N_min (50 px), a partial mask of a quarter of it is enough; alone it is not
     small[1, :5, :5] = True
-    assert _error(masks=small).startswith("view right: mask of 25 px")
+    assert _error(masks=small) is None
+    assert _error(masks=small, views_used=np.array([False, True])).startswith("view right: mask of 25 px, fewer "
+                                                                             "than the detection prior's 50")
     big = np.ones_like(f["masks"])
     assert "no single object" in _error(masks=big)
     assert "inlier ratio 0.10 < 0.20" in _error(inlier_ratio=np.full((2, 9), 0.1))

@@ -2,6 +2,7 @@
 views that remain, down to one; a frame fails only when no set of views gives a supported pose."""
 import numpy as np
 import pytest
+import torch
 
 from mvpvnet.predict.predictor import Predictor
 from test_predictor_rig import IMAGES, KP3, RIG, T_GT, K, RigNet, _ideal
@@ -41,6 +42,31 @@ def test_a_confidently_wrong_view_is_dropped_when_the_views_disagree():
     right_only = _predict([_ideal(PAIR[0], 70.0, 2), _ideal(PAIR[1])], PAIR)
     assert right_only.valid and right_only.views_used.tolist() == [False, True], right_only.error
     assert np.linalg.norm(right_only.t - T_GT) < 2e-3
+
+
+def _partial(out, radius_px=10.0):
+    """The output ``out`` with its mask cut to a disc of ``radius_px`` about the object's centre keypoint."""
+    seg, field, kp = out
+    vv, uu = np.mgrid[0:seg.shape[1], 0:seg.shape[2]]
+    inside = torch.from_numpy((uu - kp[-1, 0]) ** 2 + (vv - kp[-1, 1]) ** 2 < radius_px ** 2)
+    return torch.stack([-(s := torch.where(inside, seg[1], torch.tensor(-8.0))), s]), field, kp
+
+
+def test_a_partial_mask_joins_a_view_that_passes_but_never_stands_alone():
+    # N_min 1000 px: the ideal discs hold ~1500 px, the partial one ~310 px (above the joint floor of 250)
+    small = _partial(_ideal(PAIR[1]))
+    assert 250 <= int((small[0][1] > 0).sum()) < 1000
+    p = _predict([_ideal(PAIR[0]), small], PAIR, min_mask_pixels=1000)
+    assert p.valid and p.views_used.tolist() == [True, True], (p.error, p.view_errors)
+    assert np.linalg.norm(p.t - T_GT) < 2e-3
+    # beside a lost view it is not enough: no view holds N_min
+    alone = _predict([_ideal(PAIR[0], 70.0, 3), small], PAIR, min_mask_pixels=1000)
+    assert not alone.valid and "fewer than the detection prior's 1000" in alone.error, alone.error
+    # below the joint floor it is left out, and says so
+    tiny = _partial(_ideal(PAIR[1]), 6.0)
+    p = _predict([_ideal(PAIR[0]), tiny], PAIR, min_mask_pixels=1000)
+    assert p.valid and p.views_used.tolist() == [True, False]
+    assert "fewer than the detection prior's 1000" in p.view_errors[1]
 
 
 def test_any_number_of_cameras():

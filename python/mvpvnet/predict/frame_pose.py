@@ -8,9 +8,10 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from .validity import ValidityRule, evidence_error, view_support_error, whitened_residuals
+from .validity import ValidityRule, evidence_error, joint_mask_floor, view_support_error, whitened_residuals
 
-__all__ = ["PosePrediction", "FrameSetup", "solve_frame", "solve_views", "view_subsets", "view_scores"]
+__all__ = ["PosePrediction", "FrameSetup", "solve_frame", "solve_views", "view_subsets", "view_scores",
+           "partial_disagreement"]
 
 
 class FrameSetup(NamedTuple):
@@ -121,6 +122,10 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
         view_errors[v] = view_support_error(masks[v], kvalid[v], setup.rule,
                                             None if ratios is None else ratios[v], names[v], mean[v], cov[v])
     supported = [v for v in usable if view_errors[v] is None]
+    # a partial mask (below N_min, above the joint floor) joins views that pass, never stands alone
+    partial = [v for v in usable if view_errors[v] is not None and view_support_error(
+        masks[v], kvalid[v], setup.rule, None if ratios is None else ratios[v], names[v], mean[v], cov[v],
+        joint_mask_floor(setup.rule)) is None]
     solved = {}
 
     def solve(views):  # each set of views solved once (the disagreement test asks for single views again)
@@ -130,10 +135,16 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
         return solved[key]
 
     first = None
-    for views in view_subsets(supported, scores):
+    for views in view_subsets(sorted(supported + partial), scores):
+        if not set(views) & set(supported):
+            continue
         pred = solve(views)
         if pred.valid:
-            break
+            odd = partial_disagreement(setup, pred, partial, solve)
+            if odd is None:
+                break
+            view_errors[odd[0]] = f"view {names[odd[0]]}: left out: its partial mask {odd[1]}"
+            pred.valid, pred.error = False, view_errors[odd[0]]
         first = first or pred
     else:  # no subset of views gives a supported pose: the solve of them all, kept for inspection
         pred = first if first is not None else solve(usable)
@@ -155,6 +166,23 @@ def lateral_distance(t: np.ndarray, t_ref: np.ndarray) -> float:
     """The distance (m) of the point ``t`` (3,) from the line of sight through ``t_ref`` (3,)."""
     ray = t_ref / np.linalg.norm(t_ref)
     return float(np.linalg.norm(t - (t @ ray) * ray))
+
+
+def partial_disagreement(setup: FrameSetup, pred: PosePrediction, partial, solve) -> tuple | None:
+    """(view, why) for a used view with a partial mask whose keypoints alone place the object elsewhere across
+    the line of sight (:func:`lateral_distance`, farther than ``views_agree_fraction`` of the object's size) than
+    the other used views do -- a partial detection of something else, whose wide covariances the reprojection
+    test would let pass -- or None when every one agrees. ``solve``: views -> their ``PosePrediction``."""
+    tol = setup.rule.views_agree_fraction * object_diameter(setup.keypoints_3d)
+    used = [int(v) for v in np.flatnonzero(pred.views_used)]
+    for w in (v for v in used if v in partial):
+        alone, others = solve([w]), solve([v for v in used if v != w])
+        if not (np.all(np.isfinite(alone.t)) and np.all(np.isfinite(others.t))):
+            return w, "gives no pose of its own to compare with the other views'"
+        dist = lateral_distance(alone.t, others.t)
+        if dist > tol:
+            return w, f"places the object {dist * 1e3:.0f} mm across the line of sight from the other views' pose"
+    return None
 
 
 def settle_disagreement(setup: FrameSetup, pred: PosePrediction, supported, solve) -> tuple[PosePrediction, list]:

@@ -57,7 +57,7 @@ class Predictor:
             predictions are reproducible; ``backend`` defaults to "auto": the voting, and the unimodal
             prior's voting, run in the extension's CPU kernels on the CPU and in PyTorch elsewhere).
         pnp_kwargs: extra keyword arguments of ``mvpvnet.pnp.api.solve_multiview_pnp`` (defaults:
-            weighting="mahalanobis", init="lowest_variance", reject_ratio=3.0).
+            weighting="mahalanobis", init="lowest_variance", reject_ratio=10.0; docs/inference.md says why).
         min_mask_pixels: N_min of the detection prior (the smallest training mask).
         detection_step: probability step of the detection prior.
         unimodal_kwargs: extra keyword arguments of ``unimodal_mask`` (bin_px, ratio, ...).
@@ -237,7 +237,7 @@ class Predictor:
                 check_backend(self.voting_kwargs["backend"], self.device)
             except ValueError as e:
                 raise ValueError(f"voting_kwargs: {e}") from None
-        self.pnp_kwargs = {"weighting": "mahalanobis", "init": "lowest_variance", "reject_ratio": 3.0, **(pnp_kwargs or {})}
+        self.pnp_kwargs = {"weighting": "mahalanobis", "init": "lowest_variance", "reject_ratio": 10.0, **(pnp_kwargs or {})}
         self.min_mask_pixels = int(min_mask_pixels)
         self.detection_step = float(detection_step)
         # the prior votes too: it follows the voting's backend unless told otherwise

@@ -1,8 +1,9 @@
 """The validity rule: does the evidence of a frame support the solved pose?
 
 A prediction is valid only when the solve converged to a finite pose and, for every view the solver
-used, (1) the mask holds at least ``min_mask_pixels`` pixels (the detection prior's N_min) and at most
-``max_mask_fraction`` of the image, (2) the mean RANSAC inlier ratio of its voted keypoints is at least
+used, (1) the mask holds at most ``max_mask_fraction`` of the image, and at least ``min_mask_pixels`` pixels
+(the detection prior's N_min) in at least one used view and ``min_joint_mask_fraction`` of N_min in every
+other one (a partial mask votes keypoints as right as a whole one; test (6) judges whether they fit), (2) the mean RANSAC inlier ratio of its voted keypoints is at least
 ``min_inlier_ratio``, its voted keypoints lie within one image size of the image and their median
 standard deviation (the root of the covariance's trace) is at most ``max_keypoint_std_fraction`` of the
 image's larger side -- votes that agree on nothing place keypoints thousands of pixels away with
@@ -26,7 +27,7 @@ import numpy as np
 __all__ = ["ValidityRule", "evidence_error", "view_support_error", "whitened_residuals", "chi2_quantile",
            "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "MAX_KEYPOINT_STD_FRACTION", "CHI2_QUANTILE",
            "VIEWS_AGREE_FRACTION", "DEPTH_MARGIN",
-           "MIN_SILHOUETTE_IOU", "silhouette_iou"]
+           "MIN_SILHOUETTE_IOU", "JOINT_MASK_FRACTION", "silhouette_iou", "joint_mask_floor"]
 
 # A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
 # 180); a trained network 0.4-1.
@@ -41,6 +42,9 @@ VIEWS_AGREE_FRACTION = 0.5  # two single-view poses farther apart than this time
 DEPTH_MARGIN = 1.1
 # the mask against the model's outline at the pose (IoU of the mask and the projected model hull)
 MIN_SILHOUETTE_IOU = 0.45  # chosen on fresh scenes of a seed no table reports (31337): right poses 0.49-0.7
+# a view beside one whose mask holds N_min may hold this share of it: on fresh scenes partial masks of 100-370 px
+# (N_min 375) voted keypoints 1-4 px off, and the view left out cost the frame its depth (64-100 mm off)
+JOINT_MASK_FRACTION = 0.25
 
 
 class ValidityRule(NamedTuple):
@@ -54,6 +58,12 @@ class ValidityRule(NamedTuple):
     depth_range_m: tuple | None = None  # (near, far) m the network was trained at; None: not tested
     depth_margin: float = DEPTH_MARGIN
     min_silhouette_iou: float = MIN_SILHOUETTE_IOU
+    min_joint_mask_fraction: float = JOINT_MASK_FRACTION
+
+
+def joint_mask_floor(rule: ValidityRule) -> int:
+    """The fewest mask pixels of a view used beside another whose mask holds ``rule.min_mask_pixels``."""
+    return max(1, math.ceil(rule.min_joint_mask_fraction * rule.min_mask_pixels))
 
 
 def chi2_quantile(q: float, dof: int) -> float:
@@ -67,16 +77,20 @@ def chi2_quantile(q: float, dof: int) -> float:
 
 def view_support_error(mask: np.ndarray, keypoint_valid: np.ndarray, rule: ValidityRule,
                        inlier_ratio: np.ndarray | None = None, name: str = "left", keypoints_px: np.ndarray | None = None,
-                       keypoint_cov_px2: np.ndarray | None = None) -> str | None:
+                       keypoint_cov_px2: np.ndarray | None = None, min_mask_pixels: int | None = None) -> str | None:
     """Tests (1) and (2) of one view, which need no pose: why its mask (H, W) or its voting support (the
     RANSAC inlier ratios (N,) of its valid keypoints, the keypoints (N, 2) px and their covariances
-    (N, 2, 2) px^2; each None: not tested) rule it out, or None."""
+    (N, 2, 2) px^2; each None: not tested) rule it out, or None. min_mask_pixels: the fewest mask pixels
+    (None: ``rule.min_mask_pixels``; :func:`joint_mask_floor` for a view used beside another)."""
     kv = keypoint_valid.astype(bool)
     H, W = mask.shape
     area = int(mask.sum())
     total = mask.size
-    if area < rule.min_mask_pixels:
-        return f"view {name}: mask of {area} px, fewer than the detection prior's {rule.min_mask_pixels}"
+    least = rule.min_mask_pixels if min_mask_pixels is None else int(min_mask_pixels)
+    if area < least:
+        what = (f"the detection prior's {least}" if least == rule.min_mask_pixels else
+                f"the {least} a view used beside another needs")
+        return f"view {name}: mask of {area} px, fewer than {what}"
     if area > rule.max_mask_fraction * total:
         return (f"view {name}: mask covers {area / total:.0%} of the image (> "
                 f"{rule.max_mask_fraction:.0%}): no single object")
@@ -154,10 +168,12 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
                     f"({rule.depth_range_m[0]:.2f}-{rule.depth_range_m[1]:.2f} m, x/÷ {rule.depth_margin:g})")
     stat, n_obs = 0.0, 0
     outline_iou = {}
-    for v in np.flatnonzero(views_used):
+    used = np.flatnonzero(views_used)
+    largest = max(used, key=lambda v: int(masks[v].sum()), default=None)
+    for v in used:
         error = view_support_error(masks[v], keypoint_valid[v], rule,
                                    None if inlier_ratio is None else inlier_ratio[v], names[v], keypoints_px[v],
-                                   keypoint_cov_px2[v])
+                                   keypoint_cov_px2[v], None if v == largest else joint_mask_floor(rule))
         if error is not None:
             return error
         try:
