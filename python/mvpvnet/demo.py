@@ -41,7 +41,7 @@ DEMO_SYSTEMS = ("parallel", "mono", "stereo18", "stereo34")
 DEMO_OBJECTS = ("bottle_0", "mug_0")
 # the stereo network's second stage: initialised from the single-view network, trained on pair windows wide
 # enough for the rig's disparity at the demo's scale (51-89 px on bottle_0's test pairs; benchmarks/RESULTS.md)
-STEREO_STAGE = ["train.max_steps=1600", "train.lr=1e-3", "augment.crop_px=[96,160]"]
+STEREO_STAGE = ["train.max_steps=1600", "train.batch_size=8", "train.lr=1e-3", "augment.crop_px=[96,160]"]
 
 
 @dataclass
