@@ -16,7 +16,7 @@ The full tables go to ``<out>/report.md`` and the raw numbers to ``<out>/accurac
     python benchmarks/accuracy.py --collect runs/bench_a runs/bench_b   # one table from runs made in pieces
 
 Budgets are in optimiser steps, so the numbers do not depend on the machine's speed (``--steps N``: N for each
-single-view network, N / 4 for a stereo network's second stage, the demo's 6400 : 1600).
+single-view network, N / 2 for a stereo network's second stage, the demo's 3200 : 1600).
 """
 from __future__ import annotations
 
@@ -179,7 +179,7 @@ def main(argv=None) -> int:
                 if system == "stereo":  # the demo's recipe: the single-view network first, then the pairs
                     start = f"views-{backbone}"
                     fit(start, ["system=parallel", f"model.backbone={backbone}"])
-                    steps = [f"train.max_steps={max(1, args.steps // 4)}"] if args.steps else []  # the recipe's 4 : 1
+                    steps = [f"train.max_steps={max(1, args.steps // 2)}"] if args.steps else []  # the recipe's 2 : 1
                     res, train_s = fit(source, ["system=stereo", f"model.backbone={backbone}", *STEREO_STAGE, *steps],
                                        start)
                 else:

@@ -30,12 +30,12 @@ data:
   cache: true
 train:
   epochs: 1000          # an upper bound: the run is sized by max_steps
-  max_steps: 6400        # of 4 crops: the compute of 3200 steps of 8, twice the optimiser steps (RESULTS.md, E8)
+  max_steps: 3200
   lr_schedule: onecycle
   warmup_fraction: 0.15
   max_minutes: null
   overwrite: true        # the demo retrains into its own run folder each time
-  batch_size: 4
+  batch_size: 8
   optimizer: adam
   lr: 3.0e-3
   val_every: 25
