@@ -1,21 +1,21 @@
 """The validity rule: does the evidence of a frame support the solved pose?
 
-A prediction is valid only when the solve converged to a finite pose and, for every view the solver
-used, (1) the mask holds at most ``max_mask_fraction`` of the image, and at least ``min_mask_pixels`` pixels
-(the detection prior's N_min) in at least one used view and ``min_joint_mask_fraction`` of N_min in every
-other one (a partial mask votes keypoints as right as a whole one; test (6) judges whether they fit),
-(2) the mean RANSAC inlier ratio of its voted keypoints is at least ``min_inlier_ratio``, its voted
-keypoints lie within one image size of the image and their median standard deviation (the root of the covariance's trace) is at most ``max_keypoint_std_fraction`` of the
-image's larger side -- votes that agree on nothing place keypoints thousands of pixels away with
-covariances larger than the image, and such covariances would let the reprojection test pass anything --
-(3) no keypoint lies behind the camera, (4) where the network's training depths are known (the
-checkpoint's ``depth_range_m``), the pose lies within them widened by ``depth_margin``, (5) where the
-model's outline is known (the checkpoint's ``hull_points_3d``), the mask of at least one used view
-overlaps the model's outline projected at the pose by an IoU of at least ``min_silhouette_iou`` (one: the
+A prediction is valid only when the solve converged to a finite pose and, for every view the solver used, (1)
+the mask holds at most ``max_mask_fraction`` of the image, and at least ``min_mask_pixels`` pixels (the
+detection prior's N_min) in at least one used view and ``min_joint_mask_fraction`` of N_min in every other one
+(a partial mask votes keypoints as right as a whole one; test (6) judges whether they fit), (2) the mean
+RANSAC inlier ratio of its voted keypoints is at least ``min_inlier_ratio``, its voted keypoints lie within
+one image size of the image and their median standard deviation (the root of the covariance's trace) is at
+most ``max_keypoint_std_fraction`` of the image's larger side -- votes that agree on nothing place keypoints
+thousands of pixels away with covariances larger than the image, and such covariances would let the
+reprojection test pass anything -- (3) no keypoint lies behind the camera, (4) where the network's training
+depths are known (the checkpoint's ``depth_range_m``), the pose lies within them widened by ``depth_margin``,
+(5) where the model's outline is known (the checkpoint's ``hull_points_3d``), the mask of at least one used
+view overlaps the model's outline projected at the pose by an IoU of at least ``min_silhouette_iou`` (one: the
 mask of another view may be partial while its keypoints are right), and (6) over all used observations the
-whitened reprojection residuals of the pose, ``sum r^T Sigma^-1 r`` (Sigma the keypoint covariance),
-do not exceed the ``chi2_quantile`` quantile of chi^2(2N), N the number of keypoint observations used:
-what the residuals of the true pose stay below with that probability when the covariances are right.
+whitened reprojection residuals of the pose, ``sum r^T Sigma^-1 r`` (Sigma the keypoint covariance), do not
+exceed the ``chi2_quantile`` quantile of chi^2(2N), N the number of keypoint observations used: what the
+residuals of the true pose stay below with that probability when the covariances are right.
 """
 from __future__ import annotations
 
