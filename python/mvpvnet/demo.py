@@ -25,6 +25,7 @@ disparity but not in the apparent size.
 """
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -41,7 +42,7 @@ DEMO_SYSTEMS = ("parallel", "mono", "stereo18", "stereo34")
 DEMO_OBJECTS = ("bottle_0", "mug_0")
 # the stereo network's second stage: initialised from the single-view network, trained on pair windows wide
 # enough for the rig's disparity at the demo's scale (51-89 px on bottle_0's test pairs; benchmarks/RESULTS.md)
-STEREO_STAGE = ["train.max_steps=1600", "train.batch_size=8", "train.lr=1e-3", "augment.crop_px=[96,160]"]
+STEREO_STAGE = ["train.max_steps=1600", "train.lr=1e-3", "augment.crop_px=[96,160]"]
 
 
 @dataclass
@@ -115,25 +116,26 @@ def demo_stages(argv, system: str = "parallel", object_name: str = "bottle_0") -
         raise ConfigError(f"--system: expected one of {', '.join(DEMO_SYSTEMS)}, got {system!r}")
     if object_name not in DEMO_OBJECTS:
         raise ConfigError(f"--object: expected one of {', '.join(DEMO_OBJECTS)}, got {object_name!r}")
-    given = {}  # the user's last value of each key
+    given, kept = {}, []  # the user's last value of each key; the overrides every stage takes
     for arg in argv:
         key, value = parse_override(str(arg))
         if key in ("system", "model.pretrained"):
             raise ConfigError(f"config key {key!r}: the demo's recipe sets it; pick the system with --system "
                               f"{{{','.join(DEMO_SYSTEMS)}}} (got the override {arg!r})")
         given[key] = value
+        if key != "name":  # each stage gets its own run folder
+            kept.append(arg)
     name = given.get("name") or ("demo" if (system, object_name) == ("parallel", "bottle_0")
                                  else f"demo_{system}_{object_name}")
-    argv = [a for a in argv if parse_override(str(a))[0] != "name"]  # each stage gets its own run folder
     root = "data/demo" if object_name == "bottle_0" else f"data/demo_{object_name}"
     if given.get("synth.scene") not in (None, "plain"):  # its own folder: the generator keeps frames that exist
         root += f"_{given['synth.scene']}"
     base = [f"data.root={root}", f"data.object={object_name}", f"synth.objects=[{object_name}]"]
     if not system.startswith("stereo"):
-        return [base + [f"name={name}"] + (["system=mono"] if system == "mono" else []) + list(argv)]
+        return [base + [f"name={name}"] + (["system=mono"] if system == "mono" else []) + kept]
     backbone = f"model.backbone={'resnet34' if system == 'stereo34' else 'resnet18'}"
-    return [base + [f"name={name}_views", backbone] + list(argv),
-            base + [f"name={name}", "system=stereo", backbone] + STEREO_STAGE + list(argv)]
+    return [base + [f"name={name}_views", backbone] + kept,
+            base + [f"name={name}", "system=stereo", backbone] + STEREO_STAGE + kept]
 
 
 def _stage_config(overrides: list[str], pretrained: Path | None = None) -> dict:
@@ -211,15 +213,15 @@ def main(argv=None) -> int:
     res = run_demo(stages)
     print()
     print(res.table)
-    mae = {m: f"{res.labels[m]} " + ("-: every frame failed" if v != v else f"{1000 * v:.1f} mm")  # nan != nan
+    mae = {m: f"{res.labels[m]} " + ("-: every frame failed" if math.isnan(v) else f"{1000 * v:.1f} mm")
            for m, v in res.mae_m.items()}
     mono, par = res.mae_m.get("mono"), res.mae_m.get("parallel")
-    if par is not None and mono == mono and par == par:
+    if mono is not None and par is not None and not (math.isnan(mono) or math.isnan(par)):
         claim = "holds" if par < mono else "does not hold"
         print(f"MAE {mae['mono']} -> {mae['parallel']} ({mono / par:.1f}x): the thesis's claim (both views beat one) "
               f"{claim} on this run; MAE averages only the frames each system did not fail (see the failed counts)")
     else:
-        failed = any(v != v for v in res.mae_m.values())
+        failed = any(math.isnan(v) for v in res.mae_m.values())
         print("MAE " + ", ".join(mae.values()) + ("" if failed else ", over the frames it did not fail (see the failed count)"))
     print(f"pictures: {res.eval_dir / 'overlays'} (green ground truth, estimates in colour; mask yellow) "
           f"and {res.eval_dir / 'accuracy_curve.png'}")
