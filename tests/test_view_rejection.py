@@ -69,6 +69,32 @@ def test_a_partial_mask_joins_a_view_that_passes_but_never_stands_alone():
     assert "fewer than the detection prior's 1000" in p.view_errors[1]
 
 
+def _faint(out):
+    """The output ``out`` with the network's object probability 0.45 on its disc (0.5 is its mask's threshold):
+    the network calls no pixel object, and the detection prior makes the mask."""
+    seg, field, kp = out
+    faint = torch.where(seg[1] > 0, torch.tensor(-0.1), torch.tensor(-8.0))
+    return torch.stack([-faint, faint]), field, kp
+
+
+def test_a_mask_the_detection_prior_made_joins_a_view_that_passes_but_never_stands_alone():
+    # with the network's own detection in the other view it joins the solve, as a partial mask does
+    p = _predict([_ideal(PAIR[0]), _faint(_ideal(PAIR[1]))], PAIR)
+    assert p.mask_score[0] > 0.5 >= p.mask_score[1]
+    assert p.valid and p.views_used.tolist() == [True, True], (p.error, p.view_errors)
+    assert np.linalg.norm(p.t - T_GT) < 2e-3
+    # alone (the other view lost), or beside a partial mask of the network's own, it gives no valid pose
+    alone = _predict([_faint(_ideal(PAIR[0])), _ideal(PAIR[1], 70.0, 3)], PAIR)
+    assert not alone.valid and "no used view's mask is the network's own detection" in alone.error, alone.error
+    both = _predict([_faint(_ideal(PAIR[0])), _faint(_ideal(PAIR[1]))], PAIR)
+    assert not both.valid and "no used view's mask is the network's own detection" in both.error, both.error
+    beside_partial = _predict([_partial(_ideal(PAIR[0])), _faint(_ideal(PAIR[1]))], PAIR, min_mask_pixels=1000)
+    assert not beside_partial.valid and "fewer than the detection prior's 1000" in beside_partial.error
+    mono = Predictor(RigNet([_faint(_ideal(PAIR[0]))]), KP3, K, None, mode="mono").predict(IMAGES[0])
+    assert np.linalg.norm(mono.t - T_GT) < 2e-3  # the prior's mask still gives the pose, kept for inspection
+    assert not mono.valid and "detection prior" in mono.error, mono.error
+
+
 def test_any_number_of_cameras():
     outs = [_ideal(RIG[0]), _ideal(RIG[1]), _ideal(RIG[2], 8.0, 6, t=WRONG_T)]
     p = _predict(outs, RIG, pnp_kwargs={"reject_ratio": np.inf})

@@ -8,7 +8,8 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
-from .validity import ValidityRule, evidence_error, joint_mask_floor, view_support_error, whitened_residuals
+from .validity import (ValidityRule, evidence_error, joint_mask_floor, own_detections, view_support_error,
+                       whitened_residuals)
 
 __all__ = ["PosePrediction", "FrameSetup", "solve_frame", "solve_views", "view_subsets", "view_scores",
            "partial_disagreement"]
@@ -102,11 +103,12 @@ def view_scores(cov: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(tr).all(-1), tr.sum(-1), np.inf)
 
 
-def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> PosePrediction:
+def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None, mask_scores=None) -> PosePrediction:
     """The pose of one frame from the views whose evidence supports it (``Predictor``, "View rejection").
 
     mean: (V, K, 2) voted keypoints px; cov: (V, K, 2, 2) px^2; kvalid: (V, K) bool; masks: (V, H, W) bool;
-    ratios: (V, K) RANSAC inlier ratios (None: the voting-support test is skipped).
+    ratios: (V, K) RANSAC inlier ratios (None: the voting-support test is skipped); mask_scores: (V,) the mean
+    object probability over each mask (None: every mask counts as the network's own detection).
     """
     V = len(setup.T_cam_ref)
     names = setup.view_names
@@ -121,6 +123,10 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
     for v in usable:
         view_errors[v] = view_support_error(masks[v], kvalid[v], setup.rule,
                                             None if ratios is None else ratios[v], names[v], mean[v], cov[v])
+    own = own_detections(mask_scores)
+    for v in usable:  # a mask the detection prior made joins views that pass, as a partial one does
+        if view_errors[v] is None and own is not None and not own[v]:
+            view_errors[v] = f"view {names[v]}: the detection prior made its mask (the network found no object pixel)"
     supported = [v for v in usable if view_errors[v] is None]
     # a partial mask (below N_min, above the joint floor) joins views that pass, never stands alone
     partial = [v for v in usable if view_errors[v] is not None and view_support_error(
@@ -131,7 +137,7 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None) -> Pos
     def solve(views):  # each set of views solved once (the disagreement test asks for single views again)
         key = tuple(views)
         if key not in solved:
-            solved[key] = solve_views(setup, list(views), mean, cov, kvalid, masks, ratios, scores)
+            solved[key] = solve_views(setup, list(views), mean, cov, kvalid, masks, ratios, scores, own)
         return solved[key]
 
     first = None
@@ -243,8 +249,9 @@ def left_out_reasons(setup: FrameSetup, pred, view_errors, mean, cov, kvalid) ->
             out[v] = f"view {names[v]}: left out: {why}"
     return out
 
-def solve_views(setup: FrameSetup, views, mean, cov, kvalid, masks, ratios, scores) -> PosePrediction:
-    """Solve the joint PnP over ``views`` (indices into the rig) and test the evidence of the views used."""
+def solve_views(setup: FrameSetup, views, mean, cov, kvalid, masks, ratios, scores, own=None) -> PosePrediction:
+    """Solve the joint PnP over ``views`` (indices into the rig) and test the evidence of the views used
+    (``own``: (V,) bool, the views whose mask is the network's own detection; None: all)."""
     from ..pnp.api import solve_multiview_pnp  # the compiled solver loads on first use
 
     V = len(setup.T_cam_ref)
@@ -279,7 +286,7 @@ def solve_views(setup: FrameSetup, views, mean, cov, kvalid, masks, ratios, scor
         error = evidence_error(R, t, keypoints_3d=setup.keypoints_3d, K=setup.K, T_cam_ref=setup.T_cam_ref,
                                keypoints_px=mean, keypoint_cov_px2=cov, keypoint_valid=kvalid, masks=masks,
                                views_used=used, rule=setup.rule, inlier_ratio=ratios,
-                               view_names=setup.view_names, hull_points_3d=setup.hull_points_3d)
+                               view_names=setup.view_names, hull_points_3d=setup.hull_points_3d, own_detection=own)
         ok = error is None
     # a pose that did not converge or that the evidence does not support is kept for inspection
     return PosePrediction(R if finite else nan_R, t if finite else nan_t, ok, views_used=used, pnp=res,

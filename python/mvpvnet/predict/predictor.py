@@ -446,7 +446,7 @@ class Predictor:
     def _solve(self, mean, cov, kvalid, masks, ratios=None, mask_scores=None) -> PosePrediction:
         setup = FrameSetup(self.keypoints_3d, self.K, self.T_cam_ref, self.pnp_kwargs, self.validity_rule,
                            self.view_names, self.hull_points_3d)
-        pred = solve_frame(setup, mean, cov, kvalid, masks, ratios)
+        pred = solve_frame(setup, mean, cov, kvalid, masks, ratios, mask_scores)
         pred.keypoint_inlier_ratio = ratios
         pred.mask_score = mask_scores
         if self.calibration is not None:  # a valid pose is a finite, converged solve

@@ -2,8 +2,10 @@
 
 A prediction is valid only when the solve converged to a finite pose and, for every view the solver used, (1)
 the mask holds at most ``max_mask_fraction`` of the image, and at least ``min_mask_pixels`` pixels (the
-detection prior's N_min) in at least one used view and ``min_joint_mask_fraction`` of N_min in every other one
-(a partial mask votes keypoints as right as a whole one; test (6) judges whether they fit), (2) the mean
+detection prior's N_min) in at least one used view whose mask is the network's own detection -- not one the
+detection prior made because the network found no object pixel (:func:`own_detections`) -- and
+``min_joint_mask_fraction`` of N_min in every other one (a partial mask votes keypoints as right as a whole one;
+test (6) judges whether they fit), (2) the mean
 RANSAC inlier ratio of its voted keypoints is at least ``min_inlier_ratio``, its voted keypoints lie within
 one image size of the image and their median standard deviation (the root of the covariance's trace) is at
 most ``max_keypoint_std_fraction`` of the image's larger side -- votes that agree on nothing place keypoints
@@ -27,7 +29,7 @@ import numpy as np
 __all__ = ["ValidityRule", "evidence_error", "view_support_error", "whitened_residuals", "chi2_quantile",
            "MIN_INLIER_RATIO", "MAX_MASK_FRACTION", "MAX_KEYPOINT_STD_FRACTION", "CHI2_QUANTILE",
            "VIEWS_AGREE_FRACTION", "DEPTH_MARGIN",
-           "MIN_SILHOUETTE_IOU", "JOINT_MASK_FRACTION", "silhouette_iou", "joint_mask_floor"]
+           "MIN_SILHOUETTE_IOU", "JOINT_MASK_FRACTION", "silhouette_iou", "joint_mask_floor", "own_detections"]
 
 # A field of random directions gives a RANSAC winner about 0.05-0.15 of the pixels (a 8 degree cone of
 # 180); a trained network 0.4-1.
@@ -64,6 +66,16 @@ class ValidityRule(NamedTuple):
 def joint_mask_floor(rule: ValidityRule) -> int:
     """The fewest mask pixels of a view used beside another whose mask holds ``rule.min_mask_pixels``."""
     return max(1, math.ceil(rule.min_joint_mask_fraction * rule.min_mask_pixels))
+
+
+def own_detections(mask_scores) -> np.ndarray | None:
+    """(V,) bool: whether each view's mask is the network's own detection, from the mean object probability of
+    the segmentation over each mask (V,) (``PosePrediction.mask_score``; None -> None: not known). The network's
+    mask holds only pixels it calls object (probability > 0.5); the detection prior fills a mask only where that
+    one is empty, with pixels the network called background, so its mean stays at or below 0.5. On the demo's
+    calibration frames 4 of the 5 otherwise valid poses that used such a mask were 285-890 mm off: the prior's
+    pixels make a prediction, not the evidence for one."""
+    return None if mask_scores is None else np.asarray(mask_scores, np.float64) > 0.5
 
 
 def chi2_quantile(q: float, dof: int) -> float:
@@ -149,7 +161,7 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
                    keypoints_px: np.ndarray, keypoint_cov_px2: np.ndarray, keypoint_valid: np.ndarray,
                    masks: np.ndarray, views_used: np.ndarray, rule: ValidityRule,
                    inlier_ratio: np.ndarray | None = None, view_names: Sequence[str] | None = None,
-                   hull_points_3d: np.ndarray | None = None) -> str | None:
+                   hull_points_3d: np.ndarray | None = None, own_detection: np.ndarray | None = None) -> str | None:
     """Why the evidence does not support the pose (R, t) under ``rule``, or None when it does.
 
     R: (3, 3), t: (3,) m, the object in the reference camera. keypoints_3d: (N, 3) m. K: (V, 3, 3).
@@ -157,7 +169,8 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
     (V, N, 2, 2); keypoint_valid: (V, N) bool; masks: (V, H, W) bool; views_used: (V,) bool, the views
     the solver kept (only they are tested); inlier_ratio: (V, N) RANSAC inlier ratios (None: test (2) is
     skipped); view_names: how messages name the views (default "left", "right", "camera 2", ...);
-    hull_points_3d: (M, 3) the model's outline points (None: test (5) is skipped).
+    hull_points_3d: (M, 3) the model's outline points (None: test (5) is skipped); own_detection: (V,) bool,
+    the views whose mask is the network's own detection (:func:`own_detections`; None: every view's).
     """
     V = len(T_cam_ref)
     names = view_names or ("left", "right", *(f"camera {v}" for v in range(2, V)))[:V]
@@ -169,7 +182,11 @@ def evidence_error(R: np.ndarray, t: np.ndarray, *, keypoints_3d: np.ndarray, K:
     stat, n_obs = 0.0, 0
     outline_iou = {}
     used = np.flatnonzero(views_used)
-    largest = max(used, key=lambda v: int(masks[v].sum()), default=None)
+    own = [v for v in used if own_detection is None or own_detection[v]]
+    if len(used) and not own:
+        return ("no used view's mask is the network's own detection: the detection prior made every one (the "
+                "network found no object pixel)")
+    largest = max(own, key=lambda v: int(masks[v].sum()), default=None)
     for v in used:
         error = view_support_error(masks[v], keypoint_valid[v], rule,
                                    None if inlier_ratio is None else inlier_ratio[v], names[v], keypoints_px[v],
