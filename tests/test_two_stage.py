@@ -162,6 +162,22 @@ def test_object_windows_hold_the_box_inside_the_image():
         assert 0 <= win.y0 <= y0 and y1 <= win.y0 + win.h <= 120
 
 
+def test_a_stereo_pairs_window_holds_both_views_objects():
+    # the largest probability over a rectified pair's views: the left view's object, one disparity right of the
+    # right view's (less mass), on the same rows; a false positive on other rows stays out
+    prob = np.zeros((1, 60, 80))
+    prob[0, 20:30, 50:56] = 0.9        # left view's object
+    prob[0, 21:29, 30:36] = 0.7        # right view's object, 20 px to the left
+    prob[0, 50:53, 5:8] = 0.8          # elsewhere
+    assert object_box(prob[0]) == (50.0, 20.0, 56.0, 30.0)
+    assert object_box(prob[0], same_rows=True) == (30.0, 20.0, 56.0, 30.0)
+    single, = object_windows(prob, 1.0, (60, 80), (16, 16))
+    pair, = object_windows(prob, 1.0, (60, 80), (16, 16), stacked=True)
+    assert not single.x0 <= 30 < 36 <= single.x0 + single.w  # one view's box: the other object is cut
+    assert pair.x0 <= 30 and 56 <= pair.x0 + pair.w and pair.y0 <= 20 and 30 <= pair.y0 + pair.h
+    assert not (pair.y0 <= 50 and 53 <= pair.y0 + pair.h)
+
+
 @pytest.mark.parametrize("coarse_scale,window_px,name", [(1.0, (96, 128), "coarse_scale"), ("half", (96, 128), "coarse_scale"),
                                                            (0.5, (8, 128), "window_px"), (0.5, (96.5, 128), "window_px"),
                                                            (0.5, 96, "window_px")])

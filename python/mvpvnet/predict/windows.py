@@ -53,9 +53,11 @@ def check_two_stage(coarse_scale, window_px) -> tuple[float | None, tuple[int, i
     return coarse_scale, (h, w)
 
 
-def object_box(prob: np.ndarray) -> tuple[float, float, float, float] | None:
+def object_box(prob: np.ndarray, same_rows: bool = False) -> tuple[float, float, float, float] | None:
     """(x0, y0, x1, y1), px of ``prob``'s grid (x1, y1 exclusive): the box of the connected region of
     object probability > 0.5 with the most probability mass -- the object, not a stray false positive.
+    ``same_rows``: the box of that region and of every region on its rows, for the largest probability over
+    the views of a rectified pair, where the other view's object lies on the same rows, one disparity away.
     prob: (h, w) float object probability. None when no pixel passes."""
     fg = (prob > 0.5).astype(np.uint8)
     if not fg.any():
@@ -64,21 +66,28 @@ def object_box(prob: np.ndarray) -> tuple[float, float, float, float] | None:
     mass = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
     best = 1 + int(np.argmax(mass[1:]))
     x, y, w, h = (int(v) for v in stats[best, :4])
-    return float(x), float(y), float(x + w), float(y + h)
+    regions = [best]
+    if same_rows:
+        regions = [r for r in range(1, n) if stats[r, 1] < y + h and y < stats[r, 1] + stats[r, 3]]
+    x0, y0 = min(int(stats[r, 0]) for r in regions), min(int(stats[r, 1]) for r in regions)
+    x1 = max(int(stats[r, 0] + stats[r, 2]) for r in regions)
+    y1 = max(int(stats[r, 1] + stats[r, 3]) for r in regions)
+    return float(x0), float(y0), float(x1), float(y1)
 
 
 def object_windows(coarse_prob: np.ndarray, coarse_scale: float, image_hw: tuple[int, int],
-                   window_px: tuple[int, int]) -> list[Window | None]:
+                   window_px: tuple[int, int], stacked: bool = False) -> list[Window | None]:
     """One window per network input, all of one size: at least ``window_px`` and ``CONTEXT`` x the largest
     object box, on the ``ALIGN_PX`` grid, inside the image, centred on each input's box.
 
-    coarse_prob: (N, h, w) object probability of the coarse pass (for a stereo input, the largest over its
-    views). An input whose coarse pass found nothing gets None (the whole image). Returns N entries.
+    coarse_prob: (N, h, w) object probability of the coarse pass; ``stacked``: the inputs are stereo pairs and
+    coarse_prob the largest over their views, whose box then holds both views' objects (``object_box``'s
+    ``same_rows``). An input whose coarse pass found nothing gets None (the whole image). Returns N entries.
     """
     H, W = image_hw
     boxes = []
     for p in coarse_prob:
-        b = object_box(p)
+        b = object_box(p, same_rows=stacked)
         boxes.append(None if b is None else tuple(v / coarse_scale for v in b))
     found = [b for b in boxes if b is not None]
     if not found:
@@ -179,7 +188,8 @@ def _stage(forward, x, items: list, coarse_scale, window_px) -> list:
     coarse = torch.nn.functional.interpolate(x[items], scale_factor=coarse_scale, mode="bilinear", antialias=True,
                                              align_corners=False)
     prob = torch.softmax(forward(coarse).seg, 2)[:, :, 1].amax(1).cpu().numpy()  # a stereo input: either view
-    return _windowed(forward, x, items, object_windows(prob, coarse_scale, tuple(x.shape[2:]), window_px))
+    return _windowed(forward, x, items, object_windows(prob, coarse_scale, tuple(x.shape[2:]), window_px,
+                                                       x.shape[1] > 3))
 
 
 def _windowed(forward, x, items: list, wins: list) -> list:
@@ -209,8 +219,9 @@ def located_groups(encode, decode, locator, x: torch.Tensor, window_px, rig=None
     H, W = x.shape[2:]
     feats = encode(x)
     prob = locator_prob(locator, feats[1].float())[:, :math.ceil(H / CELL_PX), :math.ceil(W / CELL_PX)].cpu().numpy()
+    stacked = x.shape[1] > 3  # a stereo pair's channels: the window holds both views' objects
     return _with_rig(lambda items: _decoded(decode, feats, items, object_windows(prob[items], 1.0 / CELL_PX, (H, W),
-                                                                                 window_px), (H, W)),
+                                                                                 window_px, stacked), (H, W)),
                      lambda items, wins: _decoded(decode, feats, items, wins, (H, W)), x.shape[0], rig, (H, W),
                      window_px)
 
