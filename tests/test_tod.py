@@ -19,7 +19,7 @@ from mvpvnet.data.tod_labels import (
 )
 from mvpvnet.data.tod_proto import Camera, DataParams, KeyPoint, Target, format_data_params, format_key_targets
 from mvpvnet.geometry import project, stereo_right_transform, transform
-from mvpvnet.keypoints import bbox_center, fps_keypoints
+from mvpvnet.keypoints import axis_keypoints, bbox_center, fps_keypoints
 
 DATA = Path(__file__).parent / "data"
 W, H = 640, 360
@@ -182,6 +182,30 @@ def test_fps_keypoints_match_reference_and_end_with_centre():
         fps_keypoints(v[:5], 8)
 
 
+def test_axis_keypoints_lie_on_the_mugs_axis_and_handle():
+    model = read_tod_model(DATA / "mug_0.obj")
+    top, bottom, handle = model.keypoints
+    kp = axis_keypoints(model.vertices, model.keypoints)
+    assert kp.shape == (9, 3)
+    u = (top - bottom) / np.linalg.norm(top - bottom)
+    rel = kp - bottom
+    from_axis = np.linalg.norm(rel - np.outer(rel @ u, u), axis=1)
+    np.testing.assert_allclose(kp[[0, 1, 4]], [top, bottom, handle])
+    np.testing.assert_allclose(from_axis[[0, 1, 2, 3, 8]], 0.0, atol=1e-12)  # the axis, its midpoint last
+    np.testing.assert_allclose(kp[8], 0.5 * (top + bottom))
+    np.testing.assert_allclose(rel[[2, 3]] @ u, np.linalg.norm(top - bottom) * np.array([1 / 3, 2 / 3]))
+    # the handle's points: mesh vertices beyond the body, on the handle's side (+y), apart from each other
+    rel_v = model.vertices - bottom
+    body = np.median(np.linalg.norm(rel_v - np.outer(rel_v @ u, u), axis=1))
+    assert all(any(np.allclose(p, q) for q in model.vertices) for p in kp[5:8])
+    assert np.all(from_axis[5:8] > body + 0.005) and np.all(kp[5:8, 1] > 0.04)
+    assert np.min([np.linalg.norm(a - b) for i, a in enumerate(kp[4:8]) for b in kp[4 + i + 1:8]]) > 0.01
+    with pytest.raises(ValueError, match="labelled"):
+        axis_keypoints(model.vertices, model.keypoints[:2])
+    with pytest.raises(ValueError, match="count"):
+        axis_keypoints(model.vertices, model.keypoints, count=5)
+
+
 # ----------------------------------------------------------------------------------------- pose
 def test_pose_recovered_from_exact_labels(mug_root):
     root, model, poses = mug_root
@@ -227,6 +251,8 @@ def test_tod_keypoints_option_and_texture_filter(mug_root):
     np.testing.assert_allclose(ds.keypoints_3d, model.keypoints)
     s = ds[-1]
     np.testing.assert_allclose(project(s.labelled_keypoints_cam, K), s.keypoints_left, atol=0.05)
+    axis = TODDataset(root, "mug_0", keypoints="axis9")
+    np.testing.assert_allclose(axis.keypoints_3d, axis_keypoints(model.vertices, model.keypoints))
     with pytest.raises(ValueError, match="keypoints"):
         TODDataset(root, "mug_0", keypoints="fps8")
     with pytest.raises(IndexError):

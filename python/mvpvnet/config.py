@@ -50,7 +50,7 @@ SCHEMA: dict[str, tuple[tuple[type, ...], Any, str]] = {
     "data.root": ((str,), "data/demo", "dataset root in the TOD layout"),
     "data.object": ((str,), "mug_0", "object name (folder under data.root)"),
     "data.model_path": ((str, _NONE), None, "object .obj path; null = <root>/objects/<object>.obj"),
-    "data.keypoints": ((str,), "fps9", "keypoint set: fps9 (8 FPS + centre) | tod (the model's labelled keypoints)"),
+    "data.keypoints": ((str,), "fps9", "keypoint set: fps9 (8 FPS + centre) | tod (the model's labelled keypoints) | axis9 (a mug's axis and handle)"),
     "data.test_texture": ((int, str), 0, "held-out texture 0..9, or 'all' for the ten splits in turn"),
     "data.val_fraction": (_NUM, 0.15, "seeded share of the training samples kept for validation"),
     "data.image_scale": (_NUM, 1.0, "resize factor applied to every loaded image (1 = as stored)"),
@@ -234,7 +234,7 @@ _CHOICES = {
     "train.lr_schedule": ("step", "onecycle"),
     "model.output_stride": (8, 16),
     "model.head_stride": (1, 2),
-    "data.keypoints": ("fps9", "tod"), "synth.scene": ("plain", "tod"),
+    "data.keypoints": ("fps9", "tod", "axis9"), "synth.scene": ("plain", "tod"),
 }
 
 _DEVICE_RE = re.compile(r"auto|cpu|cuda(:\d+)?")
@@ -342,9 +342,9 @@ def validate(cfg: Mapping[str, Any], source: str = "config") -> dict:
         raise ConfigError(f"config key 'train.lr_schedule' ({source}): onecycle needs train.max_steps (the "
                           f"schedule's length in optimiser steps)")
     nk, kps = flat.get("model.num_keypoints"), flat.get("data.keypoints")
-    if kps == "fps9" and nk is not None and nk != 9:
-        raise ConfigError(f"config key 'model.num_keypoints' ({source}) must be 9 with data.keypoints=fps9 "
-                          f"(8 FPS keypoints + the centre), got {nk}")
+    if kps in ("fps9", "axis9") and nk is not None and nk != 9:
+        raise ConfigError(f"config key 'model.num_keypoints' ({source}) must be 9 with data.keypoints={kps} "
+                          f"(9 keypoints, the centre last), got {nk}")
     ms = flat.get("train.lr_milestones")
     if ms is not None and not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in ms):
         raise ConfigError(f"config key 'train.lr_milestones' ({source}) must be a list of epoch numbers (ints >= 0), "

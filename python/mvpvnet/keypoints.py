@@ -9,7 +9,7 @@ import numpy as np
 
 from .geometry import as_points
 
-__all__ = ["bbox_center", "farthest_point_sampling", "fps_keypoints", "hull_points"]
+__all__ = ["bbox_center", "farthest_point_sampling", "fps_keypoints", "axis_keypoints", "hull_points"]
 
 
 def bbox_center(vertices: np.ndarray) -> np.ndarray:
@@ -53,6 +53,43 @@ def fps_keypoints(vertices: np.ndarray, n_fps: int = 8) -> np.ndarray:
     v = as_points(vertices, 3, "vertices")
     idx = farthest_point_sampling(v, n_fps)
     return np.concatenate([v[idx], bbox_center(v)[None]], axis=0)
+
+
+def axis_keypoints(vertices: np.ndarray, labelled: np.ndarray, count: int = 9) -> np.ndarray:
+    """Keypoints of an object symmetric about an axis but for one part (a mug and its handle), ``count`` of them:
+    the axis's two ends (the first two ``labelled`` keypoints, TOD's order for mugs), two points between them,
+    the other labelled keypoints (the part's), FPS vertices of the part -- the vertices farther from the axis than
+    halfway between the body's median distance and the labelled part's -- and the axis's midpoint last (the
+    centre).
+
+    FPS keypoints on a body of revolution lie where only the part tells the azimuth, so a network must guess
+    them wherever the part is faint; points on the axis are where they are at any azimuth. vertices: (N, 3),
+    labelled: (M, 3) with M >= 3, metres. Returns (count, 3) float64.
+    """
+    v = as_points(vertices, 3, "vertices")
+    kp = as_points(labelled, 3, "labelled")
+    n_part = int(count) - 5 - (len(kp) - 2)
+    if len(kp) < 3:
+        raise ValueError(f"labelled: need the axis's two ends and at least one keypoint off it, got {len(kp)}")
+    if n_part < 0:
+        raise ValueError(f"count: {count} keypoints cannot hold the axis's 5 and the {len(kp) - 2} labelled off it")
+    top, bottom = kp[0], kp[1]
+    axis = top - bottom
+    length = float(np.linalg.norm(axis))
+    if not length > 1e-6:
+        raise ValueError("labelled: the first two keypoints (the axis's ends) coincide")
+    def from_axis(p):
+        rel = p - bottom
+        return np.linalg.norm(rel - np.outer(rel @ axis / length, axis / length), axis=1)
+
+    # the part: vertices nearer, in their distance from the axis, to the labelled part's than to the body's
+    off_axis = from_axis(v)
+    part = v[off_axis > 0.5 * (np.median(off_axis) + float(np.min(from_axis(kp[2:]))))]
+    if len(part) < max(n_part, 1):
+        raise ValueError(f"vertices: {len(part)} lie off the body towards the labelled part; {n_part} are needed")
+    picked = part[farthest_point_sampling(part, n_part)] if n_part else np.zeros((0, 3))
+    between = bottom + np.outer([1.0 / 3.0, 2.0 / 3.0], axis)
+    return np.concatenate([top[None], bottom[None], between, kp[2:], picked, (0.5 * (top + bottom))[None]], axis=0)
 
 
 def hull_points(vertices: np.ndarray, max_points: int = 200) -> np.ndarray:

@@ -29,7 +29,7 @@ from typing import Iterator, NamedTuple, Sequence
 import numpy as np
 
 from ..geometry import project, stereo_right_transform, transform
-from ..keypoints import fps_keypoints
+from ..keypoints import axis_keypoints, fps_keypoints
 from .tod_objects import is_symmetric
 from .tod_labels import (
     LABEL_LIMITS,
@@ -136,7 +136,8 @@ class TODDataset:
     textures: keep only these textures (default all). model_path: the ``.obj`` (default
     ``<root>/objects/<object>.obj``, then ``<root>/<object>/<object>.obj``, ``<root>/<object>.obj``).
     keypoints: "fps9" (8 FPS vertices + bbox centre, the network's keypoints), "tod" (TOD's labelled
-    keypoints) or a (K,3) array in the model frame.
+    keypoints), "axis9" (:func:`mvpvnet.keypoints.axis_keypoints`: a mug's axis and handle) or a (K,3) array in
+    the model frame.
 
     Attributes: model (TODModel), model_path, keypoints_3d (K,3), symmetric (from the model's
     ``<object>.json`` sidecar when present, else TOD's objects by name), diameter_m, entries (list of
@@ -167,8 +168,10 @@ class TODDataset:
                 self.keypoints_3d = fps_keypoints(self.model.vertices, 8)
             elif keypoints == "tod":
                 self.keypoints_3d = self.model.keypoints.copy()
+            elif keypoints == "axis9":
+                self.keypoints_3d = axis_keypoints(self.model.vertices, self.model.keypoints, 9)
             else:
-                raise ValueError(f"keypoints: expected 'fps9', 'tod' or a (K,3) array, got {keypoints!r}")
+                raise ValueError(f"keypoints: expected 'fps9', 'tod', 'axis9' or a (K,3) array, got {keypoints!r}")
         else:
             kp = np.asarray(keypoints, np.float64)
             if kp.ndim != 2 or kp.shape[1] != 3 or len(kp) == 0:

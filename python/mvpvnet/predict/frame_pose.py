@@ -120,12 +120,11 @@ def solve_frame(setup: FrameSetup, mean, cov, kvalid, masks, ratios=None, mask_s
                               views_used=np.zeros(V, bool), pnp=None, error="no view with 4 or more voted keypoints",
                               view_errors=[f"view {n}: fewer than 4 voted keypoints" for n in names])
     view_errors = [None if v in usable else f"view {names[v]}: fewer than 4 voted keypoints" for v in range(V)]
+    own = own_detections(mask_scores)
     for v in usable:
         view_errors[v] = view_support_error(masks[v], kvalid[v], setup.rule,
                                             None if ratios is None else ratios[v], names[v], mean[v], cov[v])
-    own = own_detections(mask_scores)
-    for v in usable:  # a mask the detection prior made joins views that pass, as a partial one does
-        if view_errors[v] is None and own is not None and not own[v]:
+        if view_errors[v] is None and own is not None and not own[v]:  # it joins views that pass, as partial ones do
             view_errors[v] = f"view {names[v]}: the detection prior made its mask (the network found no object pixel)"
     supported = [v for v in usable if view_errors[v] is None]
     # a partial mask (below N_min, above the joint floor) joins views that pass, never stands alone
