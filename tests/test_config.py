@@ -93,6 +93,9 @@ def test_the_demo_stages_of_each_system():
     assert (cfg["system"], cfg["data"]["object"], cfg["synth"]["objects"], cfg["train"]["max_steps"]) == \
         ("mono", "mug_0", ["mug_0"], 10)
     assert cfg["data"]["root"] != "data/demo" and cfg["name"] != "demo"  # never the default run's files
+    assert cfg["data"]["keypoints"] == "axis9" and _stage_config(default)["data"]["keypoints"] == "fps9"
+    (own,) = demo_stages(["data.keypoints=fps9"], "parallel", "mug_0")
+    assert _stage_config(own)["data"]["keypoints"] == "fps9"  # the user's choice wins
     (tod,) = demo_stages(["synth.scene=tod"])
     cfg = _stage_config(tod)
     assert cfg["synth"]["scene"] == "tod" and cfg["data"]["root"] == "data/demo_tod"  # never mixed with plain frames

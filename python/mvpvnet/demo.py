@@ -40,6 +40,9 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo.yaml"
 
 DEMO_SYSTEMS = ("parallel", "mono", "stereo18", "stereo34")
 DEMO_OBJECTS = ("bottle_0", "mug_0")
+# the mug's azimuth shows only in its handle: keypoints on its axis and handle (docs/conventions.md; on fresh mug
+# scenes Parallel's AUC 18 -> 49 %, its keypoints 17 -> 7 px off, against the 8 FPS points of the bottle)
+OBJECT_KEYPOINTS = {"mug_0": "axis9"}
 # the stereo network's second stage: initialised from the single-view network, trained on pair windows wide
 # enough for the rig's disparity at the demo's scale (51-89 px on bottle_0's test pairs; benchmarks/RESULTS.md)
 STEREO_STAGE = ["train.max_steps=1600", "train.lr=1e-3", "augment.crop_px=[96,160]"]
@@ -131,6 +134,8 @@ def demo_stages(argv, system: str = "parallel", object_name: str = "bottle_0") -
     if given.get("synth.scene") not in (None, "plain"):  # its own folder: the generator keeps frames that exist
         root += f"_{given['synth.scene']}"
     base = [f"data.root={root}", f"data.object={object_name}", f"synth.objects=[{object_name}]"]
+    if object_name in OBJECT_KEYPOINTS:
+        base.append(f"data.keypoints={OBJECT_KEYPOINTS[object_name]}")
     if not system.startswith("stereo"):
         return [base + [f"name={name}"] + (["system=mono"] if system == "mono" else []) + kept]
     backbone = f"model.backbone={'resnet34' if system == 'stereo34' else 'resnet18'}"
