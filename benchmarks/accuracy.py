@@ -142,7 +142,7 @@ def main(argv=None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from machine import machine_line
     from mvpvnet.config import load_config
-    from mvpvnet.demo import STEREO_STAGE, synthesize
+    from mvpvnet.demo import OBJECT_KEYPOINTS, STEREO_STAGE, synthesize
     from mvpvnet.eval.run import evaluate_checkpoint
     from mvpvnet.eval.tables import summary_table, write_report
     from mvpvnet.train.trainer import train
@@ -155,7 +155,8 @@ def main(argv=None) -> int:
             root = Path(args.data) / f"{obj}_T{tex}"
             base = [f"data.root={root}", f"data.object={obj}", f"data.test_texture={tex}", f"synth.objects=[{obj}]",
                     f"train.out_dir={out}"] + ([f"train.max_steps={args.steps}"] if args.steps else []) + \
-                   ([f"synth.poses={args.train_poses}"] if args.train_poses else [])
+                   ([f"synth.poses={args.train_poses}"] if args.train_poses else []) + \
+                   ([f"data.keypoints={OBJECT_KEYPOINTS[obj]}"] if obj in OBJECT_KEYPOINTS else [])
             t0 = time.time()
             synthesize(load_config(ROOT / "configs" / "demo.yaml", base))
             print(f"{obj} T{tex}: data in {time.time() - t0:.0f} s", flush=True)
