@@ -73,8 +73,8 @@ def own_detections(mask_scores) -> np.ndarray | None:
     the segmentation over each mask (V,) (``PosePrediction.mask_score``; None -> None: not known). The network's
     mask holds only pixels it calls object (probability > 0.5); the detection prior fills a mask only where that
     one is empty, with pixels the network called background, so its mean stays at or below 0.5. On the demo's
-    calibration frames 4 of the 5 otherwise valid poses that used such a mask were 285-890 mm off: the prior's
-    pixels make a prediction, not the evidence for one."""
+    calibration frames 4 of the 5 otherwise valid poses that used such a mask were 266-862 mm off (ADD-S): the
+    prior's pixels make a prediction, not the evidence for one."""
     return None if mask_scores is None else np.asarray(mask_scores, np.float64) > 0.5
 
 
