@@ -78,7 +78,8 @@ def axis_keypoints(vertices: np.ndarray, labelled: np.ndarray, count: int = 9) -
     length = float(np.linalg.norm(axis))
     if not length > 1e-6:
         raise ValueError("labelled: the first two keypoints (the axis's ends) coincide")
-    def from_axis(p):
+
+    def from_axis(p):  # (n, 3) -> (n,) m from the axis
         rel = p - bottom
         return np.linalg.norm(rel - np.outer(rel @ axis / length, axis / length), axis=1)
 
