@@ -68,9 +68,9 @@ def axis_keypoints(vertices: np.ndarray, labelled: np.ndarray, count: int = 9) -
     """
     v = as_points(vertices, 3, "vertices")
     kp = as_points(labelled, 3, "labelled")
-    n_part = int(count) - 5 - (len(kp) - 2)
     if len(kp) < 3:
         raise ValueError(f"labelled: need the axis's two ends and at least one keypoint off it, got {len(kp)}")
+    n_part = int(count) - 5 - (len(kp) - 2)
     if n_part < 0:
         raise ValueError(f"count: {count} keypoints cannot hold the axis's 5 and the {len(kp) - 2} labelled off it")
     top, bottom = kp[0], kp[1]

@@ -5,12 +5,11 @@ the mask holds at most ``max_mask_fraction`` of the image, and at least ``min_ma
 detection prior's N_min) in at least one used view whose mask is the network's own detection -- not one the
 detection prior made because the network found no object pixel (:func:`own_detections`) -- and
 ``min_joint_mask_fraction`` of N_min in every other one (a partial mask votes keypoints as right as a whole one;
-test (6) judges whether they fit), (2) the mean
-RANSAC inlier ratio of its voted keypoints is at least ``min_inlier_ratio``, its voted keypoints lie within
-one image size of the image and their median standard deviation (the root of the covariance's trace) is at
-most ``max_keypoint_std_fraction`` of the image's larger side -- votes that agree on nothing place keypoints
-thousands of pixels away with covariances larger than the image, and such covariances would let the
-reprojection test pass anything -- (3) no keypoint lies behind the camera, (4) where the network's training
+test (6) judges whether they fit), (2) the mean RANSAC inlier ratio of its voted keypoints is at least
+``min_inlier_ratio``, its voted keypoints lie within one image size of the image and their median standard
+deviation (the root of the covariance's trace) is at most ``max_keypoint_std_fraction`` of the image's larger
+side -- votes that agree on nothing place keypoints thousands of pixels away with covariances larger than the
+image, and such covariances would let the reprojection test pass anything -- (3) no keypoint lies behind the camera, (4) where the network's training
 depths are known (the checkpoint's ``depth_range_m``), the pose lies within them widened by ``depth_margin``,
 (5) where the model's outline is known (the checkpoint's ``hull_points_3d``), the mask of at least one used
 view overlaps the model's outline projected at the pose by an IoU of at least ``min_silhouette_iou`` (one: the

@@ -65,14 +65,11 @@ def object_box(prob: np.ndarray, same_rows: bool = False) -> tuple[float, float,
     n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
     mass = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
     best = 1 + int(np.argmax(mass[1:]))
-    x, y, w, h = (int(v) for v in stats[best, :4])
-    regions = [best]
-    if same_rows:
-        regions = [r for r in range(1, n) if stats[r, 1] < y + h and y < stats[r, 1] + stats[r, 3]]
-    x0, y0 = min(int(stats[r, 0]) for r in regions), min(int(stats[r, 1]) for r in regions)
-    x1 = max(int(stats[r, 0] + stats[r, 2]) for r in regions)
-    y1 = max(int(stats[r, 1] + stats[r, 3]) for r in regions)
-    return float(x0), float(y0), float(x1), float(y1)
+    top, bottom = stats[best, 1], stats[best, 1] + stats[best, 3]
+    rows = stats[1:, 1], stats[1:, 1] + stats[1:, 3]
+    boxes = stats[1:][(rows[0] < bottom) & (top < rows[1])] if same_rows else stats[best:best + 1]
+    x0, y0 = boxes[:, 0].min(), boxes[:, 1].min()
+    return float(x0), float(y0), float((boxes[:, 0] + boxes[:, 2]).max()), float((boxes[:, 1] + boxes[:, 3]).max())
 
 
 def object_windows(coarse_prob: np.ndarray, coarse_scale: float, image_hw: tuple[int, int],
